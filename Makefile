@@ -1,0 +1,57 @@
+# mmstn: `make model` builds build/model.h5; `make test` runs the suite. Both create .venv first.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+SOURCE ?= sfm
+SIZE   ?= 224
+N_ID   ?= 5
+N_EXP  ?= 5
+MESH   ?=
+BASIS  ?=
+BUILD  := build
+EMBEDDING := $(BUILD)/embedding-$(SOURCE).h5
+MODEL  := $(BUILD)/model.h5
+
+ASSET_CODE := $(wildcard mmstn_assets/*.py mmstn_assets/sources/*.py data_recipes/*.py data_recipes/*.toml)
+SOURCE_ARGS := --source $(SOURCE) $(if $(MESH),--mesh $(MESH)) $(if $(BASIS),--basis $(BASIS))
+
+.PHONY: venv model test demo bench lint clean
+
+venv: $(STAMP)
+
+# CPU torch 2.13.0 first where the venv has no torch: a plain `torch` requirement would pull a CUDA build.
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[test]'
+	touch $@
+
+# Stage 1: source -> merged, hole-closed, centred model with its symmetric embedding.
+$(EMBEDDING): $(STAMP) $(ASSET_CODE)
+	@mkdir -p $(BUILD)
+	$(VENV)/bin/mmstn-assets flatten $(SOURCE_ARGS) --n-identity $(N_ID) --n-expression $(N_EXP) -o $@
+
+# Stage 2: embedding -> geometry-image model (schema v1).
+$(MODEL): $(EMBEDDING)
+	$(VENV)/bin/mmstn-assets remesh $< --size $(SIZE) -o $@
+
+model: $(MODEL)
+	$(VENV)/bin/mmstn-assets inspect $(MODEL)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+demo: $(MODEL)
+	$(VENV)/bin/mmstn-assets preview $(MODEL) -o $(BUILD)/preview
+
+bench: $(STAMP)
+	$(PY) bench/bench_assets.py
+
+lint: $(STAMP)
+	$(PY) -m pyflakes mmstn_assets mmstn_runtime data_recipes tests bench 2>/dev/null || true
+
+clean:
+	rm -rf $(BUILD)
