@@ -1,0 +1,199 @@
+"""The HDF5 geometry-image model file, schema v1: writer, reader and validator.
+
+See docs/model-format.md for every dataset. All lengths are mm; the grid is H × W with grid
+vertex k = row·W + col (row 0 forehead, column 0 the subject's right).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import h5py
+import numpy as np
+
+from .atomic import atomic_path
+from .errors import AssetError
+
+FORMAT = "mmstn-geometry-image"
+FORMAT_VERSION = 1
+REQUIRED_ATTRS = ("format", "format_version", "units", "height", "width", "n_identity", "n_expression", "source", "provenance")
+
+
+@dataclasses.dataclass
+class LandmarkSet:
+    names: list[str]
+    uv: np.ndarray  # (L, 2) float
+    available: np.ndarray  # (L,) bool
+
+
+@dataclasses.dataclass
+class GeometryImage:
+    """Everything in a model file, as numpy arrays."""
+
+    mean: np.ndarray  # (H, W, 3) mm
+    basis: np.ndarray  # (D, H, W, 3) mm per unit alpha
+    basis_names: list[str]
+    faces: np.ndarray  # (F, 3) grid triangles
+    valid: np.ndarray  # (H, W) uint8: 1 surface, 2 closed hole
+    landmarks: dict[str, LandmarkSet]
+    source_vertices: np.ndarray  # (N, 3)
+    source_faces: np.ndarray  # (M, 3)
+    source_uv: np.ndarray  # (N, 2)
+    n_identity: int
+    n_expression: int
+    source: str
+    provenance: dict
+    quality: dict = dataclasses.field(default_factory=dict)
+    source_mirror: np.ndarray | None = None  # (N,) mirror vertex of each source vertex
+
+    @property
+    def height(self) -> int:
+        return int(self.mean.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.mean.shape[1])
+
+
+def _strings(values) -> np.ndarray:
+    return np.array([str(v) for v in values], dtype=h5py.string_dtype("utf-8"))
+
+
+def write_model(path, image: GeometryImage) -> None:
+    """Write ``image`` to ``path`` atomically (temporary file, then rename)."""
+    problems = validate_arrays(image)
+    if problems:
+        raise AssetError(f"refusing to write an invalid model: {problems[0]}", path)
+    with atomic_path(path) as temporary:
+        with h5py.File(temporary, "w") as f:
+            f.attrs.update({
+                "format": FORMAT, "format_version": FORMAT_VERSION, "units": "mm",
+                "height": image.height, "width": image.width,
+                "n_identity": image.n_identity, "n_expression": image.n_expression,
+                "source": image.source,
+                "provenance": json.dumps(image.provenance, sort_keys=True),
+                "quality": json.dumps(image.quality, sort_keys=True),
+            })
+            f.create_dataset("mean", data=image.mean.astype(np.float32))
+            f.create_dataset("basis", data=image.basis.astype(np.float32))
+            f.create_dataset("basis_names", data=_strings(image.basis_names))
+            f.create_dataset("faces", data=image.faces.astype(np.int32))
+            f.create_dataset("valid", data=image.valid.astype(np.uint8))
+            for name, marks in image.landmarks.items():
+                group = f.create_group(f"landmarks/{name}")
+                group.create_dataset("names", data=_strings(marks.names))
+                group.create_dataset("uv", data=marks.uv.astype(np.float32))
+                group.create_dataset("available", data=marks.available.astype(np.uint8))
+            source = f.create_group("source")
+            source.create_dataset("vertices", data=image.source_vertices.astype(np.float32))
+            source.create_dataset("faces", data=image.source_faces.astype(np.int32))
+            source.create_dataset("uv", data=image.source_uv.astype(np.float32))
+            if image.source_mirror is not None:
+                source.create_dataset("mirror", data=image.source_mirror.astype(np.int32))
+
+
+def _decode(values) -> list[str]:
+    return [v.decode("utf-8") if isinstance(v, bytes) else str(v) for v in values]
+
+
+def read_model(path) -> GeometryImage:
+    """Read and validate a model file; AssetError (naming the file) when it is not schema v1."""
+    problems = validate_file(path)
+    if problems:
+        raise AssetError(problems[0], path)
+    with h5py.File(path, "r") as f:
+        landmarks = {
+            name: LandmarkSet(names=_decode(group["names"][()]), uv=group["uv"][()], available=group["available"][()].astype(bool))
+            for name, group in f["landmarks"].items()
+        } if "landmarks" in f else {}
+        attrs = f.attrs
+        return GeometryImage(
+            mean=f["mean"][()], basis=f["basis"][()], basis_names=_decode(f["basis_names"][()]),
+            faces=f["faces"][()], valid=f["valid"][()], landmarks=landmarks,
+            source_vertices=f["source/vertices"][()], source_faces=f["source/faces"][()], source_uv=f["source/uv"][()],
+            n_identity=int(attrs["n_identity"]), n_expression=int(attrs["n_expression"]), source=str(attrs["source"]),
+            provenance=json.loads(attrs["provenance"]), quality=json.loads(attrs.get("quality", "{}")),
+            source_mirror=f["source/mirror"][()] if "source/mirror" in f else None,
+        )
+
+
+def validate_arrays(image: GeometryImage) -> list[str]:
+    """Schema checks on in-memory arrays; returns problems (empty when valid)."""
+    problems = []
+    h, w = image.mean.shape[:2]
+    d = image.basis.shape[0]
+    if image.mean.shape != (h, w, 3):
+        problems.append(f"mean must be (H, W, 3), got {image.mean.shape}")
+    if image.basis.shape[1:] != (h, w, 3):
+        problems.append(f"basis must be (D, {h}, {w}, 3), got {image.basis.shape}")
+    if len(image.basis_names) != d:
+        problems.append(f"basis_names has {len(image.basis_names)} names for {d} components")
+    if image.n_identity + image.n_expression != d:
+        problems.append(f"n_identity + n_expression = {image.n_identity + image.n_expression}, basis has {d} components")
+    for label, array in (("mean", image.mean), ("basis", image.basis), ("source/vertices", image.source_vertices), ("source/uv", image.source_uv)):
+        if not np.isfinite(array).all():
+            problems.append(f"{label} has NaN/Inf values")
+    if image.faces.ndim != 2 or image.faces.shape[1] != 3 or image.faces.min() < 0 or image.faces.max() >= h * w:
+        problems.append(f"faces must be (F, 3) indices into the {h}×{w} grid")
+    if image.valid.shape != (h, w) or not np.isin(image.valid, (0, 1, 2)).all():
+        problems.append("valid must be (H, W) with values 0, 1, 2")
+    n = len(image.source_vertices)
+    if image.source_uv.shape != (n, 2):
+        problems.append(f"source/uv must be ({n}, 2), got {image.source_uv.shape}")
+    if len(image.source_faces) and (image.source_faces.min() < 0 or image.source_faces.max() >= n):
+        problems.append("source/faces index beyond source/vertices")
+    for name, marks in image.landmarks.items():
+        count = len(marks.names)
+        if marks.uv.shape != (count, 2) or marks.available.shape != (count,):
+            problems.append(f"landmarks/{name}: names, uv and available disagree in length")
+        elif not np.isfinite(marks.uv).all() or (marks.uv < 0).any() or (marks.uv > 1).any():
+            problems.append(f"landmarks/{name}/uv must lie in [0, 1]")
+    return problems
+
+
+def validate_file(path) -> list[str]:
+    """Schema checks on a file; returns problems (empty when valid). Never raises for bad content."""
+    try:
+        f = h5py.File(path, "r")
+    except FileNotFoundError:
+        return ["file not found"]
+    except OSError as err:
+        return [f"not an HDF5 file ({str(err).splitlines()[0]})"]
+    with f:
+        missing = [a for a in REQUIRED_ATTRS if a not in f.attrs]
+        if missing:
+            return [f"missing root attributes {', '.join(missing)}"]
+        if f.attrs["format"] != FORMAT:
+            return [f"format is {f.attrs['format']!r}, expected {FORMAT!r}"]
+        version = int(f.attrs["format_version"])
+        if version != FORMAT_VERSION:
+            return [f"format_version {version} is not supported (this reader knows {FORMAT_VERSION})"]
+        if f.attrs["units"] != "mm":
+            return [f"units are {f.attrs['units']!r}, expected 'mm'"]
+        needed = ["mean", "basis", "basis_names", "faces", "valid", "source/vertices", "source/faces", "source/uv"]
+        absent = [k for k in needed if k not in f]
+        if absent:
+            return [f"missing datasets {', '.join(absent)}"]
+        expected_dtypes = {"mean": np.float32, "basis": np.float32, "faces": np.int32, "valid": np.uint8}
+        for key, dtype in expected_dtypes.items():
+            if f[key].dtype != dtype:
+                return [f"{key} has dtype {f[key].dtype}, expected {np.dtype(dtype)}"]
+        h, w = int(f.attrs["height"]), int(f.attrs["width"])
+        if f["mean"].shape != (h, w, 3):
+            return [f"mean is {f['mean'].shape}, attributes say ({h}, {w}, 3)"]
+        landmarks = {}
+        for name, group in (f["landmarks"].items() if "landmarks" in f else []):
+            if not all(k in group for k in ("names", "uv", "available")):
+                return [f"landmarks/{name} needs names, uv and available"]
+            landmarks[name] = LandmarkSet(_decode(group["names"][()]), group["uv"][()], group["available"][()].astype(bool))
+        try:
+            provenance = json.loads(f.attrs["provenance"])
+        except json.JSONDecodeError:
+            return ["provenance is not JSON"]
+        image = GeometryImage(
+            mean=f["mean"][()], basis=f["basis"][()], basis_names=_decode(f["basis_names"][()]), faces=f["faces"][()],
+            valid=f["valid"][()], landmarks=landmarks, source_vertices=f["source/vertices"][()],
+            source_faces=f["source/faces"][()], source_uv=f["source/uv"][()], n_identity=int(f.attrs["n_identity"]),
+            n_expression=int(f.attrs["n_expression"]), source=str(f.attrs["source"]), provenance=provenance)
+    return validate_arrays(image)

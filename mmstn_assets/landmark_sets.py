@@ -1,0 +1,78 @@
+"""Landmark schemes: iBUG 68 names and the AFLW-21 points derived from them.
+
+A landmark of a source model is either a vertex index or, for derived points, the mean of the
+(u, v) positions of a few iBUG points. ``uv`` positions are computed after flattening
+(``remesh.landmark_uv``); here we only say *which* points and how they are derived.
+
+iBUG numbering is 1-based as in the 300-W annotation: 1-17 jaw (1 = subject's right),
+18-22 right brow, 23-27 left brow, 28-31 nose bridge, 32-36 nostrils, 37-42 right eye,
+43-48 left eye, 49-60 outer lips, 61-68 inner lips. "Right" is the subject's right
+(image left in a frontal photo).
+"""
+
+from __future__ import annotations
+
+IBUG68_NAMES = (
+    [f"jaw{i:02d}" for i in range(1, 18)]
+    + [f"right_brow{i}" for i in range(1, 6)]
+    + [f"left_brow{i}" for i in range(1, 6)]
+    + [f"nose_bridge{i}" for i in range(1, 5)]
+    + [f"nostril{i}" for i in range(1, 6)]
+    + [f"right_eye{i}" for i in range(1, 7)]
+    + [f"left_eye{i}" for i in range(1, 7)]
+    + [f"outer_lip{i:02d}" for i in range(1, 13)]
+    + [f"inner_lip{i}" for i in range(1, 9)]
+)
+assert len(IBUG68_NAMES) == 68
+
+#: AFLW-21 in the database's order (feature_id 1..21). "Left"/"right" in AFLW's names are the
+#: image's (viewer's) sides, i.e. AFLW "LeftBrow" is the subject's right brow.
+#: Each entry: (AFLW name, iBUG points (1-based) whose uv mean defines it; () = unavailable).
+AFLW21_FROM_IBUG = (
+    ("LeftBrowLeftCorner", (18,)),
+    ("LeftBrowCenter", (20,)),
+    ("LeftBrowRightCorner", (22,)),
+    ("RightBrowLeftCorner", (23,)),
+    ("RightBrowCenter", (25,)),
+    ("RightBrowRightCorner", (27,)),
+    ("LeftEyeLeftCorner", (37,)),
+    ("LeftEyeCenter", (38, 39, 41, 42)),  # pupil: mean of the four lid points
+    ("LeftEyeRightCorner", (40,)),
+    ("RightEyeLeftCorner", (43,)),
+    ("RightEyeCenter", (44, 45, 47, 48)),
+    ("RightEyeRightCorner", (46,)),
+    ("LeftEar", ()),  # not on the face model surface
+    ("NoseLeft", (32,)),
+    ("NoseCenter", (31,)),  # nose tip
+    ("NoseRight", (36,)),
+    ("RightEar", ()),
+    ("MouthLeftCorner", (49,)),
+    ("MouthCenter", (63, 67)),  # between the inner lip midpoints
+    ("MouthRightCorner", (55,)),
+    ("ChinCenter", (9,)),
+)
+assert len(AFLW21_FROM_IBUG) == 21
+
+#: the original code's horizontal-flip permutation of AFLW-21 (1-based)
+AFLW21_FLIP = (6, 5, 4, 3, 2, 1, 12, 11, 10, 9, 8, 7, 17, 16, 15, 14, 13, 20, 19, 18, 21)
+
+
+def ibug_flip_permutation() -> list[int]:
+    """1-based iBUG-68 index of each point's mirror (horizontal flip of the image)."""
+    pairs = {}
+    jaw = list(range(1, 18))
+    pairs.update(zip(jaw, reversed(jaw)))
+    brows = list(range(18, 28))
+    pairs.update(zip(brows, reversed(brows)))
+    for p in range(28, 32):
+        pairs[p] = p
+    nostrils = list(range(32, 37))
+    pairs.update(zip(nostrils, reversed(nostrils)))
+    eyes = dict(zip(range(37, 43), (46, 45, 44, 43, 48, 47)))
+    pairs.update(eyes)
+    pairs.update({v: k for k, v in eyes.items()})
+    outer = dict(zip(range(49, 61), (55, 54, 53, 52, 51, 50, 49, 60, 59, 58, 57, 56)))
+    pairs.update(outer)
+    inner = dict(zip(range(61, 69), (65, 64, 63, 62, 61, 68, 67, 66)))
+    pairs.update(inner)
+    return [pairs[i] for i in range(1, 69)]

@@ -1,0 +1,126 @@
+"""Stage 1 (``mmstn-assets flatten``): source model → centred, hole-closed, flattened model.
+
+Functional core: ``prepare(model, n_identity, n_expression)`` returns a ``PreparedModel``
+(arrays over the closed mesh's N' vertices) that ``remesh`` turns into a geometry image.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from . import __version__, flatten, symmetry, topology
+from .landmark_sets import AFLW21_FROM_IBUG
+from .linear_model import LinearFaceModel
+from .merge import merged_basis
+
+
+@dataclasses.dataclass
+class PreparedLandmarks:
+    names: list[str]
+    vertex: np.ndarray  # (L,) source vertex, -1 for derived or undefined points
+    uv: np.ndarray  # (L, 2)
+    available: np.ndarray  # (L,) bool
+
+
+@dataclasses.dataclass
+class PreparedModel:
+    """The flatten stage's result: everything ``remesh`` needs, on the closed mesh."""
+
+    vertices: np.ndarray  # (N', 3) centred mean, mm
+    basis: np.ndarray  # (D, N', 3) mm per unit alpha
+    basis_names: list[str]
+    n_identity: int
+    n_expression: int
+    faces: np.ndarray  # (M', 3)
+    fill_face: np.ndarray  # (M',) bool
+    n_original: int
+    mirror: np.ndarray  # (N',)
+    uv: np.ndarray  # (N', 2)
+    landmarks: dict[str, PreparedLandmarks]
+    source: str
+    provenance: dict
+    report: dict
+
+
+def _landmark_sets(model: LinearFaceModel, uv: np.ndarray) -> dict[str, PreparedLandmarks]:
+    sets = {}
+    for name, (names, vertex) in model.landmarks.items():
+        available = vertex >= 0
+        points = np.where(available[:, None], uv[np.maximum(vertex, 0)], 0.5)
+        sets[name] = PreparedLandmarks(list(names), vertex.copy(), points, available)
+    if "ibug68" in sets and "aflw21" not in sets:
+        ibug = sets["ibug68"]
+        names, points, available = [], [], []
+        for aflw_name, members in AFLW21_FROM_IBUG:
+            index = np.asarray(members, dtype=np.int64) - 1
+            ok = len(index) > 0 and bool(ibug.available[index].all())
+            names.append(aflw_name)
+            points.append(ibug.uv[index].mean(axis=0) if ok else np.array([0.5, 0.5]))
+            available.append(ok)
+        sets["aflw21"] = PreparedLandmarks(names, np.full(21, -1, dtype=np.int64), np.asarray(points), np.asarray(available))
+    return sets
+
+
+def prepare(model: LinearFaceModel, n_identity: int = 5, n_expression: int = 5, progress=None) -> PreparedModel:
+    """Merge, close holes, extend, centre, find the mirror map and flatten.
+
+    Args:
+        model: a validated source model.
+        n_identity, n_expression: components kept (identity first).
+        progress: optional callable(str) told the name of each step.
+    """
+    step = progress or (lambda _name: None)
+    step("merge")
+    basis, basis_names = merged_basis(model, n_identity, n_expression)
+    step("topology")
+    topology.require_manifold_surface(model.vertices, model.faces)
+    step("symmetry")
+    mirror, plane, symmetric = symmetry.mirror_map(model.vertices, model.faces, model.mirror_hint)
+    move = symmetry.centring(model.vertices, plane)
+    step("close holes")
+    closed = topology.close_holes(model.faces, model.n_vertices, mirror if symmetric else None)
+    n = closed.n_vertices
+    known = np.arange(n) < model.n_vertices
+    fields = np.zeros((n, 3 * (1 + len(basis))))
+    fields[: model.n_vertices] = np.concatenate([model.vertices[None], basis]).transpose(1, 0, 2).reshape(model.n_vertices, -1)
+    laplacian = topology.graph_laplacian(closed.faces, n)
+    extended = topology.laplace_extend(laplacian, known, fields).reshape(n, 1 + len(basis), 3).transpose(1, 0, 2)
+    vertices = move.apply(extended[0])
+    basis = move.apply_vectors(extended[1:])
+    if symmetric:
+        mirror = closed.mirror
+        geometry = symmetry.symmetrise(vertices, mirror)
+    else:
+        _, mirror = cKDTree(vertices).query(vertices * np.array([-1.0, 1.0, 1.0]))
+        geometry = vertices
+    step("flatten")
+    embedding = flatten.symmetric_embedding(geometry, closed.faces, mirror, symmetric)
+    landmarks = _landmark_sets(model, embedding.uv)
+    mirror_gap = np.linalg.norm(vertices[: model.n_vertices] * [-1, 1, 1] - vertices[mirror[: model.n_vertices]], axis=1)
+    report = {
+        "symmetric_topology": symmetric,
+        "mirror_mode": "one half flattened, reflected" if symmetric else "both halves, mirrored boundary conditions",
+        "weights": embedding.weights,
+        "flipped_triangles": embedding.flipped,
+        "flipped_triangles_cotangent": embedding.flipped_cotangent,
+        "holes_closed": closed.holes,
+        "new_vertices": n - model.n_vertices,
+        "midline_vertices": int(len(embedding.midline)),
+        "source_mirror_gap_mm": {"median": float(np.median(mirror_gap)), "p95": float(np.percentile(mirror_gap, 95))},
+    }
+    provenance = {
+        "tool": f"mmstn_assets {__version__}",
+        "source": model.source,
+        "inputs": model.inputs,
+        "parameters": {**model.parameters, "n_identity": n_identity, "n_expression": n_expression,
+                       "hole_fill": "concentric rings + fan, uniform-Laplacian extension"},
+        "centring": {**move.as_dict(), "mirror_plane_normal": plane.normal.tolist(), "mirror_plane_offset_mm": plane.offset},
+    }
+    return PreparedModel(
+        vertices=vertices, basis=basis, basis_names=basis_names, n_identity=n_identity, n_expression=n_expression,
+        faces=closed.faces, fill_face=closed.fill_face, n_original=model.n_vertices, mirror=np.asarray(mirror, dtype=np.int64),
+        uv=embedding.uv, landmarks=landmarks, source=model.source, provenance=provenance, report=report,
+    )

@@ -1,0 +1,66 @@
+"""Quality figures of a geometry image: coverage, mirror error, cell areas, landmark error.
+
+Inputs: ``mean (H, W, 3)`` mm, ``faces (F, 3)`` grid triangles, grid location distances.
+Every figure is a plain float so it can go into JSON.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import tolerances
+from .remesh import interpolate_grid
+
+
+def mirror_error(mean: np.ndarray) -> np.ndarray:
+    """``(H, W)`` mm: |reflect(X[r, W−1−c]) − X[r, c]| with reflect = diag(−1, 1, 1)."""
+    mirrored = mean[:, ::-1] * np.array([-1.0, 1.0, 1.0])
+    return np.linalg.norm(mirrored - mean, axis=-1)
+
+
+def cell_area_ratio(mean: np.ndarray) -> np.ndarray:
+    """``(H−1, W−1)``: 3D area of each grid cell (two triangles) over the mean cell area."""
+    a, b = mean[:-1, :-1], mean[:-1, 1:]
+    c, d = mean[1:, :-1], mean[1:, 1:]
+    area = 0.5 * np.linalg.norm(np.cross(c - a, d - a), axis=-1) + 0.5 * np.linalg.norm(np.cross(d - a, b - a), axis=-1)
+    return area / area.mean()
+
+
+def _stats(values: np.ndarray, percentiles=(1, 5, 50, 95, 99)) -> dict:
+    out = {f"p{p}": float(np.percentile(values, p)) for p in percentiles}
+    out.update(min=float(values.min()), max=float(values.max()), mean=float(values.mean()))
+    return out
+
+
+def landmark_errors(mean: np.ndarray, landmark_uv: np.ndarray, source_points: np.ndarray) -> np.ndarray:
+    """``(L,)`` mm: grid landmark (bilinear at its uv) to the source vertex position."""
+    return np.linalg.norm(interpolate_grid(mean, landmark_uv) - source_points, axis=1)
+
+
+def quality_report(mean, valid, uv_distance, flipped: int, landmarks: dict | None = None) -> dict:
+    """All figures of the acceptance list, as one JSON-able dict.
+
+    ``landmarks``: set name -> (names, uv (L, 2), source points (L, 3), defined (L,) bool).
+    """
+    mirror = mirror_error(mean)
+    area = cell_area_ratio(mean)
+    report = {
+        "flipped_triangles": int(flipped),
+        "grid_coverage": float(np.mean(uv_distance <= tolerances.UV_COVERAGE)),
+        "max_uv_distance": float(uv_distance.max()),
+        "valid_fraction": float(np.mean(valid >= 1)),
+        "hole_fraction": float(np.mean(valid == 2)),
+        "nan_values": int(np.isnan(mean).sum()),
+        "mirror_error_mm": _stats(mirror.ravel(), (50, 95, 99)),
+        "cell_area_ratio": _stats(area.ravel()),
+        "landmark_error_mm": {},
+    }
+    for name, (names, uv, points, defined) in (landmarks or {}).items():
+        if not defined.any():
+            continue
+        errors = landmark_errors(mean, uv[defined], points[defined])
+        report["landmark_error_mm"][name] = {
+            "mean": float(errors.mean()), "max": float(errors.max()),
+            "per_point": {n: float(e) for n, e in zip(np.asarray(names)[defined], errors)},
+        }
+    return report
