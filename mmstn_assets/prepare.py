@@ -12,6 +12,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import __version__, flatten, symmetry, topology
+from .errors import AssetError
 from .landmark_sets import AFLW21_FROM_IBUG
 from .linear_model import LinearFaceModel
 from .merge import merged_basis
@@ -65,6 +66,19 @@ def _landmark_sets(model: LinearFaceModel, uv: np.ndarray) -> dict[str, Prepared
 
 
 def prepare(model: LinearFaceModel, n_identity: int = 5, n_expression: int = 5, progress=None) -> PreparedModel:
+    """Merge, close holes, extend, centre, find the mirror map and flatten (see ``_prepare``).
+
+    A failed step's error names the source's first input file (the mesh or the model file).
+    """
+    try:
+        return _prepare(model, n_identity, n_expression, progress)
+    except AssetError as err:
+        if err.path is not None or not model.inputs:
+            raise
+        raise AssetError(str(err), model.inputs[0]["path"]) from None
+
+
+def _prepare(model: LinearFaceModel, n_identity: int, n_expression: int, progress) -> PreparedModel:
     """Merge, close holes, extend, centre, find the mirror map and flatten.
 
     Args:

@@ -56,7 +56,8 @@ def plot_embedding(image: GeometryImage, path: Path) -> Path:
     ax.set_xlim(0, 1), ax.set_ylim(1, 0), ax.set_aspect("equal")
     ax.set_xlabel("u (0 = subject's right)"), ax.set_ylabel("v (0 = forehead)")
     ax.set_title("symmetric Tutte embedding, colour: log2 area distortion")
-    ax.legend(loc="lower right", fontsize=7)
+    if image.landmarks:
+        ax.legend(loc="lower right", fontsize=7)
     fig.colorbar(shown, ax=ax, shrink=0.8)
     out = _save(fig, path)
     plt.close(fig)

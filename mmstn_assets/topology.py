@@ -38,7 +38,8 @@ def require_manifold_surface(vertices: np.ndarray, faces: np.ndarray, path=None)
     if not used.all():
         raise AssetError(f"mesh has {int((~used).sum())} vertices in no triangle", path)
     measures = topological_measures(vertices, faces)
-    if measures["non_two_manifold_edges"] or measures["non_two_manifold_vertices"]:
+    edge_manifold = bool(igl.is_edge_manifold(np.asarray(faces, dtype=np.int64))[0])
+    if measures["non_two_manifold_edges"] or measures["non_two_manifold_vertices"] or not edge_manifold:
         raise AssetError(
             f"mesh is not manifold ({measures['non_two_manifold_edges']} non-manifold edges, "
             f"{measures['non_two_manifold_vertices']} non-manifold vertices)", path)

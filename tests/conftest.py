@@ -1,0 +1,57 @@
+"""Shared fixtures: the shared data folder, a synthetic symmetric disk, a real SFM build."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SFM_DIR = SHARED_DATA / "sfm"
+FACES_DIR = SHARED_DATA / "faces"
+
+needs_sfm = pytest.mark.skipif(not (SFM_DIR / "sfm_shape_3448.bin").is_file(), reason="../shared/data/sfm is not present")
+
+
+def symmetric_disk(n: int = 13, hole: bool = True, curved: bool = True):
+    """A mirror-symmetric square grid mesh on [-1, 1]² (×50 mm) with an optional central hole.
+
+    ``n`` (odd) vertices a side; cell diagonals mirrored across x = 0; the hole removes the
+    cells of the central 2 × 4 block so its rim has two mirror-fixed vertices. Returns
+    ``vertices (N, 3)`` mm, ``faces (M, 3)`` with +z normals, ``mirror (N,)``.
+    """
+    assert n % 2 == 1
+    coords = np.linspace(-1.0, 1.0, n)
+    gx, gy = np.meshgrid(coords, coords[::-1])  # row 0 at the top (+y)
+    x, y = gx.ravel() * 50.0, gy.ravel() * 50.0
+    z = -0.004 * (x**2 + 0.5 * y**2) if curved else np.zeros_like(x)
+    vertices = np.column_stack([x, y, z])
+    faces = []
+    mid = n // 2
+    for r in range(n - 1):
+        for c in range(n - 1):
+            if hole and mid - 2 <= c < mid + 2 and mid - 1 <= r < mid:
+                continue
+            a, b, d, e = r * n + c, r * n + c + 1, (r + 1) * n + c, (r + 1) * n + c + 1
+            if c < mid:
+                faces += [(a, d, e), (a, e, b)]
+            else:
+                faces += [(a, d, b), (b, d, e)]
+    rows, cols = np.divmod(np.arange(n * n), n)
+    mirror = rows * n + (n - 1 - cols)
+    return vertices, np.asarray(faces, dtype=np.int64), mirror
+
+
+@pytest.fixture(scope="session")
+def sfm_build(tmp_path_factory):
+    """(path, GeometryImage, PreparedModel) of the real SFM at 224×224, built once."""
+    if not (SFM_DIR / "sfm_shape_3448.bin").is_file():
+        pytest.skip("../shared/data/sfm is not present")
+    from mmstn_assets import geometry_image, pipeline
+
+    path = tmp_path_factory.mktemp("sfm") / "model.h5"
+    prepared = pipeline.run_prepare("sfm", 5, 5, show_progress=False, folder=SFM_DIR)
+    image = pipeline.to_geometry_image(prepared, 224)
+    geometry_image.write_model(path, image)
+    return path, image, prepared

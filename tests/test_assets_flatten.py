@@ -1,0 +1,133 @@
+"""Flattening on analytic cases: a mirror-symmetric synthetic disk with a hole."""
+
+import igl
+import numpy as np
+import pytest
+
+from mmstn_assets import flatten, remesh, symmetry, topology
+from mmstn_assets.errors import AssetError
+from tests.conftest import symmetric_disk
+
+
+def _closed(curved=True):
+    vertices, faces, mirror = symmetric_disk(curved=curved)
+    closed = topology.close_holes(faces, len(vertices), mirror)
+    known = np.arange(closed.n_vertices) < len(vertices)
+    values = np.zeros((closed.n_vertices, 3))
+    values[: len(vertices)] = vertices
+    full = topology.laplace_extend(topology.graph_laplacian(closed.faces, closed.n_vertices), known, values)
+    return full, closed
+
+
+class TestMirrorMap:
+    def test_finds_the_exact_topological_symmetry_without_a_hint(self):
+        """On an exactly symmetric mesh the map is x -> -x and maps faces to faces."""
+        vertices, faces, mirror = symmetric_disk()
+        found, plane, topological = symmetry.mirror_map(vertices, faces)
+        assert topological
+        np.testing.assert_array_equal(found, mirror)
+        np.testing.assert_allclose(plane.normal, [1, 0, 0], atol=1e-12)
+        assert abs(plane.offset) < 1e-9
+
+    def test_centring_recovers_a_rigid_motion(self):
+        """A rotated, shifted copy is brought back to x = 0 mirror plane and y = z = 0 centroid."""
+        vertices, faces, _ = symmetric_disk()
+        angle = 0.3
+        rotation = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+        moved = vertices @ rotation.T + [12.0, -3.0, 40.0]
+        mirror, plane, topological = symmetry.mirror_map(moved, faces)
+        assert topological
+        back = symmetry.centring(moved, plane).apply(moved)
+        np.testing.assert_allclose(back[:, 0], -back[mirror, 0], atol=1e-9)
+        np.testing.assert_allclose(back[:, 1:].mean(0), 0, atol=1e-9)
+
+
+class TestCloseHoles:
+    def test_fill_keeps_symmetry_and_makes_a_disk(self):
+        """The ring fill extends the mirror map, maps faces to faces and leaves one boundary loop."""
+        full, closed = _closed()
+        assert closed.holes == [10]
+        assert symmetry.is_face_symmetric(closed.faces, closed.mirror)
+        np.testing.assert_array_equal(closed.mirror[closed.mirror], np.arange(closed.n_vertices))
+        assert len(topology.boundary_loops(closed.faces)) == 1
+        measures = topology.require_manifold_surface(full, closed.faces)
+        assert measures["genus"] == 0
+        normals = igl.per_face_normals(full, closed.faces, np.array([0.0, 0.0, 1.0]))
+        assert (normals[:, 2] > 0).all(), "fill faces must be wound like the mesh (+z)"
+
+    def test_laplace_extend_reproduces_a_harmonic_field_exactly(self):
+        """A linear field is cotangent-harmonic on a planar mesh: fixing it outside the hole recovers it inside."""
+        full, closed = _closed(curved=False)
+        laplacian = igl.cotmatrix(full, closed.faces)
+        field = np.column_stack([2.0 * full[:, 0] - 0.5 * full[:, 1] + 3.0, full[:, 1]])
+        known = np.arange(closed.n_vertices) < closed.n_original
+        guess = np.where(known[:, None], field, 0.0)
+        np.testing.assert_allclose(topology.laplace_extend(laplacian, known, guess), field, atol=1e-9)
+
+
+class TestSymmetricEmbedding:
+    def test_planar_square_is_mapped_affinely(self):
+        """A planar square disk maps exactly to ((x + 50)/100, (50 − y)/100): the analytic answer."""
+        full, closed = _closed(curved=False)
+        emb = flatten.symmetric_embedding(full, closed.faces, closed.mirror, True)
+        expected = np.column_stack([(full[:, 0] + 50) / 100, (50 - full[:, 1]) / 100])
+        np.testing.assert_allclose(emb.uv, expected, atol=1e-10)
+        assert emb.weights == "cotangent" and emb.flipped == 0
+
+    @pytest.mark.parametrize("reflect", [True, False])
+    def test_curved_disk_is_exactly_mirror_symmetric(self, reflect):
+        """uv(mirror(i)) = (1 − u_i, v_i); midline on u = 0.5; corners hit; full coverage; no flips."""
+        full, closed = _closed()
+        emb = flatten.symmetric_embedding(full, closed.faces, closed.mirror, reflect)
+        uv = emb.uv
+        np.testing.assert_allclose(uv[closed.mirror], np.column_stack([1 - uv[:, 0], uv[:, 1]]), atol=1e-12)
+        np.testing.assert_allclose(uv[emb.midline, 0], 0.5, atol=1e-15)
+        assert emb.flipped == 0
+        for corner in ([0, 0], [1, 0], [0, 1], [1, 1]):
+            assert np.min(np.linalg.norm(uv - corner, axis=1)) < 1e-12
+        loop = topology.boundary_loops(closed.faces)[0]
+        on_side = np.minimum.reduce([uv[loop, 0], 1 - uv[loop, 0], uv[loop, 1], 1 - uv[loop, 1]])
+        np.testing.assert_allclose(on_side, 0, atol=1e-12)
+        location = remesh.locate(remesh.grid_uv(40, 40), uv, closed.faces)
+        assert location.distance.max() < 1e-12
+
+    def test_both_halves_path_matches_reflection_on_symmetric_geometry(self):
+        """Solving each half with mirrored boundary conditions equals solving one and reflecting."""
+        full, closed = _closed()
+        one = flatten.symmetric_embedding(full, closed.faces, closed.mirror, True)
+        two = flatten.symmetric_embedding(full, closed.faces, closed.mirror, False)
+        np.testing.assert_allclose(one.uv, two.uv, atol=1e-10)
+
+    def test_mean_value_fallback_is_used_when_cotangent_folds(self, monkeypatch):
+        """A folded cotangent solve is detected by igl.flipped_triangles and replaced by mean-value weights."""
+        full, closed = _closed()
+        real_harmonic = flatten.igl.harmonic
+
+        def folded(vertices, faces, boundary, boundary_uv, k):
+            uv = real_harmonic(vertices, faces, boundary, boundary_uv, k)
+            interior = np.setdiff1d(np.arange(len(uv)), boundary)
+            uv[interior[len(interior) // 2]] = [0.01, 0.99]  # drag one interior vertex across its neighbours
+            return uv
+
+        monkeypatch.setattr(flatten.igl, "harmonic", folded)
+        emb = flatten.symmetric_embedding(full, closed.faces, closed.mirror, True)
+        assert emb.flipped_cotangent > 0
+        assert emb.weights == "mean-value"
+        assert emb.flipped == 0
+
+    def test_mean_value_weights_are_positive_and_reproduce_planar_linear_fields(self):
+        """Floater's weights are > 0 off the diagonal, rows sum to 0, and linear fields are harmonic on a plane."""
+        full, closed = _closed(curved=False)
+        laplacian = flatten.mean_value_laplacian(full, closed.faces).tocoo()
+        off = laplacian.row != laplacian.col
+        assert (laplacian.data[off] > 0).all()
+        np.testing.assert_allclose(np.asarray(laplacian.sum(axis=1)).ravel(), 0, atol=1e-9)
+        inner = np.setdiff1d(np.arange(closed.n_vertices), topology.boundary_loops(closed.faces)[0])
+        residual = (laplacian.tocsr() @ full[:, :2])[inner]
+        np.testing.assert_allclose(residual, 0, atol=1e-9)
+
+    def test_rejects_a_mesh_without_mirror_fixed_boundary_vertices(self):
+        vertices, faces, mirror = symmetric_disk(hole=False)
+        wrong = np.arange(len(vertices))  # every vertex "fixed" breaks the boundary rule
+        with pytest.raises(AssetError, match="mirror-fixed vertices, expected 2"):
+            flatten.symmetric_embedding(vertices, faces, wrong, True)

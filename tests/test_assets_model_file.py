@@ -1,0 +1,106 @@
+"""Schema v1 round trip, validation, atomic writes, and the grid helpers."""
+
+import h5py
+import numpy as np
+import pytest
+
+from mmstn_assets import geometry_image, remesh
+from mmstn_assets.errors import AssetError
+from mmstn_assets.geometry_image import GeometryImage, LandmarkSet
+
+
+def small_image(h=6, w=5, d=2) -> GeometryImage:
+    rng = np.random.default_rng(3)
+    uv = remesh.grid_uv(h, w)
+    mean = np.column_stack([uv[:, 0] * 100 - 50, 50 - uv[:, 1] * 100, np.zeros(h * w)]).reshape(h, w, 3)
+    return GeometryImage(
+        mean=mean, basis=rng.normal(size=(d, h, w, 3)), basis_names=["id00", "exp00"], faces=remesh.grid_faces(h, w),
+        valid=np.ones((h, w), np.uint8), landmarks={"ibug68": LandmarkSet(["a", "b"], np.array([[0.1, 0.2], [0.5, 0.5]]), np.array([True, False]))},
+        source_vertices=rng.normal(size=(7, 3)), source_faces=np.array([[0, 1, 2], [2, 3, 4]]), source_uv=rng.uniform(size=(7, 2)),
+        n_identity=1, n_expression=1, source="test", provenance={"inputs": []}, quality={"x": 1.0}, source_mirror=np.arange(7))
+
+
+def test_round_trip(tmp_path):
+    """Every dataset and attribute comes back (float32 in the file)."""
+    image = small_image()
+    path = tmp_path / "m.h5"
+    geometry_image.write_model(path, image)
+    back = geometry_image.read_model(path)
+    np.testing.assert_allclose(back.mean, image.mean, rtol=1e-6)
+    np.testing.assert_allclose(back.basis, image.basis, rtol=1e-6)
+    np.testing.assert_array_equal(back.faces, image.faces)
+    assert back.basis_names == image.basis_names and back.provenance == image.provenance and back.quality == image.quality
+    assert back.landmarks["ibug68"].names == ["a", "b"] and back.landmarks["ibug68"].available.tolist() == [True, False]
+    with h5py.File(path) as f:
+        assert f.attrs["format"] == "mmstn-geometry-image" and f.attrs["format_version"] == 1 and f.attrs["units"] == "mm"
+        assert f["mean"].dtype == np.float32 and f["faces"].dtype == np.int32 and f["valid"].dtype == np.uint8
+
+
+def test_invalid_image_is_not_written_and_leaves_no_file(tmp_path):
+    image = small_image()
+    image.basis[0, 0, 0, 0] = np.nan
+    path = tmp_path / "m.h5"
+    with pytest.raises(AssetError, match="basis has NaN/Inf values"):
+        geometry_image.write_model(path, image)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_failed_write_leaves_no_partial_file(tmp_path, monkeypatch):
+    """An exception in the middle of writing removes the temporary file; the old file stays."""
+    path = tmp_path / "m.h5"
+    path.write_bytes(b"old")
+    real = h5py.Group.create_dataset
+
+    def explode(self, name, **kwargs):
+        if name == "faces":
+            raise OSError("disk full")
+        return real(self, name, **kwargs)
+
+    monkeypatch.setattr(h5py.Group, "create_dataset", explode)
+    with pytest.raises(OSError, match="disk full"):
+        geometry_image.write_model(path, small_image())
+    assert path.read_bytes() == b"old" and sorted(p.name for p in tmp_path.iterdir()) == ["m.h5"]
+
+
+def test_validate_file_reports_shape_disagreement(tmp_path):
+    path = tmp_path / "m.h5"
+    geometry_image.write_model(path, small_image())
+    with h5py.File(path, "a") as f:
+        f.attrs["height"] = 9
+    assert geometry_image.validate_file(path) == ["mean is (6, 5, 3), attributes say (9, 5, 3)"]
+    with pytest.raises(AssetError, match="m.h5: mean is"):
+        geometry_image.read_model(path)
+
+
+def test_grid_faces_point_to_plus_z_and_are_mirror_symmetric():
+    """On a frontal grid (x from column, y from −row) every triangle's normal is +z; diagonals mirror."""
+    h, w = 5, 7
+    faces = remesh.grid_faces(h, w)
+    rows, cols = np.divmod(np.arange(h * w), w)
+    points = np.column_stack([cols, -rows, np.zeros(h * w)]).astype(float)
+    normal = np.cross(points[faces[:, 1]] - points[faces[:, 0]], points[faces[:, 2]] - points[faces[:, 0]])
+    assert (normal[:, 2] > 0).all() and len(faces) == 2 * (h - 1) * (w - 1)
+    mirror = rows * w + (w - 1 - cols)
+    as_set = {tuple(sorted(f)) for f in faces.tolist()}
+    assert all(tuple(sorted(f)) in as_set for f in mirror[faces].tolist())  # odd W: fully symmetric
+
+
+def test_interpolate_grid_is_exact_for_bilinear_fields():
+    h, w = 9, 11
+    uv = remesh.grid_uv(h, w)
+    field = (3 * uv[:, 0] + 2 * uv[:, 1] + 5 * uv[:, 0] * uv[:, 1]).reshape(h, w, 1)
+    query = np.random.default_rng(0).uniform(size=(50, 2))
+    expected = 3 * query[:, 0] + 2 * query[:, 1] + 5 * query[:, 0] * query[:, 1]
+    np.testing.assert_allclose(remesh.interpolate_grid(field, query)[:, 0], expected, atol=1e-12)
+
+
+def test_locate_gives_barycentric_weights_that_reproduce_linear_fields():
+    """Weights sum to one and interpolate a linear function of uv exactly."""
+    vertices = np.array([[0, 0], [1, 0], [0, 1], [1, 1]], dtype=float)
+    faces = np.array([[0, 1, 2], [1, 3, 2]])
+    points = np.random.default_rng(1).uniform(size=(100, 2))
+    location = remesh.locate(points, vertices, faces)
+    np.testing.assert_allclose(np.asarray(location.weights.sum(axis=1)).ravel(), 1.0)
+    linear = 2 * vertices[:, 0] - vertices[:, 1] + 0.5
+    np.testing.assert_allclose(location.weights @ linear, 2 * points[:, 0] - points[:, 1] + 0.5, atol=1e-12)
+    assert location.distance.max() < 1e-12

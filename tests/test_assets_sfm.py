@@ -1,0 +1,118 @@
+"""The real Surrey Face Model build at 224×224: the acceptance figures of the asset pipeline."""
+
+import eos
+import numpy as np
+import pytest
+
+from mmstn_assets import geometry_image, pipeline, tolerances
+from mmstn_assets.merge import blendshape_basis
+from mmstn_assets.sources import read_sfm
+from tests.conftest import SFM_DIR, needs_sfm
+
+pytestmark = needs_sfm
+
+
+def test_reader_matches_eos_rescaled_basis():
+    """identity[k] equals eos's rescaled PCA basis column k (orthonormal × sqrt(eigenvalue))."""
+    model = read_sfm(SFM_DIR)
+    shape = eos.morphablemodel.load_model(str(SFM_DIR / "sfm_shape_3448.bin")).get_shape_model()
+    rescaled = np.asarray(shape.get_rescaled_pca_basis())  # (3N, 63)
+    np.testing.assert_allclose(model.identity.reshape(63, -1).T, rescaled, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(model.vertices.ravel(), np.asarray(shape.get_mean()), atol=1e-6)
+    assert model.landmarks["ibug68"][1][30] == 114  # nose tip (iBUG 31) is SFM vertex 114
+
+
+def test_blendshape_basis_is_orthogonal_and_keeps_the_second_moment():
+    """Components are orthogonal and sum_k E_k E_k^T = (1/S) sum_i b_i b_i^T (alpha ~ N(0, I))."""
+    rng = np.random.default_rng(0)
+    offsets = rng.normal(size=(6, 40, 3))
+    components, names = blendshape_basis(offsets, [f"b{i}" for i in range(6)])
+    flat = components.reshape(6, -1)
+    gram = flat @ flat.T
+    np.testing.assert_allclose(gram - np.diag(np.diag(gram)), 0, atol=1e-10)
+    b = offsets.reshape(6, -1)
+    np.testing.assert_allclose(flat.T @ flat, b.T @ b / 6, atol=1e-10)
+    assert names == [f"exp{k:02d}" for k in range(6)]
+
+
+def test_acceptance_figures(sfm_build):
+    """0 flips, full coverage, valid everywhere, mirror error and cell areas within the paper's, landmarks < 0.5 mm."""
+    _, image, prepared = sfm_build
+    q = image.quality
+    assert prepared.report["symmetric_topology"] and prepared.report["weights"] == "cotangent"
+    assert q["flipped_triangles"] == 0
+    assert q["grid_coverage"] == 1.0
+    assert (image.valid >= 1).all() and (image.valid == 2).any()
+    assert np.isfinite(image.mean).all() and np.isfinite(image.basis).all()
+    assert q["mirror_error_mm"]["p50"] <= 0.66 and q["mirror_error_mm"]["p95"] <= 1.29
+    assert q["cell_area_ratio"]["p5"] >= 0.5 and q["cell_area_ratio"]["p95"] <= 2.0
+    assert q["landmark_error_mm"]["ibug68"]["mean"] <= 0.5
+    assert image.mean.shape == (224, 224, 3) and image.basis.shape == (10, 224, 224, 3)
+
+
+def test_centred_frame(sfm_build):
+    """Mirror plane at x = 0 (mirror pairs have opposite x), centroid at y = z = 0, nose towards +z, forehead in row 0."""
+    _, image, prepared = sfm_build
+    v = prepared.vertices[: prepared.n_original]
+    pairs = prepared.mirror[: prepared.n_original]
+    assert abs(np.median(v[:, 0] + v[pairs, 0])) < 1e-6
+    np.testing.assert_allclose(v[:, 1:].mean(0), 0, atol=1e-9)
+    nose = prepared.landmarks["ibug68"].vertex[30]
+    assert v[nose, 2] == v[:, 2].max() or v[nose, 2] > np.percentile(v[:, 2], 99)
+    assert image.mean[0, :, 1].mean() > image.mean[-1, :, 1].mean()  # row 0 above the chin
+    assert image.mean[:, 0, 0].mean() < 0 < image.mean[:, -1, 0].mean()  # column 0 on the subject's right (-x)
+
+
+def test_remesh_is_linear(sfm_build):
+    """remesh(source model(alpha)) equals the file's mean + basis·alpha to 1e-4 mm."""
+    path, image, prepared = sfm_build
+    stored = geometry_image.read_model(path)
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        alpha = rng.normal(size=len(prepared.basis))
+        shaped = prepared.vertices + np.tensordot(alpha, prepared.basis, axes=1)
+        single = pipeline.remesh.locate(pipeline.remesh.grid_uv(224, 224), prepared.uv, prepared.faces)
+        remeshed = pipeline.remesh.remesh_fields(single, shaped, 224, 224)
+        from_file = stored.mean.astype(np.float64) + np.tensordot(alpha, stored.basis.astype(np.float64), axes=1)
+        assert np.abs(remeshed - from_file).max() < tolerances.LINEARITY_MM
+
+
+def test_two_builds_are_identical(sfm_build, tmp_path):
+    """Determinism: every dataset of a second build equals the first bit for bit."""
+    import h5py
+
+    first, _, _ = sfm_build
+    second = tmp_path / "again.h5"
+    pipeline.build("sfm", second, 224, 5, 5, show_progress=False, folder=SFM_DIR)
+    with h5py.File(first) as a, h5py.File(second) as b:
+        names = []
+        a.visit(lambda n: names.append(n) if isinstance(a[n], h5py.Dataset) else None)
+        assert names
+        for name in names:
+            np.testing.assert_array_equal(a[name][()], b[name][()], err_msg=name)
+        for key in a.attrs:
+            if key != "provenance":  # holds input paths, which differ between machines but not here
+                assert a.attrs[key] == b.attrs[key], key
+
+
+def test_landmark_sets(sfm_build):
+    """ibug68: 50 available (no contour, no inner corners 61/65); aflw21: 19 available, ears not."""
+    _, image, _ = sfm_build
+    ibug, aflw = image.landmarks["ibug68"], image.landmarks["aflw21"]
+    assert int(ibug.available.sum()) == 50
+    assert not ibug.available[[0, 7, 9, 16, 60, 64]].any() and ibug.available[8]
+    assert int(aflw.available.sum()) == 19
+    assert not aflw.available[[12, 16]].any()
+    # AFLW nose centre is iBUG 31 (nose tip); eye centre is the mean of four lid points
+    np.testing.assert_allclose(aflw.uv[14], ibug.uv[30])
+    np.testing.assert_allclose(aflw.uv[7], ibug.uv[[37, 38, 40, 41]].mean(0), atol=1e-7)
+    # mirror pairs sit at mirrored u: right/left eye outer corners
+    np.testing.assert_allclose(ibug.uv[36, 0], 1 - ibug.uv[45, 0], atol=1e-6)
+    np.testing.assert_allclose(ibug.uv[36, 1], ibug.uv[45, 1], atol=1e-6)
+
+
+@pytest.mark.parametrize("size", [32, 112])
+def test_other_grid_sizes(sfm_build, size):
+    _, _, prepared = sfm_build
+    image = pipeline.to_geometry_image(prepared, size)
+    assert image.mean.shape == (size, size, 3) and image.quality["grid_coverage"] == 1.0
