@@ -16,6 +16,9 @@ MODEL  := $(BUILD)/model.h5
 
 ASSET_CODE := $(wildcard mmstn_assets/*.py mmstn_assets/sources/*.py data_recipes/*.py data_recipes/*.toml)
 SOURCE_ARGS := --source $(SOURCE) $(if $(MESH),--mesh $(MESH)) $(if $(BASIS),--basis $(BASIS))
+# parameter stamps: changing a variable rebuilds exactly the stages it affects
+FLATTEN_PARAMS := $(BUILD)/.flatten-$(SOURCE)-$(N_ID)-$(N_EXP)-$(notdir $(MESH))-$(notdir $(BASIS))
+REMESH_PARAMS  := $(BUILD)/.remesh-$(SIZE)
 
 .PHONY: venv model test demo bench lint clean
 
@@ -30,13 +33,18 @@ $(STAMP): pyproject.toml
 	touch $@
 
 # Stage 1: source -> merged, hole-closed, centred model with its symmetric embedding.
-$(EMBEDDING): $(STAMP) $(ASSET_CODE)
+$(BUILD)/.flatten-% $(BUILD)/.remesh-%:
+	@mkdir -p $(BUILD)
+	@rm -f $(BUILD)/$(firstword $(subst -, ,$(notdir $@)))-*
+	@touch $@
+
+$(EMBEDDING): $(STAMP) $(ASSET_CODE) $(FLATTEN_PARAMS) $(MESH) $(BASIS)
 	@mkdir -p $(BUILD)
 	$(VENV)/bin/mmstn-assets flatten $(SOURCE_ARGS) --n-identity $(N_ID) --n-expression $(N_EXP) -o $@
 
 # Stage 2: embedding -> geometry-image model (schema v1).
-$(MODEL): $(EMBEDDING)
-	$(VENV)/bin/mmstn-assets remesh $< --size $(SIZE) -o $@
+$(MODEL): $(EMBEDDING) $(REMESH_PARAMS)
+	$(VENV)/bin/mmstn-assets remesh $(EMBEDDING) --size $(SIZE) -o $@
 
 model: $(MODEL)
 	$(VENV)/bin/mmstn-assets inspect $(MODEL)
