@@ -41,6 +41,7 @@ class Embedding:
     flipped: int  # flipped triangles of the final embedding
     flipped_cotangent: int  # flipped triangles of the cotangent attempt
     mirrored: bool  # True when one half was reflected onto the other
+    mode: str = ""  # how the left half got its uv (see MODES)
 
 
 def _edge_graph(faces: np.ndarray, n: int, weight: np.ndarray | None = None) -> sp.csr_matrix:
@@ -193,6 +194,14 @@ def _solve_fixed(laplacian: sp.csr_matrix, boundary: np.ndarray, boundary_uv: np
     return uv
 
 
+def _bad_triangles(uv: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Indices of folded (libigl) or collapsed (area below 1e-9 of the mean) uv triangles."""
+    upright = np.column_stack([uv[:, 0], 1.0 - uv[:, 1]])
+    area = igl.doublearea(upright, faces)
+    collapsed = np.flatnonzero(np.abs(area) < 1e-9 * np.abs(area).mean())
+    return np.union1d(igl.flipped_triangles(upright, faces), collapsed)
+
+
 def _count_flipped(uv: np.ndarray, faces: np.ndarray) -> int:
     """Fold-overs, counted by libigl in a y-up frame (u, 1 - v) where +z faces are counter-clockwise."""
     upright = np.column_stack([uv[:, 0], 1.0 - uv[:, 1]])
@@ -216,7 +225,81 @@ def _sub_mesh(faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     return used, local[faces]
 
 
-def symmetric_embedding(vertices: np.ndarray, faces: np.ndarray, mirror: np.ndarray, symmetric: bool) -> Embedding:
+MODES = {
+    "surface": "right half flattened, left half by mirror projection onto it",
+    "topological": "right half flattened, reflected through the mirror map",
+    "both-halves": "both halves flattened, mirrored boundary conditions",
+}
+
+
+def _square_path(t: np.ndarray) -> np.ndarray:
+    """Point at parameter ``t`` in [0, 2] on (0.5, 0) → (1, 0) → (1, 1) → (0.5, 1) (lengths 0.5, 1, 0.5)."""
+    t = np.clip(t, 0.0, 2.0)
+    return np.column_stack([
+        np.where(t < 0.5, 0.5 + t, np.where(t < 1.5, 1.0, 1.0 - (t - 1.5))),
+        np.where(t < 0.5, 0.0, np.where(t < 1.5, t - 0.5, 1.0)),
+    ])
+
+
+def _square_parameter(uv: np.ndarray) -> np.ndarray:
+    """Parameter in [0, 2] of the nearest point on the left half-square's outer path."""
+    u, v = np.clip(uv[:, 0], 0.5, 1.0), np.clip(uv[:, 1], 0.0, 1.0)
+    candidates = np.stack([u - 0.5, 0.5 + v, 1.5 + (1.0 - u)], axis=1)  # top, right side, bottom
+    distance = np.stack([uv[:, 1] - 0.0, 1.0 - uv[:, 0], 1.0 - uv[:, 1]], axis=1)
+    return candidates[np.arange(len(uv)), np.argmin(np.abs(distance), axis=1)]
+
+
+def _repair_folds(uv, faces, laplacian, free, fixed, rounds: int = 6) -> np.ndarray:
+    """Re-solve ``free`` vertices (and the 1-rings of folded triangles) harmonically, others fixed."""
+    adjacency = _edge_graph(faces, len(uv))
+    free = free & ~fixed
+    for _ in range(rounds):
+        if free.any():
+            uv = _solve_fixed(laplacian, np.flatnonzero(~free), uv[~free])
+        folded = _bad_triangles(uv, faces)
+        if len(folded) == 0:
+            break
+        ring = np.zeros(len(uv), dtype=bool)
+        ring[faces[folded].ravel()] = True
+        ring |= np.asarray(adjacency[ring].sum(axis=0)).ravel() > 0
+        free = (free | ring) & ~fixed
+    return uv
+
+
+def _mirror_by_surface(surface, faces, right, path, outer, uv, laplacian, synthetic) -> np.ndarray | None:
+    """uv of the left half: each left vertex takes the mirrored uv of its reflection's closest
+    point on the right half (``surface`` is the real, centred mean). Outer-boundary vertices
+    are snapped onto the half square's sides in boundary order, two of them pinned to the
+    corners. Vertices not on the source surface (``synthetic``, e.g. a closed mouth) and the
+    neighbourhoods of any folded triangle are then re-solved harmonically with the rest fixed.
+    Returns None when the boundary cannot be snapped in order."""
+    right_vertices = np.unique(faces[right])
+    left_only = np.setdiff1d(np.unique(faces[~right]), right_vertices)
+    right_faces = faces[right]
+    query = surface[left_only] * np.array([-1.0, 1.0, 1.0])
+    _, face, closest = igl.point_mesh_squared_distance(query, surface, right_faces)
+    corners = right_faces[face]
+    bary = igl.barycentric_coordinates(closest, surface[corners[:, 0]], surface[corners[:, 1]], surface[corners[:, 2]])
+    projected = np.einsum("pk,pkd->pd", bary, uv[corners])
+    out = uv.copy()
+    out[left_only] = np.column_stack([1.0 - projected[:, 0], projected[:, 1]])
+    loop = _half_loop(outer, int(path[0]), int(path[-1]), surface, 1.0)[1:-1]
+    t = _square_parameter(out[loop])
+    if np.any(np.diff(t) <= 0):
+        return None
+    for corner in (0.5, 1.5):
+        t[int(np.argmin(np.abs(t - corner)))] = corner
+    if np.any(np.diff(t) <= 0):
+        return None
+    out[loop] = _square_path(t)
+    fixed = np.ones(len(uv), dtype=bool)
+    fixed[left_only] = False
+    fixed[loop] = True
+    return _repair_folds(out, faces, laplacian, synthetic & ~fixed, fixed)
+
+
+def symmetric_embedding(vertices: np.ndarray, faces: np.ndarray, mirror: np.ndarray, symmetric: bool,
+                        surface: np.ndarray | None = None, mode: str = "surface", synthetic: np.ndarray | None = None) -> Embedding:
     """The symmetric conformal Tutte embedding ``uv (N, 2)`` of a centred face disk.
 
     Args:
@@ -224,14 +307,25 @@ def symmetric_embedding(vertices: np.ndarray, faces: np.ndarray, mirror: np.ndar
         faces: ``(M, 3)`` one manifold disk, normals towards +z.
         mirror: ``(N,)`` mirror map.
         symmetric: the mesh is topologically symmetric under ``mirror`` (flatten one half, reflect).
+        surface: ``(N, 3)`` the real centred mean for the ``surface`` mode (default ``vertices``).
+        synthetic: ``(N,)`` bool, vertices not on the source surface (closed holes).
+        mode: one of ``MODES``. ``surface`` (default) mirrors the right half's embedding onto the
+            left half through the geometry, so grid mirror pairs are mirror points of the surface
+            (smallest mirror error); it falls back to ``topological`` (symmetric meshes) or
+            ``both-halves`` when that would fold a triangle or disorder the boundary.
     """
+    if mode not in MODES:
+        raise AssetError(f"flatten: unknown mirror mode {mode!r}; known: {', '.join(MODES)}")
+    surface = vertices if surface is None else surface
+    synthetic = np.zeros(len(vertices), dtype=bool) if synthetic is None else synthetic
     n = len(vertices)
     path = midline_path(vertices, faces, mirror, symmetric)
     right = split_halves(vertices, faces, path)
     outer = boundary_loops(faces)[0]
     uv = np.full((n, 2), np.nan)
     results = []
-    halves = [(right, -1.0, 0.0)] if symmetric else [(right, -1.0, 0.0), (~right, 1.0, 1.0)]
+    one_half = symmetric or mode == "surface"
+    halves = [(right, -1.0, 0.0)] if one_half else [(right, -1.0, 0.0), (~right, 1.0, 1.0)]
     for face_mask, side_sign, u_side in halves:
         used, local_faces = _sub_mesh(faces[face_mask], n)
         loop = _half_loop(outer, int(path[0]), int(path[-1]), vertices, side_sign)
@@ -243,10 +337,22 @@ def symmetric_embedding(vertices: np.ndarray, faces: np.ndarray, mirror: np.ndar
         half_uv, weights, flipped, flipped_cot = _flatten_half(vertices[used], local_faces, local[boundary], boundary_uv)
         uv[used] = half_uv
         results.append((weights, flipped, flipped_cot))
-    if symmetric:
+    used_mode = mode
+    if mode == "surface":
+        mirrored_uv = _mirror_by_surface(surface, faces, right, path, outer, uv, mean_value_laplacian(vertices, faces), synthetic)
+        if mirrored_uv is not None and len(_bad_triangles(mirrored_uv, faces)) == 0:
+            uv = mirrored_uv
+        else:
+            fallback = symmetric_embedding(vertices, faces, mirror, symmetric, surface, "topological" if symmetric else "both-halves", synthetic)
+            fallback.mode += " (surface mirroring would fold)"
+            return fallback
+    elif symmetric:
         left_vertices = np.setdiff1d(np.unique(faces[~right]), path)
         source = mirror[left_vertices]
         uv[left_vertices] = np.column_stack([1.0 - uv[source, 0], uv[source, 1]])
+        used_mode = "topological"
+    else:
+        used_mode = "both-halves"
     if np.isnan(uv).any():
         raise AssetError(f"flatten: {int(np.isnan(uv[:, 0]).sum())} vertices received no uv")
     weights = "cotangent" if all(r[0] == "cotangent" for r in results) else "mean-value"
@@ -257,5 +363,6 @@ def symmetric_embedding(vertices: np.ndarray, faces: np.ndarray, mirror: np.ndar
         weights=weights,
         flipped=_count_flipped(uv, faces),
         flipped_cotangent=sum(r[2] for r in results),
-        mirrored=symmetric,
+        mirrored=one_half,
+        mode=MODES[used_mode] if used_mode in MODES else used_mode,
     )

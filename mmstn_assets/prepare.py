@@ -65,20 +65,20 @@ def _landmark_sets(model: LinearFaceModel, uv: np.ndarray) -> dict[str, Prepared
     return sets
 
 
-def prepare(model: LinearFaceModel, n_identity: int = 5, n_expression: int = 5, progress=None) -> PreparedModel:
+def prepare(model: LinearFaceModel, n_identity: int = 5, n_expression: int = 5, progress=None, mirror_mode: str = "surface") -> PreparedModel:
     """Merge, close holes, extend, centre, find the mirror map and flatten (see ``_prepare``).
 
     A failed step's error names the source's first input file (the mesh or the model file).
     """
     try:
-        return _prepare(model, n_identity, n_expression, progress)
+        return _prepare(model, n_identity, n_expression, progress, mirror_mode)
     except AssetError as err:
         if err.path is not None or not model.inputs:
             raise
         raise AssetError(str(err), model.inputs[0]["path"]) from None
 
 
-def _prepare(model: LinearFaceModel, n_identity: int, n_expression: int, progress) -> PreparedModel:
+def _prepare(model: LinearFaceModel, n_identity: int, n_expression: int, progress, mirror_mode: str) -> PreparedModel:
     """Merge, close holes, extend, centre, find the mirror map and flatten.
 
     Args:
@@ -111,12 +111,12 @@ def _prepare(model: LinearFaceModel, n_identity: int, n_expression: int, progres
         _, mirror = cKDTree(vertices).query(vertices * np.array([-1.0, 1.0, 1.0]))
         geometry = vertices
     step("flatten")
-    embedding = flatten.symmetric_embedding(geometry, closed.faces, mirror, symmetric)
+    embedding = flatten.symmetric_embedding(geometry, closed.faces, mirror, symmetric, surface=vertices, mode=mirror_mode, synthetic=~known)
     landmarks = _landmark_sets(model, embedding.uv)
     mirror_gap = np.linalg.norm(vertices[: model.n_vertices] * [-1, 1, 1] - vertices[mirror[: model.n_vertices]], axis=1)
     report = {
         "symmetric_topology": symmetric,
-        "mirror_mode": "one half flattened, reflected" if symmetric else "both halves, mirrored boundary conditions",
+        "mirror_mode": embedding.mode,
         "weights": embedding.weights,
         "flipped_triangles": embedding.flipped,
         "flipped_triangles_cotangent": embedding.flipped_cotangent,

@@ -104,6 +104,8 @@ def _consistent_seeds(seed: np.ndarray, adjacency: sp.csr_matrix) -> np.ndarray:
     for _ in range(20):
         both = (seed[coo.row] >= 0) & (seed[coo.col] >= 0)
         rows, cols = coo.row[both], coo.col[both]
+        if len(rows) == 0:
+            break
         ok = np.asarray(adjacency[seed[rows], seed[cols]]).ravel() > 0
         bad = np.zeros(len(seed), dtype=bool)
         np.logical_or.at(bad, rows[~ok], True)

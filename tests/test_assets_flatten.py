@@ -74,11 +74,12 @@ class TestSymmetricEmbedding:
         np.testing.assert_allclose(emb.uv, expected, atol=1e-10)
         assert emb.weights == "cotangent" and emb.flipped == 0
 
-    @pytest.mark.parametrize("reflect", [True, False])
-    def test_curved_disk_is_exactly_mirror_symmetric(self, reflect):
+    @pytest.mark.parametrize("mode", sorted(flatten.MODES))
+    def test_curved_disk_is_exactly_mirror_symmetric(self, mode):
         """uv(mirror(i)) = (1 − u_i, v_i); midline on u = 0.5; corners hit; full coverage; no flips."""
         full, closed = _closed()
-        emb = flatten.symmetric_embedding(full, closed.faces, closed.mirror, reflect)
+        emb = flatten.symmetric_embedding(full, closed.faces, closed.mirror, mode != "both-halves", mode=mode)
+        assert emb.mode == flatten.MODES[mode]
         uv = emb.uv
         np.testing.assert_allclose(uv[closed.mirror], np.column_stack([1 - uv[:, 0], uv[:, 1]]), atol=1e-12)
         np.testing.assert_allclose(uv[emb.midline, 0], 0.5, atol=1e-15)
@@ -91,12 +92,33 @@ class TestSymmetricEmbedding:
         location = remesh.locate(remesh.grid_uv(40, 40), uv, closed.faces)
         assert location.distance.max() < 1e-12
 
-    def test_both_halves_path_matches_reflection_on_symmetric_geometry(self):
-        """Solving each half with mirrored boundary conditions equals solving one and reflecting."""
+    def test_the_three_mirror_modes_agree_on_symmetric_geometry(self):
+        """Reflection, mirror projection and two mirrored solves give one embedding on an exactly symmetric mesh."""
         full, closed = _closed()
-        one = flatten.symmetric_embedding(full, closed.faces, closed.mirror, True)
-        two = flatten.symmetric_embedding(full, closed.faces, closed.mirror, False)
-        np.testing.assert_allclose(one.uv, two.uv, atol=1e-10)
+        runs = [flatten.symmetric_embedding(full, closed.faces, closed.mirror, True, mode=m).uv for m in ("topological", "surface")]
+        runs.append(flatten.symmetric_embedding(full, closed.faces, closed.mirror, False, mode="both-halves").uv)
+        for uv in runs[1:]:
+            np.testing.assert_allclose(uv, runs[0], atol=1e-9)
+
+    def test_surface_mode_mirrors_through_the_geometry_on_an_asymmetric_mesh(self):
+        """With a non-symmetric triangulation, surface mode still maps mirror points to mirrored uv."""
+        vertices, faces, _ = symmetric_disk(n=15, hole=False)
+        rows, cols = np.divmod(np.arange(len(vertices)), 15)
+        # re-triangulate the left half with the right half's diagonal: topology is no longer symmetric
+        right_cells = [f for f in faces.tolist() if cols[f].min() < 7]
+        retriangulated = []
+        for r0 in range(14):
+            for c0 in range(7, 14):
+                a, b, d, e = r0 * 15 + c0, r0 * 15 + c0 + 1, (r0 + 1) * 15 + c0, (r0 + 1) * 15 + c0 + 1
+                retriangulated += [(a, d, e), (a, e, b)]
+        asym_faces = np.asarray(right_cells + retriangulated, dtype=np.int64)
+        mirror, plane, topological = symmetry.mirror_map(vertices, asym_faces)
+        assert not topological
+        emb = flatten.symmetric_embedding(vertices, asym_faces, mirror, False, mode="surface")
+        assert emb.mode == flatten.MODES["surface"] and emb.flipped == 0
+        # vertices are exact mirrors of each other, so their uv must be exactly mirrored
+        true_mirror = rows * 15 + (14 - cols)
+        np.testing.assert_allclose(emb.uv[true_mirror], np.column_stack([1 - emb.uv[:, 0], emb.uv[:, 1]]), atol=1e-9)
 
     def test_mean_value_fallback_is_used_when_cotangent_folds(self, monkeypatch):
         """A folded cotangent solve is detected by igl.flipped_triangles and replaced by mean-value weights."""

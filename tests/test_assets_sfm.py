@@ -106,9 +106,9 @@ def test_landmark_sets(sfm_build):
     # AFLW nose centre is iBUG 31 (nose tip); eye centre is the mean of four lid points
     np.testing.assert_allclose(aflw.uv[14], ibug.uv[30])
     np.testing.assert_allclose(aflw.uv[7], ibug.uv[[37, 38, 40, 41]].mean(0), atol=1e-7)
-    # mirror pairs sit at mirrored u: right/left eye outer corners
-    np.testing.assert_allclose(ibug.uv[36, 0], 1 - ibug.uv[45, 0], atol=1e-6)
-    np.testing.assert_allclose(ibug.uv[36, 1], ibug.uv[45, 1], atol=1e-6)
+    # mirror pairs sit at mirrored uv, up to the mean's own asymmetry (~0.3 mm ≈ 0.002 in uv)
+    np.testing.assert_allclose(ibug.uv[36], [1 - ibug.uv[45, 0], ibug.uv[45, 1]], atol=2e-3)
+    np.testing.assert_allclose(ibug.uv[27:31, 0], 0.5, atol=1e-6)  # the nose bridge lies on the midline
 
 
 @pytest.mark.parametrize("size", [32, 112])
