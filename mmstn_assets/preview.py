@@ -69,11 +69,19 @@ def plot_geometry_image(image: GeometryImage, path: Path) -> Path:
     mean = image.mean.astype(float)
     lo, hi = mean.reshape(-1, 3).min(0), mean.reshape(-1, 3).max(0)
     rgb = (mean - lo) / np.maximum(hi - lo, 1e-9)
-    fig, axes = plt.subplots(1, 2, figsize=(10, 5))
+    from .quality import cell_area_ratio, mirror_error
+
+    fig, axes = plt.subplots(1, 4, figsize=(20, 5))
     axes[0].imshow(rgb, interpolation="nearest")
     axes[0].set_title("mean geometry image (x, y, z → R, G, B)")
     axes[1].imshow(image.valid, cmap="viridis", vmin=0, vmax=2, interpolation="nearest")
     axes[1].set_title("valid (1 surface, 2 closed hole)")
+    shown = axes[2].imshow(mirror_error(mean), cmap="magma", interpolation="nearest")
+    axes[2].set_title("mirror error of the mean (mm)")
+    fig.colorbar(shown, ax=axes[2], shrink=0.8)
+    shown = axes[3].imshow(np.log2(cell_area_ratio(mean)), cmap="coolwarm", vmin=-2, vmax=2, interpolation="nearest")
+    axes[3].set_title("log2 cell area / mean cell area")
+    fig.colorbar(shown, ax=axes[3], shrink=0.8)
     for ax in axes:
         ax.set_xlabel("column (0 = subject's right)"), ax.set_ylabel("row (0 = forehead)")
     out = _save(fig, path)
@@ -117,17 +125,23 @@ def plot_renders(image: GeometryImage, path: Path, sigma: float = 2.0, component
     xmin, xmax, ymin, ymax = mean[:, 0].min(), mean[:, 0].max(), mean[:, 1].min(), mean[:, 1].max()
     pad = 0.15 * (xmax - xmin)
     bounds = (xmin - pad, xmax + pad, ymin - pad, ymax + pad)
+    from tqdm.auto import tqdm
+
     fig, axes = plt.subplots(len(chosen) + 1, 3, figsize=(9, 3 * (len(chosen) + 1)), squeeze=False)
     for ax in axes.ravel():
         ax.axis("off")
-    axes[0, 1].imshow(render_shaded(mean, faces, bounds=bounds), cmap="gray", vmin=0, vmax=1)
-    axes[0, 1].set_title("mean")
-    for row, k in enumerate(chosen, start=1):
-        component = image.basis[k].reshape(-1, 3).astype(float)
-        for col, factor in ((0, -sigma), (2, sigma)):
-            axes[row, col].imshow(render_shaded(mean + factor * component, faces, bounds=bounds), cmap="gray", vmin=0, vmax=1)
-            axes[row, col].set_title(f"{image.basis_names[k]} {factor:+g} σ")
-        axes[row, 1].imshow(render_shaded(mean, faces, bounds=bounds), cmap="gray", vmin=0, vmax=1)
+    with tqdm(total=1 + 2 * len(chosen), desc="renders", unit="render", leave=False) as bar:
+        mean_render = render_shaded(mean, faces, bounds=bounds)
+        bar.update(1)
+        axes[0, 1].imshow(mean_render, cmap="gray", vmin=0, vmax=1)
+        axes[0, 1].set_title("mean")
+        for row, k in enumerate(chosen, start=1):
+            component = image.basis[k].reshape(-1, 3).astype(float)
+            for col, factor in ((0, -sigma), (2, sigma)):
+                axes[row, col].imshow(render_shaded(mean + factor * component, faces, bounds=bounds), cmap="gray", vmin=0, vmax=1)
+                axes[row, col].set_title(f"{image.basis_names[k]} {factor:+g} σ")
+                bar.update(1)
+            axes[row, 1].imshow(mean_render, cmap="gray", vmin=0, vmax=1)
     out = _save(fig, path)
     plt.close(fig)
     return out
