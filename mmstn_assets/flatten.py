@@ -316,6 +316,8 @@ def symmetric_embedding(vertices: np.ndarray, faces: np.ndarray, mirror: np.ndar
     """
     if mode not in MODES:
         raise AssetError(f"flatten: unknown mirror mode {mode!r}; known: {', '.join(MODES)}")
+    if mode == "topological" and not symmetric:
+        raise AssetError("flatten: mirror mode 'topological' needs a topologically symmetric mesh")
     surface = vertices if surface is None else surface
     synthetic = np.zeros(len(vertices), dtype=bool) if synthetic is None else synthetic
     n = len(vertices)
@@ -324,7 +326,7 @@ def symmetric_embedding(vertices: np.ndarray, faces: np.ndarray, mirror: np.ndar
     outer = boundary_loops(faces)[0]
     uv = np.full((n, 2), np.nan)
     results = []
-    one_half = symmetric or mode == "surface"
+    one_half = (symmetric and mode != "both-halves") or mode == "surface"
     halves = [(right, -1.0, 0.0)] if one_half else [(right, -1.0, 0.0), (~right, 1.0, 1.0)]
     for face_mask, side_sign, u_side in halves:
         used, local_faces = _sub_mesh(faces[face_mask], n)
@@ -346,7 +348,7 @@ def symmetric_embedding(vertices: np.ndarray, faces: np.ndarray, mirror: np.ndar
             fallback = symmetric_embedding(vertices, faces, mirror, symmetric, surface, "topological" if symmetric else "both-halves", synthetic)
             fallback.mode += " (surface mirroring would fold)"
             return fallback
-    elif symmetric:
+    elif one_half:
         left_vertices = np.setdiff1d(np.unique(faces[~right]), path)
         source = mirror[left_vertices]
         uv[left_vertices] = np.column_stack([1.0 - uv[source, 0], uv[source, 1]])

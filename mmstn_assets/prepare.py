@@ -104,6 +104,9 @@ def _prepare(model: LinearFaceModel, n_identity: int, n_expression: int, progres
     extended = topology.laplace_extend(laplacian, known, fields).reshape(n, 1 + len(basis), 3).transpose(1, 0, 2)
     vertices = move.apply(extended[0])
     basis = move.apply_vectors(extended[1:])
+    # a hole whose mirror image is another hole (or a midline hole without two mirror-fixed rim
+    # vertices) is not filled symmetrically: the closed mesh then takes the geometric path
+    symmetric = symmetric and closed.mirror is not None and symmetry.is_face_symmetric(closed.faces, closed.mirror)
     if symmetric:
         mirror = closed.mirror
         geometry = symmetry.symmetrise(vertices, mirror)

@@ -18,11 +18,22 @@ def mirror_error(mean: np.ndarray) -> np.ndarray:
     return np.linalg.norm(mirrored - mean, axis=-1)
 
 
-def cell_area_ratio(mean: np.ndarray) -> np.ndarray:
-    """``(H−1, W−1)``: 3D area of each grid cell (two triangles) over the mean cell area."""
-    a, b = mean[:-1, :-1], mean[:-1, 1:]
-    c, d = mean[1:, :-1], mean[1:, 1:]
-    area = 0.5 * np.linalg.norm(np.cross(c - a, d - a), axis=-1) + 0.5 * np.linalg.norm(np.cross(d - a, b - a), axis=-1)
+def cell_area_ratio(mean: np.ndarray, faces: np.ndarray | None = None) -> np.ndarray:
+    """``(H−1, W−1)``: 3D area of each grid cell over the mean cell area.
+
+    A cell's area is the sum of its two triangles in ``faces`` (default ``remesh.grid_faces``,
+    whose diagonal direction flips at the midline); triangle ``t`` and ``t + (H−1)(W−1)``
+    cover cell ``t``.
+    """
+    from .remesh import grid_faces
+
+    h, w = mean.shape[:2]
+    faces = grid_faces(h, w) if faces is None else faces
+    points = mean.reshape(-1, 3)
+    a, b, c = (points[faces[:, k]] for k in range(3))
+    triangle = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    cells = (h - 1) * (w - 1)
+    area = (triangle[:cells] + triangle[cells:]).reshape(h - 1, w - 1)
     return area / area.mean()
 
 

@@ -12,6 +12,7 @@ neighbours.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 
 import numpy as np
@@ -57,44 +58,68 @@ def _adjacency(faces: np.ndarray, n: int) -> sp.csr_matrix:
 
 
 def _propagate(mirror: np.ndarray, adjacency: sp.csr_matrix, reflected: np.ndarray, vertices: np.ndarray) -> np.ndarray:
-    """Fill ``mirror == -1`` entries from their neighbours.
+    """Fill ``mirror == -1`` entries from their neighbours (a work queue, linear in N).
 
-    The mirror of ``v`` must be adjacent to the mirror of every neighbour of ``v`` whose mirror
-    is known. Unambiguous vertices (one free candidate) are assigned first, pass after pass;
-    only when none is left is the ambiguous vertex with the fewest candidates resolved by the
-    distance to its reflection.
+    The mirror of ``v`` must be adjacent to (or be) the mirror of every neighbour of ``v`` whose
+    mirror is known. A vertex with exactly one free candidate is assigned at once; ambiguous
+    vertices wait until the queue is empty, then the one with the fewest candidates is resolved
+    by the distance of the candidates to its reflection.
     """
     mirror = mirror.copy()
     indptr, indices = adjacency.indptr, adjacency.indices
+    neighbours = lambda v: indices[indptr[v]:indptr[v + 1]]  # noqa: E731
 
     def candidates(v):
-        known = [mirror[w] for w in indices[indptr[v]:indptr[v + 1]] if mirror[w] >= 0]
+        known = [mirror[w] for w in neighbours(v) if mirror[w] >= 0]
         if not known:
-            return None
-        pool = set(indices[indptr[known[0]]:indptr[known[0] + 1]].tolist()) | {known[0]}
+            return []
+        pool = set(neighbours(known[0]).tolist()) | {int(known[0])}
         for k in known[1:]:
-            pool &= set(indices[indptr[k]:indptr[k + 1]].tolist()) | {k}
-        return [c for c in pool if mirror[c] < 0]
+            pool &= set(neighbours(k).tolist()) | {int(k)}
+        return [c for c in pool if mirror[c] < 0 or mirror[c] == v]
 
-    while True:
-        unknown = np.flatnonzero(mirror < 0)
-        if len(unknown) == 0:
-            break
-        options = {int(v): candidates(v) for v in unknown}
-        options = {v: c for v, c in options.items() if c}
-        if not options:
-            break
-        unique = [v for v, c in options.items() if len(c) == 1]
-        for v in unique if unique else [min(options, key=lambda v: len(options[v]))]:
-            if mirror[v] >= 0:
-                continue
-            pool = [c for c in options[v] if mirror[c] < 0]
-            if not pool:
-                continue
-            best = min(pool, key=lambda c: float(np.sum((vertices[c] - reflected[v]) ** 2)))
-            mirror[v] = best
-            mirror[best] = v
+    def assign(v, pool):
+        best = min(pool, key=lambda c: float(np.sum((vertices[c] - reflected[v]) ** 2)))
+        mirror[v] = best
+        mirror[best] = v
+        return [int(w) for w in np.concatenate([neighbours(v), neighbours(best)]) if mirror[w] < 0]
+
+    queue = collections.deque(int(v) for v in np.flatnonzero(mirror < 0))
+    waiting: dict[int, int] = {}
+    while queue or waiting:
+        if not queue:
+            v = min(waiting, key=waiting.get)
+            del waiting[v]
+            pool = candidates(v)
+            if mirror[v] < 0 and pool:
+                queue.extend(assign(v, pool))
+            continue
+        v = queue.popleft()
+        if mirror[v] >= 0:
+            continue
+        pool = candidates(v)
+        if len(pool) == 1:
+            waiting.pop(v, None)
+            queue.extend(assign(v, pool))
+        elif pool:
+            waiting[v] = len(pool)
     return mirror
+
+
+def _unsettle(mirror: np.ndarray, faces: np.ndarray, adjacency: sp.csr_matrix) -> np.ndarray:
+    """Forget the mirror of vertices in faces that do not map onto faces, with their 1-rings."""
+    keys = {tuple(row) for row in np.sort(faces, axis=1).tolist()}
+    safe = np.where(mirror >= 0, mirror, 0)
+    mapped = np.sort(safe[faces], axis=1)
+    bad_face = np.array([tuple(row) not in keys for row in mapped.tolist()]) | (mirror[faces] < 0).any(axis=1)
+    bad = np.zeros(len(mirror), dtype=bool)
+    bad[faces[bad_face].ravel()] = True
+    bad |= np.asarray(adjacency[bad].sum(axis=0)).ravel() > 0
+    out = mirror.copy()
+    partners = out[bad]
+    out[bad] = -1
+    out[partners[partners >= 0]] = -1
+    return out
 
 
 def _consistent_seeds(seed: np.ndarray, adjacency: sp.csr_matrix) -> np.ndarray:
@@ -116,6 +141,10 @@ def _consistent_seeds(seed: np.ndarray, adjacency: sp.csr_matrix) -> np.ndarray:
         seed[bad] = -1
         seed[partners[partners >= 0]] = -1
     return seed
+
+
+def _is_involution(mirror: np.ndarray) -> bool:
+    return bool((mirror >= 0).all() and (mirror[mirror] == np.arange(len(mirror))).all())
 
 
 def is_face_symmetric(faces: np.ndarray, mirror: np.ndarray) -> bool:
@@ -162,7 +191,11 @@ def mirror_map(vertices: np.ndarray, faces: np.ndarray, hint: np.ndarray | None 
     if hint is None:
         seed = _consistent_seeds(seed, adjacency)
     mirror = _propagate(seed, adjacency, reflected, vertices)
-    topological = bool((mirror >= 0).all() and (mirror[mirror] == np.arange(n)).all() and is_face_symmetric(faces, mirror))
+    for _ in range(tolerances.MIRROR_REPAIR_ROUNDS):
+        if _is_involution(mirror) and is_face_symmetric(faces, mirror):
+            break
+        mirror = _propagate(_unsettle(mirror, faces, adjacency), adjacency, reflected, vertices)
+    topological = bool(_is_involution(mirror) and is_face_symmetric(faces, mirror))
     if not topological:
         mirror = nearest
     plane = fit_mirror_plane(vertices, mirror)

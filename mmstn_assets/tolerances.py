@@ -16,3 +16,5 @@ MIRROR_PLANE_ITERATIONS = 10
 BARYCENTRIC_SNAP = 1e-12
 #: the linearity check of remesh: |remesh(model(alpha)) - (mean + basis alpha)| (mm)
 LINEARITY_MM = 1e-4
+#: rounds of "forget the mirror around faces that do not map to faces, propagate again"
+MIRROR_REPAIR_ROUNDS = 4

@@ -153,3 +153,25 @@ class TestSymmetricEmbedding:
         wrong = np.arange(len(vertices))  # every vertex "fixed" breaks the boundary rule
         with pytest.raises(AssetError, match="mirror-fixed vertices, expected 2"):
             flatten.symmetric_embedding(vertices, faces, wrong, True)
+
+
+def test_mirrored_pair_of_holes_takes_the_geometric_path():
+    """Two holes that are each other's mirror image: the closed mesh is not symmetric, the build still is sound."""
+    from mmstn_assets import pipeline
+    from mmstn_assets.linear_model import LinearFaceModel
+    from mmstn_assets.prepare import prepare
+
+    vertices, faces, _ = symmetric_disk(n=17, hole=False)
+    rows, cols = np.divmod(np.arange(len(vertices)), 17)
+    cell_r, cell_c = rows[faces].min(1), cols[faces].min(1)
+    holes = ((cell_r == 5) & ((cell_c == 3) | (cell_c == 12)))  # one cell on each side, mirrored
+    kept = faces[~holes]
+    model = LinearFaceModel(vertices=vertices, faces=kept, identity=np.zeros((1, len(vertices), 3)),
+                            expression=np.zeros((0, len(vertices), 3)), identity_names=["id00"], expression_names=[],
+                            landmarks={}, source="test", inputs=[])
+    prepared = prepare(model, 1, 0)
+    assert prepared.report["holes_closed"] == [4, 4]
+    assert not prepared.report["symmetric_topology"]
+    image = pipeline.to_geometry_image(prepared, 40)
+    assert image.quality["flipped_triangles"] == 0 and image.quality["grid_coverage"] == 1.0
+    assert image.quality["mirror_error_mm"]["p95"] < 1e-6  # the geometry is exactly symmetric

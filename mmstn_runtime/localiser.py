@@ -1,0 +1,125 @@
+"""The localiser: an image CNN regressing theta (B, 6 + D).
+
+Backbones: "compact" (a small built-in CNN that trains on CPU), and, where torchvision is
+importable, "vgg16", "resnet18", "resnet50" (optionally with user weights from a ``.pth``).
+The last layer starts with small weights and a bias that puts the face frontal at the image
+centre, scaled so the model's width fills ``fill`` (60 %) of the input width.
+"""
+from __future__ import annotations
+
+import math
+from typing import List, Optional
+
+import torch
+from torch import nn
+
+__all__ = ["Localiser", "compact_backbone", "theta_bias", "BACKBONES"]
+
+BACKBONES = ("compact", "vgg16", "resnet18", "resnet50")
+
+
+def compact_backbone(in_channels: int = 3, width: int = 32) -> nn.Module:
+    """A five-stage stride-2 CNN with global average pooling; returns features (B, 8 * width)."""
+    layers: List[nn.Module] = []
+    c = in_channels
+    for i, out in enumerate([width, width, 2 * width, 4 * width, 8 * width]):
+        layers += [nn.Conv2d(c, out, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(out),
+                   nn.ReLU(inplace=True)]
+        c = out
+    layers += [nn.AdaptiveAvgPool2d(1), nn.Flatten()]
+    net = nn.Sequential(*layers)
+    net.out_features = c
+    return net
+
+
+def _torchvision_backbone(name: str, weights_path: Optional[str]):
+    try:
+        import torchvision  # noqa: F401  (optional dependency: the [vision] extra)
+        from torchvision import models
+    except ImportError:
+        raise ImportError(f"backbone {name!r} needs torchvision (pip install 'mmstn[vision]'); "
+                          f"use backbone='compact' without it") from None
+    net = getattr(models, name)(weights=None)
+    if weights_path is not None:
+        state = torch.load(weights_path, map_location="cpu", weights_only=True)
+        net.load_state_dict(state.get("state_dict", state) if isinstance(state, dict) else state,
+                            strict=False)
+    if name.startswith("resnet"):
+        out = net.fc.in_features
+        net.fc = nn.Identity()
+    else:  # vgg16: keep the classifier up to the second 4096 ReLU, as the paper does
+        out = net.classifier[3].out_features
+        net.classifier = nn.Sequential(*list(net.classifier.children())[:5])
+    net.out_features = out
+    return net
+
+
+def theta_bias(n_basis: int, input_size, model_width_mm: float, fill: float = 0.6) -> torch.Tensor:
+    """Theta of a frontal face at the image centre whose width is ``fill`` of the image width.
+
+    Args:
+        n_basis: D.
+        input_size: (H, W) or an int for square inputs, pixels.
+        model_width_mm: the model's width along x, mm.
+
+    Returns:
+        ``(6 + D,)``: r = 0, t = ((W - 1) / 2, (H - 1) / 2), log s = log(fill W / width), alpha = 0.
+    """
+    H, W = (input_size, input_size) if isinstance(input_size, int) else tuple(input_size)
+    b = torch.zeros(6 + n_basis)
+    b[3], b[4] = (W - 1) / 2.0, (H - 1) / 2.0
+    b[5] = math.log(fill * W / model_width_mm)
+    return b
+
+
+class Localiser(nn.Module):
+    """Backbone -> linear layer with ``6 + D`` outputs.
+
+    Args:
+        n_basis: D.
+        input_size: input (H, W) (or int), used for the initial bias.
+        model_width_mm: model width (``GeometryImageModel.width_mm()``), for the initial scale.
+        backbone: one of ``BACKBONES``.
+        weights: optional ``.pth`` state dict for a torchvision backbone.
+        in_channels: image channels (compact backbone).
+        init_std: standard deviation of the last layer's initial weights.
+    """
+
+    def __init__(self, n_basis: int, input_size=224, model_width_mm: float = 150.0,
+                 backbone: str = "compact", weights: Optional[str] = None, in_channels: int = 3,
+                 init_std: float = 1e-3, fill: float = 0.6):
+        super().__init__()
+        if backbone not in BACKBONES:
+            raise ValueError(f"backbone must be one of {', '.join(BACKBONES)}, got {backbone!r}")
+        if backbone == "compact":
+            if weights is not None:
+                raise ValueError("weights apply to torchvision backbones only; load a compact "
+                                 "localiser with load_state_dict")
+            self.backbone = compact_backbone(in_channels)
+        else:
+            self.backbone = _torchvision_backbone(backbone, weights)
+        self.head = nn.Linear(self.backbone.out_features, 6 + n_basis)
+        with torch.no_grad():
+            self.head.weight.normal_(0.0, init_std)
+            self.head.bias.copy_(theta_bias(n_basis, input_size, model_width_mm, fill))
+        self.n_basis = n_basis
+
+    @classmethod
+    def for_model(cls, model, input_size=224, **kwargs) -> "Localiser":
+        return cls(model.n_basis, input_size, model.width_mm(), **kwargs)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """``images (B, C, H, W)`` -> ``theta (B, 6 + D)``."""
+        return self.head(self.backbone(images))
+
+    def parameter_groups(self, lr: float, head_lr_mult: float = 4.0,
+                         head_bias_lr_mult: Optional[float] = 8.0) -> List[dict]:
+        """Optimizer parameter groups: backbone at ``lr``, the last layer's weight at
+        ``lr * head_lr_mult`` and its bias at ``lr * head_bias_lr_mult`` (the original uses 4
+        and 8); ``head_bias_lr_mult=None`` uses ``head_lr_mult`` for both."""
+        bias_mult = head_lr_mult if head_bias_lr_mult is None else head_bias_lr_mult
+        return [
+            {"params": list(self.backbone.parameters()), "lr": lr},
+            {"params": [self.head.weight], "lr": lr * head_lr_mult},
+            {"params": [self.head.bias], "lr": lr * bias_mult},
+        ]

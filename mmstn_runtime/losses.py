@@ -1,0 +1,137 @@
+"""Losses of the 3DMM-STN: symmetry, Siamese flip, landmark, alpha prior.
+
+Data form: ``texture (B, C, H, W)`` (the STN output on the model grid, already multiplied by
+the mask), ``mask (B, 1, H, W)`` in {0, 1}. The mirror of grid column ``col`` is
+``W - 1 - col`` (the symmetry line is u = 0.5), so a horizontal flip of the texture is the
+bilateral mirror of the face.
+
+Normalisation follows the original MatConvNet layers (anilbas/3DMMasSTN,
+``layer/vl_nnsymmetry.m``, ``vl_nnsiamese.m``, ``vl_nneuclideanloss.m``, ``vl_nnsse.m``):
+the symmetry and Siamese losses are a sum of squared differences over the values where both
+sides are masked in, divided by the number of masked-in values of the whole input batch
+(the original counts the non-zero texture values; we count mask x channels, which equals it
+unless a sampled colour is exactly 0). The landmark and prior losses are plain sums over
+the batch. The paper's weights are 0.8998 (landmark), 0.1 (prior), 1e-4 (Siamese),
+1e-4 (symmetry); see ``PAPER_WEIGHTS``.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+
+__all__ = ["symmetry_loss", "siamese_loss", "landmark_loss", "prior_loss", "PAPER_WEIGHTS"]
+
+PAPER_WEIGHTS = {"landmark": 0.8998, "prior": 0.1, "siamese": 1e-4, "symmetry": 1e-4}
+
+
+def _check_texture(texture: torch.Tensor, mask: Optional[torch.Tensor], name: str = "texture"):
+    if not isinstance(texture, torch.Tensor) or texture.ndim != 4:
+        shape = tuple(texture.shape) if isinstance(texture, torch.Tensor) else type(texture).__name__
+        raise ValueError(f"{name} must be (B, C, H, W), got {shape}")
+    if mask is None:
+        return torch.ones_like(texture[:, :1])
+    B, _, H, W = texture.shape
+    if mask.shape != (B, 1, H, W):
+        raise ValueError(f"mask must be ({B}, 1, {H}, {W}), got {tuple(mask.shape)}")
+    return mask.to(texture.dtype)
+
+
+def symmetry_loss(texture: torch.Tensor, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Bilateral symmetry: the texture against its horizontal mirror.
+
+    ``sum((x - flip(x))² · m · flip(m)) / (C · sum(m))`` over the batch, with flip the
+    reversal of the W axis. Each mirror pair is counted twice, as in the original.
+
+    Args:
+        texture: ``(B, C, H, W)``.
+        mask: ``(B, 1, H, W)``; None = all ones.
+
+    Returns:
+        scalar.
+    """
+    m = _check_texture(texture, mask)
+    both = m * m.flip(-1)
+    delta = (texture - texture.flip(-1)) * both
+    count = (m.sum() * texture.shape[1]).clamp_min(1)
+    return (delta ** 2).sum() / count
+
+
+def siamese_loss(texture: torch.Tensor, texture_flipped: torch.Tensor,
+                 mask: Optional[torch.Tensor] = None, mask_flipped: Optional[torch.Tensor] = None,
+                 equivariant: bool = False) -> torch.Tensor:
+    """Siamese flip loss between the texture of an image and that of its horizontal flip.
+
+    ``equivariant=False`` (the paper/MATLAB form) compares the two textures directly, grid
+    point against grid point. Because flipping the photo swaps the subject's sides, the
+    model's column ``col`` lands on the mirror side of the face in the flipped photo, so this
+    form also asks the texture to be bilaterally symmetric (like the symmetry loss), besides
+    asking the two fits to agree.
+    ``equivariant=True`` mirrors ``texture_flipped`` (and its mask) first, so each grid point is
+    compared with the same physical surface point: it measures only the disagreement of the
+    two fits and is zero for a perfectly flip-consistent localiser on an asymmetric face.
+
+    ``sum((a - b)² · m_a · m_b) / (C · (sum(m_a) + sum(m_b)))`` over the batch.
+
+    Args:
+        texture, texture_flipped: ``(B, C, H, W)``.
+        mask, mask_flipped: ``(B, 1, H, W)``; None = all ones.
+        equivariant: mirror the second texture first.
+
+    Returns:
+        scalar.
+    """
+    ma = _check_texture(texture, mask)
+    mb = _check_texture(texture_flipped, mask_flipped, "texture_flipped")
+    if texture_flipped.shape != texture.shape:
+        raise ValueError(f"texture_flipped must be {tuple(texture.shape)}, "
+                         f"got {tuple(texture_flipped.shape)}")
+    b = texture_flipped
+    if equivariant:
+        b, mb = b.flip(-1), mb.flip(-1)
+    delta = (texture - b) * (ma * mb)
+    count = ((ma.sum() + mb.sum()) * texture.shape[1]).clamp_min(1)
+    return (delta ** 2).sum() / count
+
+
+def landmark_loss(predicted: torch.Tensor, target: torch.Tensor,
+                  confidence: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Confidence-weighted sum of squared pixel errors, summed over the batch.
+
+    ``sum_b sum_l c_bl · |p_bl - y_bl|²``. A zero confidence marks a missing landmark; its
+    target may be NaN (it is never touched).
+
+    Args:
+        predicted: ``(B, L, 2)`` pixels.
+        target: ``(B, L, 2)`` pixels.
+        confidence: ``(B, L)`` >= 0; None = all ones.
+
+    Returns:
+        scalar.
+    """
+    if predicted.ndim != 3 or predicted.shape[-1] != 2:
+        raise ValueError(f"predicted must be (B, L, 2), got {tuple(predicted.shape)}")
+    if target.shape != predicted.shape:
+        raise ValueError(f"target must be {tuple(predicted.shape)}, got {tuple(target.shape)}")
+    if confidence is None:
+        confidence = torch.ones(predicted.shape[:2], dtype=predicted.dtype, device=predicted.device)
+    if confidence.shape != predicted.shape[:2]:
+        raise ValueError(f"confidence must be {tuple(predicted.shape[:2])}, "
+                         f"got {tuple(confidence.shape)}")
+    use = confidence > 0
+    sq = ((predicted - torch.where(use[..., None], target, predicted.detach())) ** 2).sum(-1)
+    return torch.where(use, confidence.to(predicted.dtype) * sq, torch.zeros_like(sq)).sum()
+
+
+def prior_loss(alpha: torch.Tensor) -> torch.Tensor:
+    """Shape prior ``sum_b |alpha_b|²`` (alpha ~ N(0, I)).
+
+    Args:
+        alpha: ``(B, D)``.
+
+    Returns:
+        scalar.
+    """
+    if alpha.ndim != 2:
+        raise ValueError(f"alpha must be (B, D), got {tuple(alpha.shape)}")
+    return (alpha ** 2).sum()

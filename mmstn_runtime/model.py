@@ -1,0 +1,256 @@
+"""The geometry-image model (HDF5 schema v1) as torch buffers.
+
+Data form: ``mean (H, W, 3)`` mm, ``basis (D, H, W, 3)`` mm per unit alpha, ``faces (F, 3)``
+long (grid vertex k = row * W + col), ``valid (H, W)`` uint8 (0 off the surface, 1 on the
+source surface, 2 inside a closed hole), landmark sets ``uv (L, 2)`` + ``available (L,)``.
+This module reads the file only; it never imports ``mmstn_assets``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+from typing import Dict, List, Optional, Tuple
+
+import h5py
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = ["ModelFormatError", "GeometryImageModel", "FORMAT_NAME", "FORMAT_MAJOR"]
+
+FORMAT_NAME = "mmstn-geometry-image"
+FORMAT_MAJOR = 1
+
+
+class ModelFormatError(ValueError):
+    """A model file that is not a readable mmstn geometry image of schema v1."""
+
+
+def _attr_str(value) -> str:
+    if isinstance(value, bytes):
+        return value.decode("utf-8", "replace")
+    if isinstance(value, np.ndarray) and value.shape == ():
+        return _attr_str(value[()])
+    return str(value)
+
+
+def _major(value) -> Optional[int]:
+    try:
+        if isinstance(value, (bytes, str, np.bytes_, np.str_)):
+            return int(_attr_str(value).strip().split(".")[0])
+        return int(np.asarray(value).reshape(()))
+    except (TypeError, ValueError):
+        return None
+
+
+def _strings(ds) -> List[str]:
+    return [s.decode("utf-8") if isinstance(s, bytes) else str(s) for s in ds[()].tolist()]
+
+
+def _buffer_name(set_name: str, what: str) -> str:
+    return "landmarks_" + re.sub(r"\W", "_", set_name) + "_" + what
+
+
+class GeometryImageModel(nn.Module):
+    """A linear face model sampled on an H x W grid.
+
+    Buffers (follow ``.to()``): ``mean (H, W, 3)``, ``basis (D, H, W, 3)``, ``faces (F, 3)``
+    long, ``valid (H, W)`` uint8 and, per landmark set, its ``uv (L, 2)`` and
+    ``available (L,)`` bool. With ``trainable_basis=True`` mean and basis are parameters.
+    """
+
+    def __init__(self, mean: torch.Tensor, basis: torch.Tensor, faces: torch.Tensor,
+                 valid: Optional[torch.Tensor] = None, basis_names: Optional[List[str]] = None,
+                 landmarks: Optional[Dict[str, Tuple[torch.Tensor, torch.Tensor, List[str]]]] = None,
+                 attrs: Optional[dict] = None, trainable_basis: bool = False):
+        super().__init__()
+        if mean.ndim != 3 or mean.shape[-1] != 3:
+            raise ValueError(f"mean must be (H, W, 3), got {tuple(mean.shape)}")
+        H, W, _ = mean.shape
+        if H < 2 or W < 2:
+            raise ValueError(f"mean must be (H, W, 3) with H, W >= 2, got {tuple(mean.shape)}")
+        if basis.ndim != 4 or basis.shape[1:] != mean.shape:
+            raise ValueError(f"basis must be (D, {H}, {W}, 3), got {tuple(basis.shape)}")
+        if faces.ndim != 2 or faces.shape[1] != 3:
+            raise ValueError(f"faces must be (F, 3), got {tuple(faces.shape)}")
+        if faces.numel() and (int(faces.min()) < 0 or int(faces.max()) >= H * W):
+            raise ValueError(f"faces must index grid vertices 0..{H * W - 1}, "
+                             f"got range {int(faces.min())}..{int(faces.max())}")
+        if valid is None:
+            valid = torch.ones(H, W, dtype=torch.uint8)
+        if valid.shape != (H, W):
+            raise ValueError(f"valid must be ({H}, {W}), got {tuple(valid.shape)}")
+        if trainable_basis:
+            self.mean = nn.Parameter(mean.clone())
+            self.basis = nn.Parameter(basis.clone())
+        else:
+            self.register_buffer("mean", mean)
+            self.register_buffer("basis", basis)
+        self.register_buffer("faces", faces.long())
+        self.register_buffer("valid", valid.to(torch.uint8))
+        D = basis.shape[0]
+        self._basis_names = list(basis_names) if basis_names is not None else [
+            f"b{d:02d}" for d in range(D)]
+        if len(self._basis_names) != D:
+            raise ValueError(f"basis_names must have {D} entries, got {len(self._basis_names)}")
+        self._landmark_sets: Dict[str, List[str]] = {}
+        for name, (uv, available, names) in (landmarks or {}).items():
+            if uv.ndim != 2 or uv.shape[1] != 2:
+                raise ValueError(f"landmark set {name!r}: uv must be (L, 2), got {tuple(uv.shape)}")
+            if available.shape != uv.shape[:1]:
+                raise ValueError(f"landmark set {name!r}: available must be ({uv.shape[0]},), "
+                                 f"got {tuple(available.shape)}")
+            finite = torch.isfinite(uv).all(-1)
+            avail = available.bool() & finite
+            # undefined points get a harmless position; they stay marked unavailable
+            uv = torch.where(finite[:, None], uv, torch.full_like(uv, 0.5)).clamp(0, 1)
+            self.register_buffer(_buffer_name(name, "uv"), uv.to(mean.dtype))
+            self.register_buffer(_buffer_name(name, "available"), avail)
+            self._landmark_sets[name] = list(names) if names is not None else [
+                str(i) for i in range(uv.shape[0])]
+        self.attrs = dict(attrs or {})
+
+    # ------------------------------------------------------------------ reading
+    @classmethod
+    def from_file(cls, path, device=None, dtype: torch.dtype = torch.float32,
+                  trainable_basis: bool = False) -> "GeometryImageModel":
+        """Read a schema-v1 model file.
+
+        Raises:
+            ModelFormatError: not HDF5, another format, an unsupported major version, or a
+                missing/misshapen dataset; the one-line message names the file.
+        """
+        path = os.fspath(path)
+        name = os.path.basename(path)
+        if not os.path.isfile(path):
+            raise ModelFormatError(f"{path}: no such model file")
+        try:
+            f = h5py.File(path, "r")
+        except OSError:
+            raise ModelFormatError(f"{path}: not an HDF5 file") from None
+        with f:
+            fmt = _attr_str(f.attrs["format"]) if "format" in f.attrs else None
+            if fmt != FORMAT_NAME:
+                raise ModelFormatError(
+                    f"{path}: format is {fmt!r}, expected {FORMAT_NAME!r}")
+            major = _major(f.attrs.get("format_version"))
+            if major != FORMAT_MAJOR:
+                raise ModelFormatError(
+                    f"{path}: format_version {_attr_str(f.attrs.get('format_version'))} "
+                    f"is not supported, expected {FORMAT_MAJOR}")
+
+            def need(key, ndim, last=None):
+                if key not in f or not isinstance(f[key], h5py.Dataset):
+                    raise ModelFormatError(f"{path}: dataset {key!r} is missing")
+                a = f[key][()]
+                if a.ndim != ndim or (last is not None and a.shape[-1] != last):
+                    raise ModelFormatError(
+                        f"{path}: dataset {key!r} has shape {a.shape}, expected {ndim} dims"
+                        + (f" ending in {last}" if last is not None else ""))
+                return a
+
+            mean = need("mean", 3, 3)
+            basis = need("basis", 4, 3)
+            faces = need("faces", 2, 3)
+            H, W = mean.shape[:2]
+            if basis.shape[1:] != mean.shape:
+                raise ModelFormatError(f"{path}: basis has shape {basis.shape}, expected "
+                                       f"(D, {H}, {W}, 3)")
+            valid = need("valid", 2) if "valid" in f else np.ones((H, W), np.uint8)
+            if valid.shape != (H, W):
+                raise ModelFormatError(f"{path}: valid has shape {valid.shape}, expected {(H, W)}")
+            basis_names = _strings(f["basis_names"]) if "basis_names" in f else None
+            if basis_names is not None and len(basis_names) != basis.shape[0]:
+                raise ModelFormatError(f"{path}: basis_names has {len(basis_names)} entries, "
+                                       f"expected {basis.shape[0]}")
+            landmarks = {}
+            if "landmarks" in f:
+                for set_name, g in f["landmarks"].items():
+                    if "uv" not in g:
+                        raise ModelFormatError(f"{path}: landmarks/{set_name}/uv is missing")
+                    uv = np.asarray(g["uv"][()], dtype=np.float64)
+                    if uv.ndim != 2 or uv.shape[1] != 2:
+                        raise ModelFormatError(f"{path}: landmarks/{set_name}/uv has shape "
+                                               f"{uv.shape}, expected (L, 2)")
+                    avail = (np.asarray(g["available"][()]) if "available" in g
+                             else np.ones(len(uv), np.uint8))
+                    names = _strings(g["names"]) if "names" in g else None
+                    if avail.shape != (len(uv),) or (names is not None and len(names) != len(uv)):
+                        raise ModelFormatError(f"{path}: landmarks/{set_name} has inconsistent "
+                                               f"lengths (uv {len(uv)})")
+                    landmarks[set_name] = (torch.from_numpy(uv), torch.from_numpy(avail != 0),
+                                           names)
+            attrs = {k: (_attr_str(v) if isinstance(v, (bytes, str)) else
+                         (v.item() if isinstance(v, np.generic) else v))
+                     for k, v in f.attrs.items()}
+        try:
+            model = cls(torch.from_numpy(np.asarray(mean, np.float64)),
+                        torch.from_numpy(np.asarray(basis, np.float64)),
+                        torch.from_numpy(np.asarray(faces, np.int64)),
+                        torch.from_numpy(np.asarray(valid, np.uint8)),
+                        basis_names, landmarks, attrs, trainable_basis)
+        except ValueError as e:
+            raise ModelFormatError(f"{path}: {e}") from None
+        model.path = path
+        model.file_name = name
+        return model.to(device=device, dtype=dtype)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def height(self) -> int:
+        return int(self.mean.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.mean.shape[1])
+
+    @property
+    def n_basis(self) -> int:
+        """D, the number of shape components."""
+        return int(self.basis.shape[0])
+
+    @property
+    def n_params(self) -> int:
+        """6 + D: the width of theta = (r (3), t (2), log s (1), alpha (D))."""
+        return 6 + self.n_basis
+
+    @property
+    def basis_names(self) -> List[str]:
+        return list(self._basis_names)
+
+    @property
+    def landmark_sets(self) -> List[str]:
+        return list(self._landmark_sets)
+
+    @property
+    def provenance(self) -> dict:
+        try:
+            return json.loads(self.attrs.get("provenance", "{}"))
+        except (TypeError, ValueError):
+            return {}
+
+    def landmark_names(self, name: str) -> List[str]:
+        self._check_set(name)
+        return list(self._landmark_sets[name])
+
+    def _check_set(self, name: str) -> None:
+        if name not in self._landmark_sets:
+            have = ", ".join(self._landmark_sets) or "none"
+            raise KeyError(f"landmark set {name!r} is not in the model (it has: {have})")
+
+    def landmarks(self, name: str) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Landmark set ``name``: ``(uv (L, 2), available (L,) bool)``."""
+        self._check_set(name)
+        return (getattr(self, _buffer_name(name, "uv")),
+                getattr(self, _buffer_name(name, "available")))
+
+    def width_mm(self) -> float:
+        """Extent of the valid mean along x, in mm (used to pick a default scale)."""
+        m = self.valid > 0
+        x = self.mean[..., 0][m]
+        return float(x.max() - x.min()) if x.numel() else 1.0
+
+    def extra_repr(self) -> str:
+        return (f"height={self.height}, width={self.width}, n_basis={self.n_basis}, "
+                f"landmark_sets={self.landmark_sets}")

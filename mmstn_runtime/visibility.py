@@ -1,0 +1,238 @@
+"""Visibility of the grid vertices: back-face test (the paper) and a batched z-buffer.
+
+Data form: ``rotated (B, H, W, 3)`` mm (model points after R, before the projection; an
+orthographic view looks down -z, so larger z is nearer the camera), ``faces (F, 3)`` long.
+Outputs are ``(B, H, W)`` bool and carry no gradient (as in the paper: the mask is a constant
+for the backward pass).
+"""
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import torch
+
+from .geometry import axis_angle_to_matrix, matrix_to_axis_angle, morphable, rotate, vertex_normals
+from .tolerances import ZBUFFER_BARY_SLACK, ZBUFFER_CELL_EDGES, ZBUFFER_SLOPE_CAP, ZBUFFER_TOLERANCE_CELLS
+
+__all__ = ["normals_visibility", "zbuffer_visibility", "visibility_mask",
+           "yaw_pitch_to_axis_angle", "visibility_disagreement", "VISIBILITY_MODES"]
+
+VISIBILITY_MODES = ("normals", "zbuffer", "none")
+
+
+def _check_rotated(rotated: torch.Tensor, faces: torch.Tensor) -> None:
+    if rotated.ndim != 4 or rotated.shape[-1] != 3:
+        raise ValueError(f"rotated must be (B, H, W, 3), got {tuple(rotated.shape)}")
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"faces must be (F, 3), got {tuple(faces.shape)}")
+
+
+@torch.no_grad()
+def normals_visibility(rotated: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """The paper's test: a vertex is visible where its rotated normal has z > 0.
+
+    Args:
+        rotated: ``(B, H, W, 3)``.
+        faces: ``(F, 3)``, oriented so the unrotated mean's normals point +z.
+
+    Returns:
+        ``(B, H, W)`` bool.
+    """
+    _check_rotated(rotated, faces)
+    return vertex_normals(rotated, faces)[..., 2] > 0
+
+
+def _grid_edge_length(v: torch.Tensor, faces: torch.Tensor) -> float:
+    e = torch.linalg.vector_norm(v[:, faces[:, 1]] - v[:, faces[:, 0]], dim=-1)
+    e = e[e > 0]
+    return float(e.median()) if e.numel() else 1.0
+
+
+@torch.no_grad()
+def zbuffer_visibility(rotated: torch.Tensor, faces: torch.Tensor,
+                       tolerance: Optional[float] = None, cell: Optional[float] = None,
+                       front_facing: bool = True, cull_back_faces: bool = True,
+                       max_window: int = 8, chunk: int = 4) -> torch.Tensor:
+    """Exact self-occlusion by a depth test, batched in torch.
+
+    The grid triangles are rasterised orthographically into a depth buffer in the rotated
+    model frame (x, y in mm; scale and translation do not change visibility): every buffer
+    cell centre inside a triangle receives the triangle's barycentric depth, combined with
+    ``scatter_reduce(..., "amax")``. A vertex is visible where its z is at least the buffer's
+    depth at its nearest cell centre minus a slack of ``tolerance`` cells plus 0.75 cells times
+    the local slope |n_xy| / n_z (capped at ``ZBUFFER_SLOPE_CAP``): the vertex's own triangles
+    may be that much nearer the camera at the cell centre.
+    With ``front_facing=True`` (default) it must also pass :func:`normals_visibility`: a
+    back-facing point of an open face mesh sees the inside of the surface, which a real head
+    hides.
+
+    Args:
+        rotated: ``(B, H, W, 3)`` mm.
+        faces: ``(F, 3)``.
+        tolerance: depth slack in cells (of size ``cell`` mm); default ``ZBUFFER_TOLERANCE_CELLS``.
+        cell: buffer cell size in mm; default ``ZBUFFER_CELL_EDGES`` x the median grid edge.
+        front_facing: also require the back-face test.
+        cull_back_faces: rasterise only triangles facing the camera (a ray reaching the back of
+            the open face sheet first is not a real-head situation).
+        max_window: largest triangle footprint rasterised, in cells (larger ones are clipped).
+        chunk: batch items rasterised at once (memory).
+
+    Returns:
+        ``(B, H, W)`` bool.
+    """
+    _check_rotated(rotated, faces)
+    B, H, W, _ = rotated.shape
+    v = rotated.reshape(B, H * W, 3)
+    f = faces.long()
+    if cell is None:
+        cell = ZBUFFER_CELL_EDGES * _grid_edge_length(v[:1], f)
+    if tolerance is None:
+        tolerance = ZBUFFER_TOLERANCE_CELLS
+    lo = v[..., :2].amin(1, keepdim=True)  # (B, 1, 2)
+    fxy = (v[..., :2] - lo) / cell  # (B, N, 2) buffer coordinates, cell centres at integers
+    nx = int(math.ceil(float(fxy[..., 0].max()))) + 2
+    ny = int(math.ceil(float(fxy[..., 1].max()))) + 2
+    normals = vertex_normals(rotated, faces).reshape(B, H * W, 3)
+    out = torch.empty(B, H * W, dtype=torch.bool, device=rotated.device)
+    for b0 in range(0, B, chunk):
+        sl = slice(b0, min(B, b0 + chunk))
+        out[sl] = _zbuffer_chunk(v[sl], fxy[sl], f, normals[sl], nx, ny, cell, tolerance,
+                                 max_window, cull_back_faces)
+    visible = out.reshape(B, H, W)
+    if front_facing:
+        visible &= normals.reshape(B, H, W, 3)[..., 2] > 0
+    return visible
+
+
+def _zbuffer_chunk(v, fxy, f, normals, nx, ny, cell, tolerance, max_window, cull_back_faces):
+    b, N, _ = v.shape
+    dev, dt = v.device, v.dtype
+    tri = fxy[:, f]  # (b, F, 3, 2)
+    z = v[..., 2][:, f]  # (b, F, 3)
+    if cull_back_faces:  # keep triangles facing the camera (counter-clockwise in x right, y up)
+        e1, e2 = tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0]
+        keep = (e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]) > 0  # (b, F)
+        n_keep = int(keep.sum(1).max())
+        order = torch.argsort((~keep).to(torch.uint8), dim=1, stable=True)[:, :n_keep]
+        tri = torch.gather(tri, 1, order[..., None, None].expand(-1, -1, 3, 2))
+        z = torch.gather(z, 1, order[..., None].expand(-1, -1, 3))
+        keep = torch.gather(keep, 1, order)
+        tri = torch.where(keep[..., None, None], tri, torch.zeros_like(tri))  # degenerate
+    tmin = tri.amin(2).floor()  # (b, F, 2)
+    extent = (tri.amax(2).ceil() - tmin).amax()
+    k = int(min(max(int(extent) + 1, 1), max_window))
+    oy, ox = torch.meshgrid(torch.arange(k, device=dev, dtype=dt),
+                            torch.arange(k, device=dev, dtype=dt), indexing="ij")
+    off = torch.stack([ox.reshape(-1), oy.reshape(-1)], -1)  # (K, 2)
+    p = tmin[:, :, None, :] + off  # (b, F, K, 2) cell centres
+    a, bb, c = tri[:, :, None, 0], tri[:, :, None, 1], tri[:, :, None, 2]  # (b, F, 1, 2)
+
+    def cross(u, w):
+        return u[..., 0] * w[..., 1] - u[..., 1] * w[..., 0]
+
+    d = cross(bb - a, c - a)  # (b, F, 1)
+    ok = d.abs() > 0
+    dsafe = torch.where(ok, d, torch.ones_like(d))
+    wb = cross(p - a, c - a) / dsafe
+    wc = cross(bb - a, p - a) / dsafe
+    wa = 1.0 - wb - wc
+    s = -ZBUFFER_BARY_SLACK
+    inside = ok & (wa >= s) & (wb >= s) & (wc >= s)
+    inside &= (p[..., 0] >= 0) & (p[..., 0] < nx) & (p[..., 1] >= 0) & (p[..., 1] < ny)
+    depth = wa * z[:, :, None, 0] + wb * z[:, :, None, 1] + wc * z[:, :, None, 2]  # (b, F, K)
+    bidx = torch.arange(b, device=dev)[:, None, None].expand_as(depth)
+    flat = (bidx * ny + p[..., 1].long().clamp(0, ny - 1)) * nx + p[..., 0].long().clamp(0, nx - 1)
+    buf = torch.full((b * ny * nx,), -math.inf, dtype=dt, device=dev)
+    buf.scatter_reduce_(0, flat[inside], depth[inside], reduce="amax", include_self=True)
+    buf = buf.reshape(b, ny, nx)
+    # the buffer at each vertex's nearest cell centre (at most 0.71 cells away); the vertex's
+    # own triangles can be higher there by up to |depth gradient| * distance, so the slack
+    # grows with the slope |n_xy| / n_z of the vertex normal (capped)
+    q = fxy.round().long()
+    bi = torch.arange(b, device=dev)[:, None].expand(b, N)
+    front = buf[bi, q[..., 1].clamp(0, ny - 1), q[..., 0].clamp(0, nx - 1)]  # (b, N)
+    slope = torch.linalg.vector_norm(normals[..., :2], dim=-1) / normals[..., 2].clamp_min(0)
+    slope = torch.nan_to_num(slope, nan=ZBUFFER_SLOPE_CAP, posinf=ZBUFFER_SLOPE_CAP)
+    slack = tolerance + 0.75 * slope.clamp_max(ZBUFFER_SLOPE_CAP)  # in cells
+    return ~torch.isfinite(front) | (v[..., 2] >= front - slack * cell)
+
+
+def visibility_mask(rotated: torch.Tensor, faces: torch.Tensor, valid: Optional[torch.Tensor] = None,
+                    mode: str = "normals", **kwargs) -> torch.Tensor:
+    """The STN mask: visible (by ``mode``) and on the model surface (``valid > 0``).
+
+    Args:
+        rotated: ``(B, H, W, 3)``.
+        faces: ``(F, 3)``.
+        valid: ``(H, W)`` or None.
+        mode: "normals", "zbuffer" or "none".
+
+    Returns:
+        ``(B, 1, H, W)`` float in {0, 1}, dtype of ``rotated``.
+    """
+    if mode == "normals":
+        vis = normals_visibility(rotated, faces)
+    elif mode == "zbuffer":
+        vis = zbuffer_visibility(rotated, faces, **kwargs)
+    elif mode == "none":
+        vis = torch.ones(rotated.shape[:3], dtype=torch.bool, device=rotated.device)
+    else:
+        raise ValueError(f"visibility must be one of {', '.join(VISIBILITY_MODES)}, got {mode!r}")
+    if valid is not None:
+        vis = vis & (valid > 0)
+    return vis[:, None].to(rotated.dtype)
+
+
+def yaw_pitch_to_axis_angle(yaw: torch.Tensor, pitch: torch.Tensor) -> torch.Tensor:
+    """Axis-angle of R = R_x(pitch) @ R_y(yaw) (radians; yaw about +y, then pitch about +x).
+
+    Args:
+        yaw, pitch: ``(B,)``.
+
+    Returns:
+        ``(B, 3)``.
+    """
+    zeros = torch.zeros_like(yaw)
+    Ry = axis_angle_to_matrix(torch.stack([zeros, yaw, zeros], -1))
+    Rx = axis_angle_to_matrix(torch.stack([pitch, zeros, zeros], -1))
+    return matrix_to_axis_angle(Rx @ Ry)
+
+
+@torch.no_grad()
+def visibility_disagreement(model, n_poses: int = 64, max_yaw_deg: float = 75.0,
+                            max_pitch_deg: float = 30.0, alpha_std: float = 1.0,
+                            seed: int = 0, chunk: int = 4) -> dict:
+    """How often the back-face test disagrees with the z-buffer, over random poses.
+
+    Poses: yaw uniform in ±max_yaw_deg, pitch uniform in ±max_pitch_deg, alpha ~ N(0, alpha_std²).
+    Counts over valid grid vertices.
+
+    Returns:
+        dict with ``mislabelled`` (normals say visible, z-buffer says occluded, as a fraction of
+        the normals-visible vertices: the paper's "~5 %"), ``disagreement`` (fraction of all
+        valid vertices where the two differ), ``n_poses``, and per-pose ``mislabelled_per_pose``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    dt, dev = model.mean.dtype, model.mean.device
+    yaw = (torch.rand(n_poses, generator=g, dtype=torch.float64) * 2 - 1) * math.radians(max_yaw_deg)
+    pitch = (torch.rand(n_poses, generator=g, dtype=torch.float64) * 2 - 1) * math.radians(max_pitch_deg)
+    alpha = torch.randn(n_poses, model.n_basis, generator=g, dtype=torch.float64) * alpha_std
+    r = yaw_pitch_to_axis_angle(yaw, pitch).to(dev, dt)
+    valid = (model.valid > 0)
+    mis, dis, nvis, nvalid, per_pose = 0, 0, 0, 0, []
+    for b0 in range(0, n_poses, chunk):
+        sl = slice(b0, min(n_poses, b0 + chunk))
+        pts = rotate(morphable(model.mean, model.basis, alpha[sl].to(dev, dt)),
+                     axis_angle_to_matrix(r[sl]))
+        nv = normals_visibility(pts, model.faces) & valid
+        zv = zbuffer_visibility(pts, model.faces) & valid
+        m = (nv & ~zv).flatten(1).sum(1)
+        per_pose += (m.double() / nv.flatten(1).sum(1).clamp_min(1)).tolist()
+        mis += int(m.sum())
+        nvis += int(nv.sum())
+        dis += int((nv ^ zv).sum())
+        nvalid += int(valid.sum()) * pts.shape[0]
+    return {"mislabelled": mis / max(nvis, 1), "disagreement": dis / max(nvalid, 1),
+            "n_poses": n_poses, "mislabelled_per_pose": per_pose,
+            "yaw_deg": max_yaw_deg, "pitch_deg": max_pitch_deg}

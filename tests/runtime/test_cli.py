@@ -1,0 +1,86 @@
+import json
+import shutil
+
+import pytest
+from click.testing import CliRunner
+
+from mmstn_runtime.cli import main
+
+FACES = "../shared/data/faces"
+
+
+def run(*args):
+    return CliRunner().invoke(main, list(args))
+
+
+def test_every_command_has_help():
+    assert run("--help").exit_code == 0
+    for name in main.commands:
+        r = run(name, "--help")
+        assert r.exit_code == 0 and "Example:" in r.output
+
+
+def test_fit_two_images(model_path, tmp_path):
+    out = tmp_path / "out"
+    r = run("fit", model_path, "--image", f"{FACES}/takeo.ppm", "--landmarks", f"{FACES}/takeo.pts",
+            "--image", f"{FACES}/einstein.jpg", "--landmarks", f"{FACES}/einstein.pts", "--out", str(out))
+    assert r.exit_code == 0, r.output
+    for stem in ("takeo", "einstein"):
+        doc = json.loads((out / f"{stem}.json").read_text())
+        assert len(doc["theta"]["r"]) == 3 and len(doc["theta"]["t"]) == 2
+        assert isinstance(doc["theta"]["log_s"], float) and len(doc["theta"]["alpha"]) == 4
+        e = doc["landmark_error_px"]
+        assert set(e) == {"mean", "rmse", "per_point"} and len(e["per_point"]) == 68
+        assert e["per_point"][0] is None and e["mean"] < 15
+        for suffix in ("texture", "mask", "overlay"):
+            assert (out / f"{stem}_{suffix}.png").stat().st_size > 0
+    from PIL import Image
+    assert Image.open(out / "takeo_texture.png").size == (32, 32)
+
+
+def _error_line(r):
+    assert r.exit_code == 1
+    lines = r.output.strip().splitlines()
+    assert len(lines) == 1
+    return lines[0]
+
+
+def test_bad_model(tmp_path):
+    p = tmp_path / "m.h5"
+    p.write_text("no")
+    r = run("fit", str(p), "--image", f"{FACES}/takeo.ppm", "--landmarks", f"{FACES}/takeo.pts",
+            "--out", str(tmp_path / "o"))
+    assert _error_line(r) == f"Error: {p}: not an HDF5 file"
+
+
+def test_bad_pts(model_path, tmp_path):
+    p = tmp_path / "x.pts"
+    p.write_text("version: 1\nn_points: 68\n{\n1 2\n}\n")
+    r = run("fit", model_path, "--image", f"{FACES}/takeo.ppm", "--landmarks", str(p), "--out", str(tmp_path / "o"))
+    assert _error_line(r) == f"Error: {p}: n_points is 68 but 1 points follow"
+
+
+def test_wrong_count(model_path, tmp_path):
+    p = tmp_path / "x.pts"
+    p.write_text("version: 1\nn_points: 2\n{\n1 2\n3 4\n}\n")
+    r = run("fit", model_path, "--image", f"{FACES}/takeo.ppm", "--landmarks", str(p), "--out", str(tmp_path / "o"))
+    assert _error_line(r) == f"Error: {p}: has 2 points, landmark set 'ibug68' has 68"
+
+
+def test_bad_image(model_path, tmp_path):
+    p = tmp_path / "x.png"
+    p.write_text("not an image")
+    r = run("fit", model_path, "--image", str(p), "--landmarks", f"{FACES}/takeo.pts", "--out", str(tmp_path / "o"))
+    assert _error_line(r) == f"Error: {p}: not a readable image (UnidentifiedImageError)"
+
+
+def test_unpaired(model_path, tmp_path):
+    r = run("fit", model_path, "--image", f"{FACES}/takeo.ppm", "--image", f"{FACES}/takeo.ppm",
+            "--landmarks", f"{FACES}/takeo.pts", "--out", str(tmp_path / "o"))
+    assert _error_line(r) == "Error: got 2 --image but 1 --landmarks; give one .pts file per image"
+
+
+def test_missing_file_is_usage_error(model_path, tmp_path):
+    r = run("fit", model_path, "--image", str(tmp_path / "none.png"), "--landmarks",
+            f"{FACES}/takeo.pts", "--out", str(tmp_path / "o"))
+    assert r.exit_code == 2 and "does not exist" in r.output

@@ -1,0 +1,229 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from mmstn_runtime.geometry import (axis_angle_to_matrix, landmarks_2d, matrix_to_axis_angle,
+                                    morphable, project_orthographic, rotate, scale, skew,
+                                    translate, vertex_normals)
+
+from .conftest import cuda
+
+D64 = torch.float64
+
+
+def _r(n, seed=0, max_angle=math.pi):
+    g = torch.Generator().manual_seed(seed)
+    axis = torch.nn.functional.normalize(torch.randn(n, 3, generator=g, dtype=D64), dim=-1)
+    return axis * torch.rand(n, 1, generator=g, dtype=D64) * max_angle
+
+
+def gallego_yezzi(r: torch.Tensor) -> torch.Tensor:
+    """dR/dr_i = (r_i [r]x + [r x (I - R) e_i]x) R / |r|², stacked as (3 (i), 3, 3)."""
+    R = axis_angle_to_matrix(r)
+    I = torch.eye(3, dtype=r.dtype)
+    out = []
+    for i in range(3):
+        v = torch.linalg.cross(r, (I - R) @ I[i])
+        out.append((r[i] * skew(r) + skew(v)) @ R / (r @ r))
+    return torch.stack(out)
+
+
+class TestAxisAngleToMatrix:
+    def test_shapes(self):
+        assert axis_angle_to_matrix(torch.zeros(3)).shape == (3, 3)
+        assert axis_angle_to_matrix(torch.zeros(2, 5, 3)).shape == (2, 5, 3, 3)
+
+    def test_exception(self):
+        with pytest.raises(ValueError, match=r"^r must be \(\.\.\., 3\), got \(4, 2\)$"):
+            axis_angle_to_matrix(torch.zeros(4, 2))
+
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+    def test_vs_scipy_random(self, dtype):
+        """Matches scipy's from_rotvec at random axis-angles up to pi."""
+        r = _r(200)
+        ref = Rotation.from_rotvec(r.numpy()).as_matrix()
+        got = axis_angle_to_matrix(r.to(dtype)).double().numpy()
+        assert np.abs(got - ref).max() < (1e-6 if dtype == torch.float32 else 1e-14)
+
+    @pytest.mark.parametrize("angle", [0.0, 1e-6, 1e-3, math.sqrt(1e-3), math.pi - 1e-6, math.pi])
+    def test_vs_scipy_special(self, angle):
+        """Exact at 0, 1e-6, at the Taylor switch and near pi."""
+        r = torch.nn.functional.normalize(torch.tensor([[0.3, -0.5, 0.8]], dtype=D64), dim=-1) * angle
+        ref = Rotation.from_rotvec(r.numpy()).as_matrix()
+        assert np.abs(axis_angle_to_matrix(r).numpy() - ref).max() < 1e-15
+
+    def test_zero_is_identity(self):
+        assert torch.equal(axis_angle_to_matrix(torch.zeros(3, dtype=D64)), torch.eye(3, dtype=D64))
+
+    def test_orthonormal(self):
+        """R R^T = I and det R = 1."""
+        R = axis_angle_to_matrix(_r(100, 1, 4.0))
+        assert torch.allclose(R @ R.transpose(-1, -2), torch.eye(3, dtype=D64).expand(100, 3, 3), atol=1e-14)
+        assert torch.allclose(torch.linalg.det(R), torch.ones(100, dtype=D64), atol=1e-14)
+
+    def test_right_hand_rule(self):
+        """A positive angle about +y turns +z towards +x."""
+        R = axis_angle_to_matrix(torch.tensor([0.0, math.pi / 2, 0.0], dtype=D64))
+        assert torch.allclose(R @ torch.tensor([0.0, 0.0, 1.0], dtype=D64),
+                              torch.tensor([1.0, 0.0, 0.0], dtype=D64), atol=1e-15)
+
+    def test_derivative_vs_gallego_yezzi(self):
+        """The autograd Jacobian equals the closed form of Gallego & Yezzi (2015)."""
+        for r in list(_r(10, 2)) + [torch.tensor([0.0, 0.0, math.pi - 1e-4], dtype=D64)]:
+            J = torch.autograd.functional.jacobian(axis_angle_to_matrix, r)  # (3, 3, 3 (i))
+            assert torch.allclose(J.permute(2, 0, 1), gallego_yezzi(r), atol=1e-10)
+
+    def test_derivative_at_zero(self):
+        """At r = 0, dR/dr_i = [e_i]x, and the gradient is finite."""
+        J = torch.autograd.functional.jacobian(axis_angle_to_matrix, torch.zeros(3, dtype=D64))
+        assert torch.isfinite(J).all()
+        assert torch.allclose(J.permute(2, 0, 1), skew(torch.eye(3, dtype=D64)), atol=0)
+
+    @pytest.mark.parametrize("angle", [0.0, 1e-6, math.pi - 1e-3])
+    def test_finite_gradients(self, angle):
+        r = (torch.tensor([1.0, 2.0, 2.0], dtype=D64) / 3 * angle).requires_grad_()
+        axis_angle_to_matrix(r).sum().backward()
+        assert torch.isfinite(r.grad).all()
+
+    @pytest.mark.parametrize("angle", [0.0, 1e-6, 0.02, 1.0, 3.0])
+    def test_gradcheck(self, angle):
+        r = (torch.tensor([[0.6, -0.48, 0.64]], dtype=D64) * angle).requires_grad_()
+        assert torch.autograd.gradcheck(axis_angle_to_matrix, (r,))
+
+    def test_vmap(self):
+        """The function composes with torch.func.vmap (used by the fitter)."""
+        r = _r(4)
+        assert torch.allclose(torch.func.vmap(axis_angle_to_matrix)(r), axis_angle_to_matrix(r))
+
+    @cuda
+    def test_cuda(self):
+        r = _r(8).cuda()
+        assert torch.allclose(axis_angle_to_matrix(r).cpu(), axis_angle_to_matrix(r.cpu()))
+
+
+class TestMatrixToAxisAngle:
+    def test_round_trip(self):
+        """matrix_to_axis_angle inverts axis_angle_to_matrix for angles in [0, pi)."""
+        r = _r(300, 3, math.pi - 1e-3)
+        assert torch.allclose(matrix_to_axis_angle(axis_angle_to_matrix(r)), r, atol=1e-10)
+
+    def test_vs_scipy(self):
+        R = Rotation.random(50, random_state=0)
+        got = matrix_to_axis_angle(torch.tensor(R.as_matrix()))
+        assert np.allclose(Rotation.from_rotvec(got.numpy()).as_matrix(), R.as_matrix(), atol=1e-12)
+
+    def test_zero(self):
+        assert torch.equal(matrix_to_axis_angle(torch.eye(3, dtype=D64)), torch.zeros(3, dtype=D64))
+
+    def test_exception(self):
+        with pytest.raises(ValueError, match=r"^R must be \(\.\.\., 3, 3\), got \(3, 2\)$"):
+            matrix_to_axis_angle(torch.zeros(3, 2))
+
+
+class TestMorphableAndProjection:
+    def test_morphable(self, small64):
+        m = small64
+        a = torch.tensor([[0.0, 0.0], [1.0, -2.0]], dtype=D64)
+        out = morphable(m.mean, m.basis, a)
+        assert out.shape == (2, 6, 7, 3)
+        assert torch.equal(out[0], m.mean)
+        assert torch.allclose(out[1], m.mean + m.basis[0] - 2 * m.basis[1])
+
+    def test_morphable_exceptions(self, small64):
+        with pytest.raises(ValueError, match=r"^alpha must be \(B, 2\), got \(1, 3\)$"):
+            morphable(small64.mean, small64.basis, torch.zeros(1, 3, dtype=D64))
+
+    def test_gradcheck_morphable(self, small64):
+        a = torch.randn(2, 2, dtype=D64, requires_grad=True)
+        assert torch.autograd.gradcheck(lambda x: morphable(small64.mean, small64.basis, x), (a,))
+
+    def test_project_known(self):
+        """Drop z and flip y: model +y (up) is image -y."""
+        p = project_orthographic(torch.tensor([[1.0, 2.0, 3.0]]))
+        assert torch.equal(p, torch.tensor([[1.0, -2.0]]))
+
+    def test_scale_translate_known(self):
+        p = torch.ones(2, 3, 2)
+        out = translate(scale(p, torch.log(torch.tensor([2.0, 3.0]))), torch.tensor([[1.0, 0.0], [0.0, 5.0]]))
+        assert torch.allclose(out[0], torch.tensor([3.0, 2.0]).expand(3, 2))
+        assert torch.allclose(out[1], torch.tensor([3.0, 8.0]).expand(3, 2))
+
+    def test_exceptions(self):
+        with pytest.raises(ValueError, match=r"^t must be \(2, 2\), got \(2, 3\)$"):
+            translate(torch.zeros(2, 4, 2), torch.zeros(2, 3))
+        with pytest.raises(ValueError, match=r"^log_s must be \(2,\) or \(2, 1\), got \(3,\)$"):
+            scale(torch.zeros(2, 4, 2), torch.zeros(3))
+        with pytest.raises(ValueError, match=r"^points must be \(\.\.\., 3\), got \(4, 2\)$"):
+            project_orthographic(torch.zeros(4, 2))
+        with pytest.raises(ValueError, match=r"^R must be \(2, 3, 3\), got \(1, 3, 3\)$"):
+            rotate(torch.zeros(2, 4, 3), torch.eye(3)[None])
+
+    def test_gradcheck_layers(self):
+        g = torch.Generator().manual_seed(0)
+        pts = torch.randn(2, 3, 4, 3, generator=g, dtype=D64, requires_grad=True)
+        R = axis_angle_to_matrix(torch.randn(2, 3, generator=g, dtype=D64)).requires_grad_()
+        ls = torch.randn(2, generator=g, dtype=D64, requires_grad=True)
+        t = torch.randn(2, 2, generator=g, dtype=D64, requires_grad=True)
+        assert torch.autograd.gradcheck(rotate, (pts, R))
+        assert torch.autograd.gradcheck(project_orthographic, (pts,))
+        p2 = pts[..., :2].detach().clone().requires_grad_()
+        assert torch.autograd.gradcheck(scale, (p2, ls))
+        assert torch.autograd.gradcheck(translate, (p2, t))
+
+    def test_rotate_matches_matmul(self):
+        R = axis_angle_to_matrix(_r(2))
+        pts = torch.randn(2, 5, 3, dtype=D64)
+        assert torch.allclose(rotate(pts, R), torch.einsum("bij,bnj->bni", R, pts))
+
+
+class TestVertexNormals:
+    def test_plane(self):
+        """A flat grid in the xy plane (rows = -y, cols = +x) has normals +z."""
+        H, W = 3, 4
+        y, x = torch.meshgrid(-torch.arange(H, dtype=D64), torch.arange(W, dtype=D64), indexing="ij")
+        pts = torch.stack([x, y, torch.zeros_like(x)], -1)[None]
+        from .fixture_model import grid_faces
+        n = vertex_normals(pts, torch.from_numpy(grid_faces(H, W)).long())
+        assert torch.allclose(n, torch.tensor([0.0, 0.0, 1.0], dtype=D64).expand_as(n))
+
+    def test_rotates_with_points(self, model64):
+        """normals(R X) = R normals(X)."""
+        R = axis_angle_to_matrix(torch.tensor([[0.3, 0.8, -0.2]], dtype=D64))
+        n0 = vertex_normals(model64.mean[None], model64.faces)
+        n1 = vertex_normals(rotate(model64.mean[None], R), model64.faces)
+        assert torch.allclose(n1, rotate(n0, R), atol=1e-12)
+
+    def test_exception(self):
+        with pytest.raises(ValueError, match=r"^faces must be \(F, 3\), got \(2, 4\)$"):
+            vertex_normals(torch.zeros(1, 2, 2, 3), torch.zeros(2, 4, dtype=torch.long))
+
+
+class TestLandmarks2d:
+    def test_at_vertices(self):
+        """uv on grid vertices returns those vertices exactly."""
+        pts = torch.randn(2, 5, 6, 2, dtype=D64)
+        uv = torch.tensor([[0.0, 0.0], [1.0, 1.0], [0.4, 0.25], [1.0, 0.0]], dtype=D64)
+        out = landmarks_2d(pts, uv)
+        assert out.shape == (2, 4, 2)
+        assert torch.allclose(out[:, 0], pts[:, 0, 0])
+        assert torch.allclose(out[:, 1], pts[:, 4, 5])
+        assert torch.allclose(out[:, 2], pts[:, 1, 2])
+        assert torch.allclose(out[:, 3], pts[:, 0, 5])
+
+    def test_bilinear_of_affine_field(self):
+        """Bilinear interpolation reproduces an affine function of (col, row)."""
+        H, W = 5, 7
+        r, c = torch.meshgrid(torch.arange(H, dtype=D64), torch.arange(W, dtype=D64), indexing="ij")
+        pts = torch.stack([2 * c + 1, -3 * r + 0.5 * c], -1)[None]
+        uv = torch.rand(10, 2, dtype=D64)
+        col, row = uv[:, 0] * (W - 1), uv[:, 1] * (H - 1)
+        ref = torch.stack([2 * col + 1, -3 * row + 0.5 * col], -1)
+        assert torch.allclose(landmarks_2d(pts, uv)[0], ref)
+
+    def test_gradcheck(self):
+        pts = torch.randn(2, 4, 5, 2, dtype=D64, requires_grad=True)
+        uv = torch.tensor([[0.33, 0.71], [0.9, 0.05]], dtype=D64)
+        assert torch.autograd.gradcheck(lambda p: landmarks_2d(p, uv), (pts,))

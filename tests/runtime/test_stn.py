@@ -1,0 +1,168 @@
+import math
+
+import pytest
+import torch
+
+from mmstn_runtime.geometry import landmarks_2d
+from mmstn_runtime.grid import GridGenerator, check_theta, split_theta, theta_to_points
+from mmstn_runtime.sampling import bilinear_sample, pixels_to_normalized
+from mmstn_runtime.stn import MorphableSTN, STNOutput
+
+from .conftest import cuda
+
+D64 = torch.float64
+
+
+def make_theta(model, B=2, seed=0, dtype=D64):
+    g = torch.Generator().manual_seed(seed)
+    th = torch.zeros(B, model.n_params, dtype=D64)
+    th[:, 0:3] = (torch.rand(B, 3, generator=g, dtype=D64) - 0.5) * torch.tensor([0.5, 1.0, 0.3], dtype=D64)
+    th[:, 3:5] = 30 + 4 * torch.rand(B, 2, generator=g, dtype=D64)
+    th[:, 5] = math.log(0.3)
+    th[:, 6:] = 0.5 * torch.randn(B, model.n_basis, generator=g, dtype=D64)
+    return th.to(dtype)
+
+
+def position_image(H, W, dtype=D64):
+    """Channel 0 = x, channel 1 = y of each pixel."""
+    y, x = torch.meshgrid(torch.arange(H, dtype=dtype), torch.arange(W, dtype=dtype), indexing="ij")
+    return torch.stack([x, y])[None]
+
+
+class TestGrid:
+    def test_split(self):
+        th = torch.arange(20.0).reshape(2, 10)
+        r, t, ls, a = split_theta(th)
+        assert r.shape == (2, 3) and t.shape == (2, 2) and ls.shape == (2,) and a.shape == (2, 4)
+        assert float(ls[1]) == 15.0 and float(a[0, 0]) == 6.0
+
+    def test_known_frontal(self, model64):
+        """r = 0, log s = 0: x_img = X + t_x, y_img = -Y + t_y."""
+        th = torch.zeros(1, model64.n_params, dtype=D64)
+        th[0, 3:5] = torch.tensor([10.0, 20.0])
+        p, rot = theta_to_points(th, model64.mean, model64.basis)
+        assert p.shape == (1, 32, 32, 2) and rot.shape == (1, 32, 32, 3)
+        assert torch.allclose(p[0, ..., 0], model64.mean[..., 0] + 10)
+        assert torch.allclose(p[0, ..., 1], -model64.mean[..., 1] + 20)
+
+    def test_orientation(self, model64):
+        """Frontal: column 0 is image left, row 0 is image top."""
+        th = torch.zeros(1, model64.n_params, dtype=D64)
+        p, _ = theta_to_points(th, model64.mean, model64.basis)
+        assert float(p[0, 16, 0, 0]) < float(p[0, 16, -1, 0])
+        assert float(p[0, 0, 16, 1]) < float(p[0, -1, 16, 1])
+
+    def test_check_theta(self, model64):
+        with pytest.raises(ValueError, match=r"^theta must be \(B, 10\) = \(B, 6 \+ D\) with D = 4, got \(2, 9\)$"):
+            check_theta(torch.zeros(2, 9), 4)
+        th = torch.zeros(3, 10)
+        th[1, 2] = float("nan")
+        with pytest.raises(ValueError, match=r"^theta contains NaN or inf \(batch items \[1\]\)$"):
+            check_theta(th, 4)
+
+    def test_gradcheck(self, small64):
+        th = make_theta(small64).requires_grad_()
+        gen = GridGenerator(small64)
+        assert torch.autograd.gradcheck(lambda x: gen(x), (th,))
+
+
+class TestSampling:
+    def test_normalise(self):
+        p = torch.tensor([[0.0, 0.0], [9.0, 4.0], [4.5, 2.0]])
+        assert torch.allclose(pixels_to_normalized(p, 5, 10), torch.tensor([[-1.0, -1.0], [1.0, 1.0], [0.0, 0.0]]))
+
+    def test_position_image(self):
+        """Sampling the position image returns the sample positions (align_corners=True)."""
+        img = position_image(20, 30)
+        pts = torch.rand(1, 4, 5, 2, dtype=D64) * torch.tensor([29.0, 19.0], dtype=D64)
+        out = bilinear_sample(img, pts)
+        assert torch.allclose(out.permute(0, 2, 3, 1), pts, atol=1e-12)
+
+    def test_outside_is_zero(self):
+        out = bilinear_sample(torch.ones(1, 1, 4, 4), torch.tensor([[[[-5.0, 1.0]]]]))
+        assert float(out) == 0.0
+
+    def test_exceptions(self):
+        with pytest.raises(ValueError, match=r"^images must be \(B, C, H, W\), got \(3, 4, 4\)$"):
+            bilinear_sample(torch.zeros(3, 4, 4), torch.zeros(1, 2, 2, 2))
+        with pytest.raises(ValueError, match=r"^points must be \(1, H', W', 2\), got \(2, 2, 2, 2\)$"):
+            bilinear_sample(torch.zeros(1, 1, 4, 4), torch.zeros(2, 2, 2, 2))
+
+    def test_gradcheck(self):
+        """Gradient to image and points at non-integer positions."""
+        g = torch.Generator().manual_seed(0)
+        img = torch.rand(2, 2, 6, 7, generator=g, dtype=D64, requires_grad=True)
+        pts = (0.3 + torch.rand(2, 3, 3, 2, generator=g, dtype=D64) * 4.4).requires_grad_()
+        assert torch.autograd.gradcheck(bilinear_sample, (img, pts))
+
+
+class TestMorphableSTN:
+    def test_output(self, model32):
+        stn = MorphableSTN(model32)
+        th = make_theta(model32, 3, dtype=torch.float32)
+        out = stn(torch.rand(3, 3, 64, 64), th)
+        assert isinstance(out, STNOutput)
+        assert out.texture.shape == (3, 3, 32, 32) and out.sampled.shape == (3, 3, 32, 32)
+        assert out.mask.shape == (3, 1, 32, 32) and out.points.shape == (3, 32, 32, 2)
+        assert out.landmarks.shape == (3, 68, 2) and out.theta.shape == (3, 10)
+        assert torch.equal(out.texture, out.sampled * out.mask)
+        assert set(out.mask.unique().tolist()) <= {0.0, 1.0}
+
+    def test_convention(self, model64):
+        """Sampling a position-encoding image returns the projected vertex positions (1e-3 px)."""
+        stn = MorphableSTN(model64, visibility="none")
+        th = make_theta(model64, 2)
+        out = stn(position_image(64, 64).expand(2, 2, 64, 64), th)
+        p, _ = theta_to_points(th, model64.mean, model64.basis)
+        inside = ((p >= 0) & (p <= 63)).all(-1)
+        assert bool(inside.all())
+        assert (out.sampled.permute(0, 2, 3, 1) - p).abs().max() < 1e-3
+        assert torch.allclose(out.landmarks, landmarks_2d(p, model64.landmarks("ibug68")[0]))
+
+    def test_with_localiser(self, model32):
+        from mmstn_runtime.localiser import Localiser
+        loc = Localiser.for_model(model32, input_size=48)
+        stn = MorphableSTN(model32, loc)
+        out = stn(torch.rand(2, 3, 48, 48))
+        assert out.theta.shape == (2, 10)
+        assert torch.allclose(out.theta[:, 3:5], torch.tensor([23.5, 23.5]), atol=0.5)
+
+    def test_exceptions(self, model32):
+        stn = MorphableSTN(model32)
+        th = torch.zeros(1, 10)
+        with pytest.raises(ValueError, match=r"^images must be \(B, C, H, W\), got \(3, 8, 8\)$"):
+            stn(torch.zeros(3, 8, 8), th)
+        with pytest.raises(ValueError, match=r"^images must be a float tensor, got torch.uint8$"):
+            stn(torch.zeros(1, 3, 8, 8, dtype=torch.uint8), th)
+        with pytest.raises(ValueError, match=r"^theta must be \(B, 10\) = \(B, 6 \+ D\) with D = 4, got \(1, 7\)$"):
+            stn(torch.zeros(1, 3, 8, 8), torch.zeros(1, 7))
+        with pytest.raises(ValueError, match=r"^theta contains NaN or inf \(batch items \[0\]\)$"):
+            stn(torch.zeros(1, 3, 8, 8), torch.full((1, 10), float("nan")))
+        with pytest.raises(ValueError, match=r"^theta must be \(2, 10\), got \(1, 10\)$"):
+            stn(torch.zeros(2, 3, 8, 8), th)
+        with pytest.raises(ValueError, match="has no localiser"):
+            stn(torch.zeros(1, 3, 8, 8))
+        with pytest.raises(ValueError, match=r"^visibility must be one of normals, zbuffer, none, got 'x'$"):
+            MorphableSTN(model32, visibility="x")
+
+    @pytest.mark.parametrize("visibility", ["normals", "zbuffer"])
+    def test_gradcheck(self, small64, visibility):
+        """The whole STN (grid generator + sampler + mask) in float64."""
+        stn = MorphableSTN(small64, visibility=visibility)
+        g = torch.Generator().manual_seed(1)
+        img = torch.rand(2, 2, 12, 12, generator=g, dtype=D64, requires_grad=True)
+        th = torch.zeros(2, small64.n_params, dtype=D64)
+        th[:, 0:3] = torch.tensor([[0.1, 0.2, 0.05], [-0.1, -0.3, 0.0]])
+        th[:, 3:5] = 5.3
+        th[:, 5] = math.log(0.05)
+        th[:, 6:] = torch.tensor([[0.2, -0.1], [0.5, 0.3]])
+        th.requires_grad_()
+        assert torch.autograd.gradcheck(lambda i, t: stn(i, t).texture, (img, th))
+
+    @cuda
+    def test_cuda(self, model_path):
+        from mmstn_runtime.model import GeometryImageModel
+        m = GeometryImageModel.from_file(model_path, device="cuda")
+        out = MorphableSTN(m, visibility="zbuffer")(torch.rand(2, 3, 64, 64, device="cuda"),
+                                                     make_theta(m, 2, dtype=torch.float32).cuda())
+        assert out.texture.is_cuda

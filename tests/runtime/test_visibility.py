@@ -1,0 +1,121 @@
+import math
+
+import pytest
+import torch
+
+from mmstn_runtime.geometry import axis_angle_to_matrix, rotate, vertex_normals
+from mmstn_runtime.visibility import (normals_visibility, visibility_disagreement, visibility_mask,
+                                      yaw_pitch_to_axis_angle, zbuffer_visibility)
+
+D64 = torch.float64
+
+
+def rotated_mean(model, yaw_deg, pitch_deg=0.0):
+    r = yaw_pitch_to_axis_angle(torch.tensor([math.radians(yaw_deg)], dtype=D64),
+                                torch.tensor([math.radians(pitch_deg)], dtype=D64))
+    return rotate(model.mean[None], axis_angle_to_matrix(r))
+
+
+def brute_force_occluded(pts, faces, margin, offset=(0.0, 0.0)):
+    """A vertex is occluded if a front-facing triangle not touching it covers its (x, y) +
+    offset at a depth more than `margin` mm in front of it (O(N F) reference)."""
+    v = pts.reshape(-1, 3)
+    f = faces
+    a, b, c = v[f[:, 0], :2], v[f[:, 1], :2], v[f[:, 2], :2]
+
+    def cross(u, w):
+        return u[..., 0] * w[..., 1] - u[..., 1] * w[..., 0]
+
+    d = cross(b - a, c - a)  # (F,)
+    front = d > 0
+    p = v[:, None, :2] + torch.tensor(offset, dtype=v.dtype)  # (N, 1, 2)
+    wb = cross(p - a, c - a) / d
+    wc = cross(b - a, p - a) / d
+    wa = 1 - wb - wc  # (N, F)
+    own = (f[None] == torch.arange(len(v))[:, None, None]).any(-1)  # (N, F)
+    inside = front & (wa >= 0) & (wb >= 0) & (wc >= 0) & ~own
+    z = wa * v[f[:, 0], 2] + wb * v[f[:, 1], 2] + wc * v[f[:, 2], 2]
+    out = (inside & (z > v[:, None, 2] + margin)).any(1)
+    return out.reshape(pts.shape[1:3])
+
+
+class TestNormals:
+    def test_frontal_all_visible(self, model64):
+        assert bool(normals_visibility(model64.mean[None], model64.faces).all())
+
+    def test_turned_away_invisible(self, model64):
+        """Turned by pi about y, every normal points away from the camera."""
+        pts = rotate(model64.mean[None], axis_angle_to_matrix(torch.tensor([[0.0, math.pi, 0.0]], dtype=D64)))
+        assert not bool(normals_visibility(pts, model64.faces).any())
+
+    def test_matches_normal_z(self, model64):
+        pts = rotated_mean(model64, 60)
+        n = vertex_normals(pts, model64.faces)
+        assert torch.equal(normals_visibility(pts, model64.faces), n[..., 2] > 0)
+        # yaw +60 turns +z towards +x: the face looks to image right, its +x side turns away
+        vis = normals_visibility(pts, model64.faces)[0]
+        assert vis[:, :3].float().mean() > vis[:, -3:].float().mean()
+
+    def test_no_gradient(self, model64):
+        pts = model64.mean[None].clone().requires_grad_()
+        assert not visibility_mask(pts, model64.faces).requires_grad
+
+    def test_exception(self, model64):
+        with pytest.raises(ValueError, match=r"^rotated must be \(B, H, W, 3\), got \(32, 32, 3\)$"):
+            normals_visibility(model64.mean, model64.faces)
+
+
+class TestZBuffer:
+    def test_frontal_all_visible(self, model64):
+        assert bool(zbuffer_visibility(model64.mean[None], model64.faces).all())
+
+    def test_subset_of_normals(self, model64):
+        pts = rotated_mean(model64, 50, 20)
+        assert not bool((zbuffer_visibility(pts, model64.faces) & ~normals_visibility(pts, model64.faces)).any())
+
+    @pytest.mark.parametrize("yaw, pitch", [(60.0, 0.0), (-70.0, 20.0), (45.0, -25.0)])
+    def test_vs_brute_force(self, tmp_path_factory, yaw, pitch):
+        """Occlusion found by the z-buffer agrees with an O(N F) ray test, beyond the slack
+        (at most (ZBUFFER_TOLERANCE_CELLS + 0.75 ZBUFFER_SLOPE_CAP) cells)."""
+        from mmstn_runtime import tolerances as tol
+        from mmstn_runtime.model import GeometryImageModel
+
+        from .fixture_model import write_fixture_model
+        m = GeometryImageModel.from_file(
+            write_fixture_model(tmp_path_factory.mktemp("z") / "m.h5", 40, 40, 1), dtype=D64)
+        pts = rotated_mean(m, yaw, pitch)
+        cell = 140.0 / 39
+        slack = (tol.ZBUFFER_TOLERANCE_CELLS + 0.75 * tol.ZBUFFER_SLOPE_CAP) * cell
+        nv = normals_visibility(pts, m.faces)[0]
+        zv = zbuffer_visibility(pts, m.faces)[0]
+        # deep behind a surface, and well inside its outline (one cell in every direction)
+        clearly = nv.clone()
+        for off in [(0, 0), (cell, 0), (-cell, 0), (0, cell), (0, -cell)]:
+            clearly &= brute_force_occluded(pts, m.faces, slack + 0.5, off)
+        not_at_all = ~brute_force_occluded(pts, m.faces, margin=0.0) & nv
+        assert bool(clearly.any()) or yaw == 45.0
+        assert not bool((zv & clearly).any()), "a clearly occluded vertex was marked visible"
+        frac_false = float((~zv & not_at_all).sum()) / float(not_at_all.sum())
+        assert frac_false < 0.02  # errs towards 'occluded' near silhouettes (docs/runtime.md)
+
+    def test_nose_occludes_cheek(self, model64):
+        """At yaw +60 the nose (centre) hides vertices on the subject's left of it (+x, columns > 16)."""
+        pts = rotated_mean(model64, 60)
+        occluded = normals_visibility(pts, model64.faces)[0] & ~zbuffer_visibility(pts, model64.faces)[0]
+        cols = torch.nonzero(occluded)[:, 1]
+        assert len(cols) > 0 and bool((cols > 16).all())
+
+    def test_mask_modes(self, model64):
+        pts = rotated_mean(model64, 60)
+        mn = visibility_mask(pts, model64.faces, model64.valid, "normals")
+        mz = visibility_mask(pts, model64.faces, model64.valid, "zbuffer")
+        assert mn.shape == (1, 1, 32, 32) and mn.dtype == D64
+        assert float(mz.sum()) < float(mn.sum())
+        with pytest.raises(ValueError, match=r"^visibility must be one of normals, zbuffer, none, got 'x'$"):
+            visibility_mask(pts, model64.faces, mode="x")
+
+
+def test_disagreement(model32):
+    d = visibility_disagreement(model32, n_poses=8, seed=0)
+    assert set(d) >= {"mislabelled", "disagreement", "n_poses"}
+    assert 0.0 <= d["mislabelled"] < 0.5 and len(d["mislabelled_per_pose"]) == 8
