@@ -52,8 +52,13 @@ model: $(MODEL)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
+FACES ?= ../shared/data/faces
+DEMO_PHOTOS := image_0010.png einstein.jpg breakingbad.jpg takeo.ppm
+
+# preview PNGs of the model, then `mmstn fit` on the four photos as one batch
 demo: $(MODEL)
 	$(VENV)/bin/mmstn-assets preview $(MODEL) -o $(BUILD)/preview
+	$(VENV)/bin/mmstn fit $(MODEL) $(foreach p,$(DEMO_PHOTOS),--image $(FACES)/$(p) --landmarks $(FACES)/$(basename $(p)).pts) --out $(BUILD)/demo
 
 bench: $(STAMP)
 	$(PY) bench/bench_assets.py
