@@ -20,7 +20,6 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from . import tolerances
-from .errors import AssetError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -247,8 +246,3 @@ def symmetrise(vertices: np.ndarray, mirror: np.ndarray) -> np.ndarray:
     fixed = mirror == np.arange(len(mirror))
     symmetric[fixed, 0] = 0.0
     return symmetric
-
-
-def require_symmetric_disk_split(mirror: np.ndarray, path_vertices: np.ndarray) -> None:
-    if not (mirror[path_vertices] == path_vertices).all():
-        raise AssetError("symmetry: the midline path leaves the mirror-fixed vertices")

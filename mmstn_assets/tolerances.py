@@ -5,8 +5,6 @@ Units: mm for 3D distances, unit-square uv for embedding distances.
 
 #: a grid point further than this from every uv triangle counts as not covered (uv units)
 UV_COVERAGE = 1e-9
-#: points whose |x| is below this lie on the mirror plane after centring (mm)
-MIRROR_PLANE_MM = 1e-6
 #: a mirror candidate further than this from the reflected vertex is rejected as a seed (mm);
 #: relative to the mean edge length
 MIRROR_SEED_EDGE_FRACTION = 0.5
