@@ -10,14 +10,22 @@ N_ID   ?= 5
 N_EXP  ?= 5
 MESH   ?=
 BASIS  ?=
+# Basel Face Model sources: BFM=01_MorphableModel.mat (bfm2009) or model2017-1_*.h5 (bfm2017),
+# EXP=Model_Expression.mat or Exp_Pca.bin (bfm2009 only), UV=paper (the paper's BFM_UV.mat) or a file
+BFM    ?=
+EXP    ?=
+EXP_SCALE ?=
+UV     ?=
 BUILD  := build
 EMBEDDING := $(BUILD)/embedding-$(SOURCE).h5
 MODEL  := $(BUILD)/model.h5
 
 ASSET_CODE := $(wildcard mmstn_assets/*.py mmstn_assets/sources/*.py data_recipes/*.py data_recipes/*.toml)
-SOURCE_ARGS := --source $(SOURCE) $(if $(MESH),--mesh $(MESH)) $(if $(BASIS),--basis $(BASIS))
+SOURCE_ARGS := --source $(SOURCE) $(if $(MESH),--mesh $(MESH)) $(if $(BASIS),--basis $(BASIS)) \
+	$(if $(BFM),--bfm $(BFM)) $(if $(EXP),--expressions $(EXP)) $(if $(EXP_SCALE),--expression-scale $(EXP_SCALE)) $(if $(UV),--uv $(UV))
+SOURCE_FILES := $(MESH) $(BASIS) $(BFM) $(EXP) $(filter-out paper,$(UV))
 # parameter stamps: changing a variable rebuilds exactly the stages it affects
-FLATTEN_PARAMS := $(BUILD)/.flatten-$(SOURCE)-$(N_ID)-$(N_EXP)-$(notdir $(MESH))-$(notdir $(BASIS))
+FLATTEN_PARAMS := $(BUILD)/.flatten-$(SOURCE)-$(N_ID)-$(N_EXP)-$(notdir $(MESH))-$(notdir $(BASIS))-$(notdir $(BFM))-$(notdir $(EXP))-$(EXP_SCALE)-$(notdir $(UV))
 REMESH_PARAMS  := $(BUILD)/.remesh-$(SIZE)
 
 .PHONY: venv model test demo bench lint clean
@@ -38,7 +46,7 @@ $(BUILD)/.flatten-% $(BUILD)/.remesh-%:
 	@rm -f $(BUILD)/$(firstword $(subst -, ,$(notdir $@)))-*
 	@touch $@
 
-$(EMBEDDING): $(STAMP) $(ASSET_CODE) $(FLATTEN_PARAMS) $(MESH) $(BASIS)
+$(EMBEDDING): $(STAMP) $(ASSET_CODE) $(FLATTEN_PARAMS) $(SOURCE_FILES)
 	@mkdir -p $(BUILD)
 	$(VENV)/bin/mmstn-assets flatten $(SOURCE_ARGS) --n-identity $(N_ID) --n-expression $(N_EXP) -o $@
 

@@ -19,10 +19,16 @@ _PATH_IN = click.Path(dir_okay=False, path_type=Path)
 
 def _source_options(command):
     options = [
-        click.option("--source", type=click.Choice(["sfm", "generic"]), default="sfm", show_default=True, help="Source model format."),
+        click.option("--source", type=click.Choice(["sfm", "generic", "bfm2009", "bfm2017"]), default="sfm", show_default=True, help="Source model format."),
         click.option("--folder", type=click.Path(file_okay=False, path_type=Path), help="SFM folder (default: the sfm data recipe)."),
         click.option("--mesh", type=_PATH_IN, help="Generic source: mean mesh (OBJ/PLY/OFF/STL, mm)."),
         click.option("--basis", type=_PATH_IN, help="Generic source: basis .npz (see docs/model-format.md)."),
+        click.option("--bfm", type=_PATH_IN, help="bfm2009: 01_MorphableModel.mat; bfm2017: model2017-1_*.h5 (default: the data recipe)."),
+        click.option("--expressions", type=_PATH_IN, help="bfm2009: Model_Expression.mat (3DDFA) or Exp_Pca.bin (Deep3DFaceRecon, std_exp.txt beside it)."),
+        click.option("--expression-format", type=click.Choice(["3ddfa", "deep3dface"]), help="Format of --expressions (default: from its suffix)."),
+        click.option("--expression-scale", type=click.Choice(["as-is", "sigma"]), help="Expression columns as stored (3DDFA default, as the original) or times their standard deviation (Deep3DFaceRecon default)."),
+        click.option("--expression-map", type=_PATH_IN, help="bfm2009: map_tddfa_to_basel.mat (default: the 3dmmasstn recipe's)."),
+        click.option("--uv", "uv", metavar="FILE|paper", help="Use this embedding instead of computing one: 'paper' (BFM_UV.mat), a .mat with UV, or a .npy (u, v)."),
         click.option("--n-identity", type=click.IntRange(0), default=5, show_default=True, help="Identity components kept."),
         click.option("--n-expression", type=click.IntRange(0), default=5, show_default=True, help="Expression components kept."),
         click.option("--quiet", is_flag=True, help="No progress bar."),
@@ -32,8 +38,19 @@ def _source_options(command):
     return command
 
 
-def _source_kwargs(source, folder, mesh, basis) -> dict:
-    return {"folder": folder} if source == "sfm" else {"mesh": mesh, "basis": basis}
+_READER_OPTIONS = {
+    "sfm": ("folder",),
+    "generic": ("mesh", "basis"),
+    "bfm2009": ("bfm", "expressions", "expression_format", "expression_scale", "expression_map"),
+    "bfm2017": ("bfm", "expressions"),
+}
+
+
+def _source_kwargs(options: dict) -> dict:
+    """The reader's keyword arguments, plus ``uv``, from the parsed source options."""
+    kwargs = {key: options[key] for key in _READER_OPTIONS[options["source"]]}
+    kwargs["uv"] = options["uv"]
+    return kwargs
 
 
 class _Errors:
@@ -80,16 +97,17 @@ def fetch(recipe, dest):
 @main.command()
 @_source_options
 @click.option("-o", "--out", type=_PATH_OUT, required=True, help="Embedding file to write (.h5).")
-def flatten(source, folder, mesh, basis, n_identity, n_expression, quiet, out):
+def flatten(out, **options):
     """Source model -> merged, hole-closed, centred model and its symmetric embedding.
 
     \b
     Example:
       mmstn-assets flatten --source sfm -o build/embedding-sfm.h5
       mmstn-assets flatten --source generic --mesh mean.ply --basis basis.npz -o emb.h5
+      mmstn-assets flatten --source bfm2009 --bfm 01_MorphableModel.mat --uv paper -o emb.h5
     """
     with _Errors():
-        prepared = pipeline.run_prepare(source, n_identity, n_expression, not quiet, **_source_kwargs(source, folder, mesh, basis))
+        prepared = pipeline.run_prepare(options["source"], options["n_identity"], options["n_expression"], not options["quiet"], **_source_kwargs(options))
         stage_file.write_prepared(out, prepared)
     report = prepared.report
     click.echo(f"wrote {out}: {len(prepared.vertices)} vertices, {prepared.basis.shape[0]} components, "
@@ -117,18 +135,67 @@ def remesh(embedding, size, out):
 @_source_options
 @click.option("--size", type=click.IntRange(pipeline.MIN_SIZE, pipeline.MAX_SIZE), default=224, show_default=True, help="Grid height = width.")
 @click.option("-o", "--out", type=_PATH_OUT, required=True, help="Model file to write (.h5).")
-def build(source, folder, mesh, basis, n_identity, n_expression, quiet, size, out):
+def build(size, out, **options):
     """All stages: source -> model file.
 
     \b
     Example:
       mmstn-assets build --source sfm --size 224 -o build/model.h5
+      mmstn-assets build --source bfm2009 --bfm 01_MorphableModel.mat --expressions Model_Expression.mat --uv paper -o model.h5
+      mmstn-assets build --source bfm2017 --bfm model2017-1_bfm_nomouth.h5 -o model.h5
     """
     with _Errors():
         start = time.perf_counter()
-        image, timings = pipeline.build(source, out, size, n_identity, n_expression, not quiet, **_source_kwargs(source, folder, mesh, basis))
+        image, timings = pipeline.build(options["source"], out, size, options["n_identity"], options["n_expression"], not options["quiet"], **_source_kwargs(options))
     stages = ", ".join(f"{k} {v:.2f} s" for k, v in timings.items())
     click.echo(f"wrote {out} in {time.perf_counter() - start:.2f} s ({stages})")
+
+
+@main.command("import-matlab")
+@click.argument("model_mat", type=_PATH_IN)
+@click.option("-o", "--out", type=_PATH_OUT, required=True, help="Model file to write (.h5).")
+@click.option("--landmarks", "landmark_files", multiple=True, metavar="NAME=FILE.anl",
+              help="Landmark set as 1-based grid vertex indices (repeatable), e.g. aflw21=Landmarks21_112.anl.")
+@click.option("--n-expression", type=click.IntRange(0), default=0, show_default=True, help="How many of the last shapePC columns are expressions (the paper's model: 5).")
+def import_matlab(model_mat, out, landmark_files, n_expression):
+    """The original code's model.mat (resampleModel.m) -> model file (schema v1).
+
+    \b
+    Example:
+      mmstn-assets import-matlab model.mat -o model.h5 --n-expression 5 --landmarks aflw21=Landmarks21_112.anl
+    """
+    from . import matlab
+
+    landmarks = {}
+    for item in landmark_files:
+        name, sep, file = item.partition("=")
+        if not sep or not name or not file:
+            raise click.BadParameter(f"expected NAME=FILE.anl, got {item!r}", param_hint="--landmarks")
+        landmarks[name] = Path(file)
+    with _Errors():
+        image = matlab.import_model(model_mat, landmarks, n_expression)
+        geometry_image.write_model(out, image)
+    click.echo(f"wrote {out}: {image.height}x{image.width} grid, {image.n_identity} identity + {image.n_expression} expression components, "
+               f"landmark sets: {', '.join(image.landmarks) or 'none'}")
+
+
+@main.command("export-matlab")
+@click.argument("model", type=_PATH_IN)
+@click.option("-o", "--out", type=_PATH_OUT, required=True, help="model.mat to write (MATLAB v5).")
+@click.option("--landmarks-dir", type=click.Path(file_okay=False, path_type=Path), help="Also write each landmark set as an .anl of 1-based grid vertices here.")
+def export_matlab(model, out, landmarks_dir):
+    """Model file -> the original code's model.mat (nverts, shapeMU, shapePC, faces).
+
+    \b
+    Example:
+      mmstn-assets export-matlab build/model.h5 -o model.mat --landmarks-dir build/landmarks
+    """
+    from . import matlab
+
+    with _Errors():
+        written = matlab.export_model(geometry_image.read_model(model), out, landmarks_dir)
+    for path in written:
+        click.echo(str(path))
 
 
 def _summary_lines(path, image, problems) -> list[str]:

@@ -54,7 +54,35 @@ def to_geometry_image(prepared: PreparedModel, height: int, width: int | None = 
     )
 
 
-def run_prepare(source: str, n_identity: int, n_expression: int, show_progress: bool = True, **options) -> PreparedModel:
+def load_uv(spec) -> tuple[np.ndarray, object]:
+    """A precomputed embedding for ``--uv``: ``(uv (N, 2) in our convention, file path)``.
+
+    ``spec``: ``"paper"`` (the 3dmmasstn recipe's ``BFM_UV.mat``), a ``.mat`` with variable
+    ``UV`` in the paper's convention (V = 1 the forehead; converted to v = 1 − V), or a ``.npy``
+    ``(N, 2)`` already in ours (u = 0 the subject's right, v = 0 the forehead).
+    """
+    from pathlib import Path
+
+    from . import matlab
+    from .linear_model import require_file
+
+    if str(spec) == "paper":
+        from data_recipes import fetch
+
+        spec = fetch("3dmmasstn", progress=False)["BFM_UV.mat"]
+    path = require_file(Path(spec))
+    if path.suffix.lower() == ".mat":
+        return matlab.read_paper_uv(path), path
+    if path.suffix.lower() == ".npy":
+        try:
+            return np.load(path, allow_pickle=False), path
+        except ValueError as err:
+            raise AssetError(f"cannot read .npy embedding ({err})", path) from None
+    raise AssetError("--uv expects 'paper', a .mat (variable UV, the paper's convention) or a .npy (u, v) file", path)
+
+
+def run_prepare(source: str, n_identity: int, n_expression: int, show_progress: bool = True, uv=None, **options) -> PreparedModel:
+    """Read and prepare a source; ``uv``: optional precomputed embedding (see ``load_uv``)."""
     steps = ["read", "merge", "topology", "symmetry", "close holes", "flatten"]
     with tqdm(total=len(steps), desc="flatten", unit="step", disable=not show_progress, leave=False) as bar:
         def advance(name):
@@ -63,15 +91,24 @@ def run_prepare(source: str, n_identity: int, n_expression: int, show_progress: 
 
         advance("read")
         model = read_source(source, **options)
-        prepared = prepare(model, n_identity, n_expression, progress=advance)
+        given = None
+        if uv is not None:
+            from .linear_model import input_record
+
+            given, uv_path = load_uv(uv)
+            if given.shape != (model.n_vertices, 2):
+                raise AssetError(f"--uv: the embedding is {given.shape}, the {source} mesh has {model.n_vertices} vertices", uv_path)
+            model.inputs.append(input_record(uv_path))
+            model.parameters["uv_file"] = uv_path.name
+        prepared = prepare(model, n_identity, n_expression, progress=advance, uv=given)
     return prepared
 
 
-def build(source: str, out, size: int = 224, n_identity: int = 5, n_expression: int = 5, show_progress: bool = True, **options) -> tuple[GeometryImage, dict]:
+def build(source: str, out, size: int = 224, n_identity: int = 5, n_expression: int = 5, show_progress: bool = True, uv=None, **options) -> tuple[GeometryImage, dict]:
     """All stages; writes ``out`` atomically and returns the image and per-stage seconds."""
     timings = {}
     start = time.perf_counter()
-    prepared = run_prepare(source, n_identity, n_expression, show_progress, **options)
+    prepared = run_prepare(source, n_identity, n_expression, show_progress, uv=uv, **options)
     timings["flatten"] = time.perf_counter() - start
     start = time.perf_counter()
     image = to_geometry_image(prepared, size)

@@ -65,20 +65,45 @@ def _landmark_sets(model: LinearFaceModel, uv: np.ndarray) -> dict[str, Prepared
     return sets
 
 
-def prepare(model: LinearFaceModel, n_identity: int = 5, n_expression: int = 5, progress=None, mirror_mode: str = "surface") -> PreparedModel:
+def prepare(model: LinearFaceModel, n_identity: int = 5, n_expression: int = 5, progress=None, mirror_mode: str = "surface",
+            uv: np.ndarray | None = None) -> PreparedModel:
     """Merge, close holes, extend, centre, find the mirror map and flatten (see ``_prepare``).
 
-    A failed step's error names the source's first input file (the mesh or the model file).
+    ``uv``: optional ``(N, 2)`` embedding of the source vertices (our convention: u = 0 the
+    subject's right, v = 0 the forehead) used instead of computing one; vertices added by hole
+    closing get theirs by Laplace extension of ``uv``. A failed step's error names the source's
+    first input file (the mesh or the model file).
     """
     try:
-        return _prepare(model, n_identity, n_expression, progress, mirror_mode)
+        return _prepare(model, n_identity, n_expression, progress, mirror_mode, uv)
     except AssetError as err:
         if err.path is not None or not model.inputs:
             raise
         raise AssetError(str(err), model.inputs[0]["path"]) from None
 
 
-def _prepare(model: LinearFaceModel, n_identity: int, n_expression: int, progress, mirror_mode: str) -> PreparedModel:
+def given_embedding(uv: np.ndarray, faces: np.ndarray) -> flatten.Embedding:
+    """An ``Embedding`` record for a precomputed ``uv (N, 2)``: midline u = 0.5, flips counted as libigl does."""
+    import igl
+
+    upright = np.column_stack([uv[:, 0], 1.0 - uv[:, 1]])  # y-up frame: +z faces are counter-clockwise
+    flipped = int(len(igl.flipped_triangles(upright, np.asarray(faces, dtype=np.int64))))
+    midline = np.flatnonzero(np.abs(uv[:, 0] - 0.5) < 1e-12)
+    right = uv[faces].mean(axis=1)[:, 0] < 0.5
+    return flatten.Embedding(uv=uv, midline=midline, right_face=right, weights="given", flipped=flipped,
+                             flipped_cotangent=flipped, mirrored=False, mode="given embedding (--uv)")
+
+
+def _check_uv(uv, n: int) -> np.ndarray:
+    uv = np.asarray(uv, dtype=np.float64)
+    if uv.shape != (n, 2):
+        raise AssetError(f"--uv: the embedding must be ({n}, 2) for the {n}-vertex source mesh, got {uv.shape}")
+    if not np.isfinite(uv).all() or uv.min() < -1e-9 or uv.max() > 1 + 1e-9:
+        raise AssetError("--uv: the embedding must be finite and lie in the unit square")
+    return np.clip(uv, 0.0, 1.0)
+
+
+def _prepare(model: LinearFaceModel, n_identity: int, n_expression: int, progress, mirror_mode: str, given_uv=None) -> PreparedModel:
     """Merge, close holes, extend, centre, find the mirror map and flatten.
 
     Args:
@@ -114,7 +139,12 @@ def _prepare(model: LinearFaceModel, n_identity: int, n_expression: int, progres
         _, mirror = cKDTree(vertices).query(vertices * np.array([-1.0, 1.0, 1.0]))
         geometry = vertices
     step("flatten")
-    embedding = flatten.symmetric_embedding(geometry, closed.faces, mirror, symmetric, surface=vertices, mode=mirror_mode, synthetic=~known)
+    if given_uv is None:
+        embedding = flatten.symmetric_embedding(geometry, closed.faces, mirror, symmetric, surface=vertices, mode=mirror_mode, synthetic=~known)
+    else:
+        full_uv = np.zeros((n, 2))
+        full_uv[: model.n_vertices] = _check_uv(given_uv, model.n_vertices)
+        embedding = given_embedding(topology.laplace_extend(laplacian, known, full_uv), closed.faces)
     landmarks = _landmark_sets(model, embedding.uv)
     mirror_gap = np.linalg.norm(vertices[: model.n_vertices] * [-1, 1, 1] - vertices[mirror[: model.n_vertices]], axis=1)
     report = {
@@ -133,7 +163,8 @@ def _prepare(model: LinearFaceModel, n_identity: int, n_expression: int, progres
         "source": model.source,
         "inputs": model.inputs,
         "parameters": {**model.parameters, "n_identity": n_identity, "n_expression": n_expression,
-                       "hole_fill": "concentric rings + fan, uniform-Laplacian extension"},
+                       "hole_fill": "concentric rings + fan, uniform-Laplacian extension",
+                       **({"uv": "given"} if given_uv is not None else {})},
         "centring": {**move.as_dict(), "mirror_plane_normal": plane.normal.tolist(), "mirror_plane_offset_mm": plane.offset},
     }
     return PreparedModel(

@@ -199,7 +199,8 @@ def write_v73_mat(path: Path, arrays: dict) -> Path:
             f.create_dataset(name, data=value.T)
             f[name].attrs["MATLAB_class"] = np.bytes_("double" if value.dtype.kind == "f" else "int32")
     with open(path, "r+b") as handle:
-        handle.write(b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: Mon Jan  1 00:00:00 2024 HDF5 schema 1.00 .".ljust(116))
+        text = b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: Mon Jan  1 00:00:00 2024 HDF5 schema 1.00 ."
+        handle.write(text.ljust(116) + b"\x00" * 8 + b"\x00\x02IM")  # subsystem offset, version 0x0200, endian
     return path
 
 

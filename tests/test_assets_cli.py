@@ -12,7 +12,7 @@ from click.testing import CliRunner
 from mmstn_assets.cli import main
 from tests.conftest import SFM_DIR, needs_sfm, symmetric_disk
 
-COMMANDS = ["fetch", "flatten", "remesh", "build", "inspect", "preview"]
+COMMANDS = ["fetch", "flatten", "remesh", "build", "inspect", "preview", "import-matlab", "export-matlab"]
 
 
 def run(*args):
