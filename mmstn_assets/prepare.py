@@ -121,6 +121,7 @@ def _prepare(model: LinearFaceModel, n_identity: int, n_expression: int, progres
     move = symmetry.centring(model.vertices, plane)
     step("close holes")
     closed = topology.close_holes(model.faces, model.n_vertices, mirror if symmetric else None)
+    closed.faces, ears_flipped = topology.flip_ears(closed.faces)
     n = closed.n_vertices
     known = np.arange(n) < model.n_vertices
     fields = np.zeros((n, 3 * (1 + len(basis))))
@@ -154,6 +155,7 @@ def _prepare(model: LinearFaceModel, n_identity: int, n_expression: int, progres
         "flipped_triangles": embedding.flipped,
         "flipped_triangles_cotangent": embedding.flipped_cotangent,
         "holes_closed": closed.holes,
+        "ears_flipped": ears_flipped,
         "new_vertices": n - model.n_vertices,
         "midline_vertices": int(len(embedding.midline)),
         "source_mirror_gap_mm": {"median": float(np.median(mirror_gap)), "p95": float(np.percentile(mirror_gap, 95))},

@@ -107,10 +107,9 @@ def _propagate(mirror: np.ndarray, adjacency: sp.csr_matrix, reflected: np.ndarr
 
 def _unsettle(mirror: np.ndarray, faces: np.ndarray, adjacency: sp.csr_matrix) -> np.ndarray:
     """Forget the mirror of vertices in faces that do not map onto faces, with their 1-rings."""
-    keys = {tuple(row) for row in np.sort(faces, axis=1).tolist()}
     safe = np.where(mirror >= 0, mirror, 0)
-    mapped = np.sort(safe[faces], axis=1)
-    bad_face = np.array([tuple(row) not in keys for row in mapped.tolist()]) | (mirror[faces] < 0).any(axis=1)
+    n = len(mirror)
+    bad_face = ~np.isin(_face_keys(safe[faces], n), _face_keys(faces, n)) | (mirror[faces] < 0).any(axis=1)
     bad = np.zeros(len(mirror), dtype=bool)
     bad[faces[bad_face].ravel()] = True
     bad |= np.asarray(adjacency[bad].sum(axis=0)).ravel() > 0
@@ -146,14 +145,18 @@ def _is_involution(mirror: np.ndarray) -> bool:
     return bool((mirror >= 0).all() and (mirror[mirror] == np.arange(len(mirror))).all())
 
 
+def _face_keys(faces: np.ndarray, n: int) -> np.ndarray:
+    """One int64 per triangle, independent of its vertex order (n**3 < 2**63 for n < 2 million)."""
+    ordered = np.sort(np.asarray(faces, dtype=np.int64), axis=1)
+    return (ordered[:, 0] * n + ordered[:, 1]) * n + ordered[:, 2]
+
+
 def is_face_symmetric(faces: np.ndarray, mirror: np.ndarray) -> bool:
     """True when the mirror map sends every triangle onto a triangle of the mesh."""
     if (mirror < 0).any():
         return False
-    keys = np.sort(faces, axis=1)
-    mapped = np.sort(mirror[faces], axis=1)
-    as_set = {tuple(row) for row in keys.tolist()}
-    return all(tuple(row) in as_set for row in mapped.tolist())
+    n = len(mirror)
+    return bool(np.isin(_face_keys(mirror[faces], n), _face_keys(faces, n)).all())
 
 
 def mirror_map(vertices: np.ndarray, faces: np.ndarray, hint: np.ndarray | None = None) -> tuple[np.ndarray, MirrorPlane, bool]:

@@ -177,3 +177,42 @@ def laplace_extend(laplacian: sp.spmatrix, known: np.ndarray, values: np.ndarray
     out = values.copy()
     out[unknown] = solved
     return out
+
+
+def flip_ears(faces: np.ndarray) -> tuple[np.ndarray, int]:
+    """Flip the inner edge of every "ear" (a triangle whose apex is in no other triangle).
+
+    An ear's three vertices are consecutive on the outer boundary, so the square boundary of
+    the flattening puts them on one line unless its apex is a corner: a zero-area uv triangle.
+    Flipping its inner edge (a, c) with the neighbour (a, c, d) gives (a, b, d), (b, c, d).
+    Only flips towards an interior vertex ``d`` are made, so no new ear appears and the loop
+    ends. Mirror ears are flipped alike, so a symmetric mesh stays symmetric. Returns the new faces
+    ``(M, 3)`` and the number of flips.
+    """
+    faces = np.array(faces, dtype=np.int64)
+    flips = 0
+    for _ in range(len(faces)):
+        count = np.bincount(faces.ravel(), minlength=faces.max() + 1)
+        boundary = np.zeros(len(count), dtype=bool)
+        for loop in boundary_loops(faces):
+            boundary[loop] = True
+        is_ear = boundary[faces].all(axis=1)[:, None] & (count[faces] == 1)  # (M, 3) apex flags
+        ears = list(zip(*np.nonzero(is_ear)))
+        done = 0
+        for f, k in ears:
+            b, c, a = faces[f, k], faces[f, (k + 1) % 3], faces[f, (k + 2) % 3]  # ear (a, b, c), apex b
+            # the neighbour holds the directed edge c -> a... or a -> c, depending on orientation
+            for g in np.flatnonzero((faces == a).any(1) & (faces == c).any(1)):
+                if g == f:
+                    continue
+                d = int(np.setdiff1d(faces[g], [a, c])[0])
+                if boundary[d] or ((faces == b).any(1) & (faces == d).any(1)).any():
+                    break  # only flip towards an interior vertex (no new ear, no duplicate edge)
+                faces[f] = (a, b, d)
+                faces[g] = (b, c, d)
+                flips += 1
+                done += 1
+                break
+        if done == 0:
+            break
+    return faces, flips

@@ -175,3 +175,15 @@ def test_mirrored_pair_of_holes_takes_the_geometric_path():
     image = pipeline.to_geometry_image(prepared, 40)
     assert image.quality["flipped_triangles"] == 0 and image.quality["grid_coverage"] == 1.0
     assert image.quality["mirror_error_mm"]["p95"] < 1e-6  # the geometry is exactly symmetric
+
+
+def test_flip_ears_removes_an_ear_on_a_straight_side_and_keeps_orientation():
+    """An ear (apex in one triangle) mid-side would be a zero-area uv triangle; the flip removes it."""
+    vertices = np.array([[0, 0, 0], [2, 0, 0], [2, 2, 0], [0, 2, 0], [1, 1, 0], [1, -0.1, 0]], dtype=float)
+    faces = np.array([[0, 5, 1], [0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+    flipped, count = topology.flip_ears(faces)
+    assert count == 1
+    assert sorted(map(sorted, flipped.tolist())) == sorted(map(sorted, [[0, 5, 4], [5, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]))
+    normals = igl.per_face_normals(vertices, flipped, np.array([0.0, 0.0, 1.0]))
+    assert (normals[:, 2] > 0).all()
+    assert topology.flip_ears(flipped)[1] == 0
