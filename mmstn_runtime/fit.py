@@ -16,11 +16,12 @@ from typing import NamedTuple, Optional, Sequence
 
 import torch
 
-from .geometry import axis_angle_to_matrix, landmarks_2d, matrix_to_axis_angle
+from .geometry import axis_angle_to_matrix, landmark_weights, matrix_to_axis_angle
+from ._threads import intra_op_threads
 from .losses import PAPER_WEIGHTS
 from .tolerances import MIN_LANDMARKS
 
-__all__ = ["FitResult", "fit_landmarks", "procrustes_pose", "project_landmarks"]
+__all__ = ["FitResult", "fit_landmarks", "procrustes_pose", "project_landmarks", "model_landmarks"]
 
 
 class FitResult(NamedTuple):
@@ -114,18 +115,148 @@ def _check_inputs(model, landmarks, confidence, landmark_set):
     return uv, confidence, usable
 
 
+def model_landmarks(model, landmark_set: str, dtype=torch.float64, device="cpu"):
+    """The model interpolated at a landmark set's uv (bilinear, as :func:`landmarks_2d`).
+
+    Only the four grid corners of each landmark are converted to ``dtype`` (the weights are
+    computed in ``dtype`` too), so this is the float64 interpolation of the stored values
+    without converting the whole basis.
+
+    Returns:
+        ``(X0 (L, 3), Xb (D, L, 3))`` mm, in ``dtype`` on ``device``.
+    """
+    uv, _ = model.landmarks(landmark_set)
+    H, W = model.height, model.width
+    index, weight = landmark_weights(uv.detach().to(device, dtype), H, W)  # (L, 4)
+    k = index.reshape(-1).to(model.mean.device)
+    L = index.shape[0]
+    D = model.n_basis
+    both = torch.cat([model.mean.detach().reshape(1, H * W, 3),
+                      model.basis.detach().reshape(D, H * W, 3)], 0)[:, k]  # (D + 1, 4 L, 3)
+    both = both.to(device, dtype).reshape(D + 1, L, 4, 3)
+    out = (both * weight[None, :, :, None]).sum(2)  # (D + 1, L, 3)
+    return out[0], out[1:]
+
+
+class _Problem(NamedTuple):
+    """Landmark problems solved together (N = images x starts)."""
+    X0f: torch.Tensor  # (L * 3,) mean landmarks, flattened
+    Xbf: torch.Tensor  # (D, L * 3) basis at the landmarks, flattened
+    XbT: torch.Tensor  # (D * L, 3)
+    prior: float
+
+
+# Internal parameter order of the LM step: rotation increment (3), log s, alpha (D), t (2);
+# the state is R (N, 3, 3) and v = (log s, alpha, t) (N, 3 + D).
+
+
+def _residuals(pb: _Problem, y, sw, R, v):
+    """Objective, rotated landmarks ``Y (N, L, 3)`` and weighted residuals ``(N, L, 2)``."""
+    N, L = sw.shape
+    D = pb.Xbf.shape[0]
+    X = torch.addmm(pb.X0f, v[:, 1:1 + D], pb.Xbf).view(N, L, 3)
+    Y = X @ R.transpose(1, 2)  # (N, L, 3)
+    s = torch.exp(v[:, 0])
+    sv = torch.stack([s, -s], -1)[:, None]  # (N, 1, 2)
+    p = torch.addcmul(v[:, None, 1 + D:], Y[..., :2], sv)  # (N, L, 2) pixels
+    r = sw[..., None] * (p - y)
+    alpha = v[:, 1:1 + D]
+    cost = r.square().sum((1, 2)) + pb.prior * alpha.square().sum(1)
+    return cost, Y, r
+
+
+def _normal_equations(pb: _Problem, sw, R, v, Y, r, free, prior_diag):
+    """Gauss-Newton system ``A (N, P, P)``, ``g (N, P)`` in the internal parameter order.
+
+    The rotation enters as a left increment R <- exp([d]x) R, so its Jacobian columns are
+    ``-[Y]x``: d(px)/dd = s (0, Y_z, -Y_y), d(py)/dd = s (Y_z, 0, -Y_x).
+    """
+    N, L = sw.shape
+    D = pb.Xbf.shape[0]
+    Yx, Yy, Yz = Y.unbind(-1)
+    zero = torch.zeros_like(Yx)
+    RXb = (pb.XbT @ R.transpose(1, 2)).view(N, D, L, 3)  # (N, D, L, 3)
+    jx = torch.cat([torch.stack([zero, Yz, -Yy, Yx], -1), RXb[..., 0].transpose(1, 2)], -1)
+    jy = torch.cat([torch.stack([Yz, zero, -Yx, -Yy], -1), -RXb[..., 1].transpose(1, 2)], -1)
+    ws = (sw * torch.exp(v[:, :1]))[..., None]  # (N, L, 1)
+    Js = torch.stack([jx, jy], 2) * ws[..., None]  # (N, L, 2, 4 + D)
+    Jt = sw[..., None, None] * torch.eye(2, dtype=Y.dtype, device=Y.device)  # (N, L, 2, 2)
+    J = (torch.cat([Js, Jt], -1) * free).view(N, 2 * L, 6 + D)
+    A = J.transpose(1, 2) @ J + prior_diag  # (N, P, P)
+    g = (J.transpose(1, 2) @ r.view(N, 2 * L, 1))[..., 0]  # (N, P)
+    g[:, 4:4 + D] += pb.prior * v[:, 1:1 + D] * free[4:4 + D]
+    return A, g
+
+
+def _levenberg_marquardt(pb: _Problem, y, sw, R, v, free, n_iter: int, tol: float):
+    """Batched LM; a problem leaves the batch once it has converged.
+
+    Returns ``(R, v, cost, iterations)``.
+    """
+    N = R.shape[0]
+    D = pb.Xbf.shape[0]
+    P = 6 + D
+    dt, dev = R.dtype, R.device
+    eye = torch.eye(P, dtype=dt, device=dev)
+    frozen = torch.diag(1.0 - free)
+    prior_diag = torch.zeros(P, P, dtype=dt, device=dev)
+    prior_diag[4:4 + D, 4:4 + D] = pb.prior * torch.diag(free[4:4 + D])
+    prior_diag = prior_diag + frozen
+    out_R, out_v = R.clone(), v.clone()
+    out_cost = torch.empty(N, dtype=dt, device=dev)
+    idx = torch.arange(N, device=dev)
+    cost, Y, r = _residuals(pb, y, sw, R, v)
+    floor = 1e-24 * cost.clamp_min(1.0)
+    lam = torch.full((N,), 1e-3, dtype=dt, device=dev)
+    it = 0
+    for it in range(1, n_iter + 1):
+        A, g = _normal_equations(pb, sw, R, v, Y, r, free, prior_diag)
+        diag = torch.diagonal(A, dim1=1, dim2=2)
+        scale = diag + 1e-12 * diag.amax(-1, keepdim=True) + 1e-300
+        step = torch.linalg.solve(A + lam[:, None, None] * (scale[:, :, None] * eye),
+                                  -g[..., None])[..., 0]  # (n, P)
+        step = torch.nan_to_num(step) * free
+        R_new = axis_angle_to_matrix(step[:, :3]) @ R
+        v_new = v + step[:, 3:]
+        c_new, Y_new, r_new = _residuals(pb, y, sw, R_new, v_new)
+        better = torch.isfinite(c_new) & (c_new < cost)
+        rel = (cost - c_new) / cost.clamp_min(1e-300)
+        fin = (better & (rel < tol)) | (lam > 1e10) | (cost <= floor)
+        b1 = better[:, None]
+        R = torch.where(b1[..., None], R_new, R)
+        v = torch.where(b1, v_new, v)
+        cost = torch.where(better, c_new, cost)
+        Y = torch.where(b1[..., None], Y_new, Y)
+        r = torch.where(b1[..., None], r_new, r)
+        lam = torch.where(better, lam * 0.2, lam * 10.0).clamp(1e-12, 1e12)
+        if bool(fin.any()):
+            out_R[idx[fin]], out_v[idx[fin]], out_cost[idx[fin]] = R[fin], v[fin], cost[fin]
+            keep = ~fin
+            if not bool(keep.any()):
+                idx = idx[:0]
+                break
+            idx, R, v, cost, Y, r, lam, y, sw, floor = (
+                x[keep] for x in (idx, R, v, cost, Y, r, lam, y, sw, floor))
+    if idx.numel():
+        out_R[idx], out_v[idx], out_cost[idx] = R, v, cost
+    return out_R, out_v, out_cost, it
+
+
 def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Tensor] = None,
                   landmark_set: str = "ibug68", landmark_weight: float = PAPER_WEIGHTS["landmark"],
-                  prior_weight: float = PAPER_WEIGHTS["prior"], n_iter: int = 60,
+                  prior_weight: float = PAPER_WEIGHTS["prior"], n_iter: int = 100,
                   fit_shape: bool = True, yaw_starts_deg: Sequence[float] = (30.0, -30.0),
-                  tol: float = 1e-10) -> FitResult:
+                  tol: float = 1e-6) -> FitResult:
     """Fit theta to 2D landmarks, batched.
 
     Starts: the orthographic Procrustes pose of the mean landmarks, its depth-mirrored twin
     (the orthographic Necker ambiguity: yaw -> -yaw) and the Procrustes pose turned by each
-    of ``yaw_starts_deg`` about the camera's y axis; alpha = 0. Each start is refined by
-    Levenberg-Marquardt (Jacobian by ``torch.func.jacfwd`` + ``vmap``) and the lowest cost
-    kept. Computed in float64; theta is returned in the landmarks' dtype.
+    of ``yaw_starts_deg`` about the camera's y axis; alpha = 0. All starts of all images are
+    refined together by Levenberg-Marquardt (analytic Jacobian; the rotation is updated
+    multiplicatively, R <- exp([d]x) R; Marquardt's diagonal damping) and the lowest cost
+    kept. A problem stops when an accepted step lowers its cost by a relative ``tol`` or less.
+    Computed in float64 on the CPU (the normal equations are (6 + D) x (6 + D)); theta is
+    returned in the landmarks' dtype and device.
 
     Args:
         model: a GeometryImageModel.
@@ -133,10 +264,10 @@ def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Ten
         confidence: ``(B, L)`` >= 0, 0 = missing; None = all ones.
         landmark_set: the model's set the landmarks follow.
         landmark_weight, prior_weight: objective weights (paper: 0.8998 and 0.1).
-        n_iter: LM iterations.
+        n_iter: most LM iterations.
         fit_shape: also fit alpha (else alpha = 0).
         yaw_starts_deg: extra starts.
-        tol: stop when every relative cost decrease is below this.
+        tol: relative cost decrease below which a problem has converged.
 
     Returns:
         :class:`FitResult`.
@@ -145,83 +276,65 @@ def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Ten
         ValueError: NaN in a usable landmark, fewer than 4 usable landmarks, bad shapes.
     """
     uv, confidence, usable = _check_inputs(model, landmarks, confidence, landmark_set)
-    out_dtype, dev = landmarks.dtype, landmarks.device
-    dt = torch.float64
+    with intra_op_threads(1):
+        return _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight,
+                    prior_weight, n_iter, fit_shape, yaw_starts_deg, tol)
+
+
+def _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight, prior_weight,
+         n_iter, fit_shape, yaw_starts_deg, tol) -> FitResult:
+    out_dtype, out_dev = landmarks.dtype, landmarks.device
+    dt, dev = torch.float64, torch.device("cpu")
     B, L, _ = landmarks.shape
     D = model.n_basis
     P = 6 + D
-    mean = model.mean.detach().to(dev, dt)
-    basis = model.basis.detach().to(dev, dt)
-    X0 = landmarks_2d(mean[None], uv.to(dev, dt))[0]  # (L, 3)
-    Xb = landmarks_2d(basis, uv.to(dev, dt)) if D else mean.new_zeros(0, L, 3)  # (D, L, 3)
-    y = torch.where(usable[..., None], landmarks.to(dt), torch.zeros((), dtype=dt, device=dev))
-    w = torch.where(usable, confidence.to(dt), torch.zeros((), dtype=dt, device=dev))
+    X0, Xb = model_landmarks(model, landmark_set, dt, dev)
+    usable_c = usable.to(dev)
+    zero = torch.zeros((), dtype=dt)
+    y = torch.where(usable_c[..., None], landmarks.detach().to(dev, dt), zero)
+    w = torch.where(usable_c, confidence.detach().to(dev, dt), zero)
 
     # ---- starts
     R, t, log_s = procrustes_pose(X0, y, w)
-    flip = torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=dt, device=dev))
+    flip = torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=dt))
     Rs = [R, flip @ R @ flip]
     for deg in yaw_starts_deg:
         a = math.radians(deg)
-        Ry = axis_angle_to_matrix(torch.tensor([[0.0, a, 0.0]], dtype=dt, device=dev))
+        Ry = axis_angle_to_matrix(torch.tensor([[0.0, a, 0.0]], dtype=dt))
         Rs.append(Ry @ R)
     S = len(Rs)
-    r0 = matrix_to_axis_angle(torch.stack(Rs, 1).reshape(B * S, 3, 3))  # (B*S, 3)
-    theta = torch.cat([r0, t.repeat_interleave(S, 0), log_s.repeat_interleave(S, 0)[:, None],
-                       torch.zeros(B * S, D, dtype=dt, device=dev)], -1)  # (B*S, P)
-    yS = y.repeat_interleave(S, 0)
-    wS = w.repeat_interleave(S, 0)
-    free = torch.ones(P, dtype=dt, device=dev)
+
+    # ---- solve, on the landmarks some image uses
+    cols = usable_c.any(0)
+    Lu = int(cols.sum())
+    X0u, Xbu = X0[cols], Xb[:, cols]
+    pb = _Problem(X0u.reshape(-1), Xbu.reshape(D, Lu * 3), Xbu.reshape(D * Lu, 3),
+                  float(prior_weight))
+    free = torch.ones(P, dtype=dt)
     if not fit_shape:
-        free[6:] = 0
-    sqrt_ld, sqrt_pr = math.sqrt(landmark_weight), math.sqrt(prior_weight)
-
-    def residual(th, yy, ww):  # (P,), (L, 2), (L,) -> (2L + D,)
-        p = project_landmarks(th[None], X0, Xb)[0]
-        res = (sqrt_ld * ww.sqrt()[:, None] * (p - yy)).reshape(-1)
-        return torch.cat([res, sqrt_pr * th[6:]])
-
-    res_b = torch.func.vmap(residual)
-    jac_b = torch.func.vmap(torch.func.jacfwd(residual))
-
-    def cost_of(th):
-        return (res_b(th, yS, wS) ** 2).sum(-1)
-
-    cost = cost_of(theta)
-    lam = torch.full((B * S,), 1e-3, dtype=dt, device=dev)
-    eye = torch.eye(P, dtype=dt, device=dev)
-    done = torch.zeros(B * S, dtype=torch.bool, device=dev)
-    for _ in range(n_iter):
-        res = res_b(theta, yS, wS)  # (N, M)
-        J = jac_b(theta, yS, wS) * free  # (N, M, P)
-        A = J.transpose(1, 2) @ J  # (N, P, P)
-        g = (J.transpose(1, 2) @ res[..., None])[..., 0]  # (N, P)
-        diag = torch.diagonal(A, dim1=1, dim2=2)
-        damp = lam[:, None, None] * torch.diag_embed(diag + 1e-9 * diag.amax(-1, keepdim=True))
-        reg = (1 - free) * 1.0  # frozen parameters: identity rows
-        step = -torch.linalg.solve(A + damp + torch.diag(reg), g)
-        step = torch.nan_to_num(step) * free
-        new = theta + step
-        new_cost = cost_of(new)
-        better = torch.isfinite(new_cost) & (new_cost < cost)
-        rel = (cost - new_cost) / cost.clamp_min(1e-300)
-        done = done | (better & (rel < tol)) | (lam > 1e12)
-        theta = torch.where(better[:, None], new, theta)
-        cost = torch.where(better, new_cost, cost)
-        lam = torch.where(better, lam * 0.3, lam * 10).clamp(1e-12, 1e16)
-        if bool(done.all()):
-            break
+        free[4:4 + D] = 0
+    v0 = torch.cat([log_s[:, None], torch.zeros(B, D, dtype=dt), t], 1)  # (B, 3 + D)
+    yS = y[:, cols].repeat_interleave(S, 0)
+    swS = (landmark_weight * w[:, cols]).sqrt().repeat_interleave(S, 0)
+    R, v, cost, _ = _levenberg_marquardt(pb, yS, swS, torch.stack(Rs, 1).reshape(B * S, 3, 3),
+                                         v0.repeat_interleave(S, 0), free, n_iter, tol)
 
     cost = cost.reshape(B, S)
     best = cost.argmin(1)
-    theta = theta.reshape(B, S, P)[torch.arange(B, device=dev), best]  # (B, P)
-    cost = cost[torch.arange(B, device=dev), best]
+    pick = torch.arange(B) * S + best
+    v = v[pick]
+    theta = torch.cat([matrix_to_axis_angle(R[pick]), v[:, 1 + D:], v[:, :1], v[:, 1:1 + D]], -1)
     pred = project_landmarks(theta, X0, Xb)
+    sw = (landmark_weight * w).sqrt()
+    cost = (sw ** 2 * ((pred - y) ** 2).sum(-1)).sum(1) + prior_weight * (theta[:, 6:] ** 2).sum(1)
     err = torch.linalg.vector_norm(pred - y, dim=-1)  # (B, L)
-    n = usable.sum(1).to(dt)
-    err_u = torch.where(usable, err, torch.zeros_like(err))
+    n = usable_c.sum(1).to(dt)
+    err_u = torch.where(usable_c, err, torch.zeros_like(err))
     mean_err = err_u.sum(1) / n
     rmse = ((err_u ** 2).sum(1) / n).sqrt()
-    per_point = torch.where(usable, err, torch.full_like(err, float("nan")))
-    return FitResult(theta.to(out_dtype), mean_err.to(out_dtype), rmse.to(out_dtype),
-                     per_point.to(out_dtype), usable, cost.to(out_dtype))
+    per_point = torch.where(usable_c, err, torch.full_like(err, float("nan")))
+
+    def out(x):
+        return x.to(out_dev, out_dtype)
+
+    return FitResult(out(theta), out(mean_err), out(rmse), out(per_point), usable, out(cost))

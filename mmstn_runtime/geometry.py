@@ -11,6 +11,10 @@ left, +y up, +z towards the camera; the image has x right, y down. The full proj
 """
 from __future__ import annotations
 
+from collections import OrderedDict
+from typing import NamedTuple, Optional, Tuple
+
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -25,7 +29,11 @@ __all__ = [
     "project_orthographic",
     "scale",
     "translate",
+    "GridLayout",
+    "grid_layout",
     "vertex_normals",
+    "vertex_normals_scatter",
+    "vertex_normal_z",
     "landmark_weights",
     "landmarks_2d",
 ]
@@ -148,7 +156,9 @@ def morphable(mean: torch.Tensor, basis: torch.Tensor, alpha: torch.Tensor) -> t
                          f"got {tuple(basis.shape)}")
     if alpha.ndim != 2 or alpha.shape[1] != basis.shape[0]:
         raise ValueError(f"alpha must be (B, {basis.shape[0]}), got {tuple(alpha.shape)}")
-    return mean + torch.einsum("bd,dhwc->bhwc", alpha, basis)
+    D = basis.shape[0]
+    flat = torch.addmm(mean.reshape(1, -1), alpha.to(mean.dtype), basis.reshape(D, -1))  # (B, H*W*3)
+    return flat.reshape(alpha.shape[0], *mean.shape)
 
 
 def rotate(points: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
@@ -218,10 +228,209 @@ def translate(points2d: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     return points2d + t.reshape(B, *([1] * (points2d.ndim - 2)), 2)
 
 
+class GridLayout(NamedTuple):
+    """How ``faces`` triangulate the regular grid: two triangles per cell.
+
+    ``main (H - 1, W - 1)`` bool is True where a cell's diagonal joins (r, c) and
+    (r + 1, c + 1), False where it joins (r, c + 1) and (r + 1, c). ``blocks`` lists column
+    runs ``(c0, c1, is_main)`` of cells with one diagonal direction in every row (empty when
+    the direction also varies along a column).
+    """
+    main: torch.Tensor
+    blocks: Tuple[Tuple[int, int, bool], ...]
+
+
+# triangle as local corner ids (00 -> 0, 01 -> 1, 10 -> 2, 11 -> 3), rotated to start at the
+# smallest id, encoded a * 16 + b * 4 + c; the four triangles our fast normals know, each in
+# the orientation cross(p1 - p0, p2 - p0) of the reference
+_CELL_TRIANGLES = {0 * 16 + 2 * 4 + 3: 0,  # main split, (00, 10, 11)
+                   0 * 16 + 3 * 4 + 1: 1,  # main split, (00, 11, 01)
+                   0 * 16 + 2 * 4 + 1: 2,  # anti split, (00, 10, 01)
+                   1 * 16 + 2 * 4 + 3: 3}  # anti split, (01, 10, 11)
+_LAYOUT_CACHE: "OrderedDict[tuple, Tuple[torch.Tensor, Optional[GridLayout]]]" = OrderedDict()
+
+
+def _detect_layout(faces: np.ndarray, height: int, width: int) -> Optional[GridLayout]:
+    H, W = height, width
+    C = (H - 1) * (W - 1)
+    if faces.shape != (2 * C, 3) or C == 0:
+        return None
+    row, col = faces // W, faces % W  # (F, 3)
+    r0, c0 = row.min(1), col.min(1)
+    dr, dc = row - r0[:, None], col - c0[:, None]
+    if dr.max() > 1 or dc.max() > 1 or c0.max() >= W - 1 or r0.max() >= H - 1:
+        return None
+    local = dr * 2 + dc  # (F, 3)
+    shift = local.argmin(1)
+    idx = (shift[:, None] + np.arange(3)[None]) % 3
+    a, b, c = np.take_along_axis(local, idx, 1).T
+    code = a * 16 + b * 4 + c
+    kind = np.full(len(code), -1)
+    for k, v in _CELL_TRIANGLES.items():
+        kind[code == k] = v
+    if (kind < 0).any():
+        return None
+    cell = r0 * (W - 1) + c0
+    counts = np.bincount(cell * 4 + kind, minlength=4 * C).reshape(C, 4)
+    main = (counts == [1, 1, 0, 0]).all(1)
+    anti = (counts == [0, 0, 1, 1]).all(1)
+    if not (main | anti).all():
+        return None
+    main = main.reshape(H - 1, W - 1)
+    blocks = []
+    if (main == main[:1]).all():
+        m = main[0]
+        start = 0
+        for j in range(1, W):
+            if j == W - 1 or m[j] != m[start]:
+                blocks.append((start, j, bool(m[start])))
+                start = j
+    return GridLayout(torch.from_numpy(main), tuple(blocks))
+
+
+def grid_layout(faces: torch.Tensor, height: int, width: int) -> Optional[GridLayout]:
+    """The two-triangles-per-cell layout of ``faces`` on an H x W grid, or None.
+
+    None where ``faces`` is not exactly two triangles per cell, each a cyclic rotation of
+    (00, 10, 11) + (00, 11, 01) or of (00, 10, 01) + (01, 10, 11) (corners (dr, dc)): the
+    asset pipeline's and the test fixture's layouts. Cached per faces tensor.
+    """
+    key = (faces.data_ptr(), faces._version, tuple(faces.shape), str(faces.device), height, width)
+    hit = _LAYOUT_CACHE.get(key)
+    if hit is not None and hit[0] is faces:
+        return hit[1]
+    layout = _detect_layout(faces.detach().cpu().long().numpy(), height, width)
+    if layout is not None:
+        layout = GridLayout(layout.main.to(faces.device), layout.blocks)
+    _LAYOUT_CACHE[key] = (faces, layout)  # holds faces, so its data_ptr is not reused
+    while len(_LAYOUT_CACHE) > 16:
+        _LAYOUT_CACHE.popitem(last=False)
+    return layout
+
+
+def _cross_z(ax, ay, bx, by):
+    return torch.addcmul(ax * by, ay, bx, value=-1)
+
+
+def _cell_corner_sums(v, h, main: bool, cross):
+    """Per-cell contributions of the two triangles to the cell's four corners.
+
+    ``v`` are the vertical edges p[r + 1, c] - p[r, c] and ``h`` the horizontal edges
+    p[r, c + 1] - p[r, c] of a column block (tuples of components). With vl, vr the left and
+    right vertical edges and ht, hb the top and bottom horizontal edges of a cell, the
+    triangles are (00, 10, 11) = vl x hb and (00, 11, 01) = vr x ht for the main diagonal,
+    (00, 10, 01) = vl x ht and (01, 10, 11) = vr x hb for the other one.
+    """
+    vl = [c[:, :, :-1] for c in v]
+    vr = [c[:, :, 1:] for c in v]
+    ht = [c[:, :-1] for c in h]
+    hb = [c[:, 1:] for c in h]
+    if main:
+        t1, t2 = cross(vl, hb), cross(vr, ht)
+        q = [a + b for a, b in zip(t1, t2)]
+        return q, t1, t2, q  # corners 00, 10, 01, 11
+    t1, t2 = cross(vl, ht), cross(vr, hb)
+    q = [a + b for a, b in zip(t1, t2)]
+    return t1, q, q, t2
+
+
+def _grid_normal_sums(comps, layout: GridLayout, cross, out=None):
+    """Area-weighted (unnormalised) vertex normal components on the regular grid.
+
+    ``comps``: tuple of ``(B, H, W)`` coordinate components; returns the list of the
+    components that ``cross`` produces, each ``(B, H, W)`` (accumulated into ``out``, a list
+    of such tensors, when given: it is zeroed first).
+    """
+    B, H, W = comps[0].shape
+    h = [c[:, :, 1:] - c[:, :, :-1] for c in comps]  # (B, H, W - 1)
+    v = [c[:, 1:] - c[:, :-1] for c in comps]  # (B, H - 1, W)
+    if layout.blocks:
+        runs = layout.blocks
+    else:
+        runs = ((0, W - 1, None),)
+    if out is not None:
+        for o in out:
+            o.zero_()
+    for c0, c1, main in runs:
+        vb = [c[:, :, c0:c1 + 1] for c in v]
+        hb = [c[:, :, c0:c1] for c in h]
+        if out is None:
+            out = [comps[0].new_zeros(B, H, W) for _ in range(cross.n_out)]
+        if main is None:  # the diagonal varies along columns: both splits, then select
+            m = layout.main[None]
+            s1 = _cell_corner_sums(vb, hb, True, cross)
+            s2 = _cell_corner_sums(vb, hb, False, cross)
+            c00, c10, c01, c11 = [[torch.where(m, a, b) for a, b in zip(x1, x2)]
+                                  for x1, x2 in zip(s1, s2)]
+            for k in range(len(out)):
+                out[k][:, :-1, c0:c1] += c00[k]
+                out[k][:, 1:, c0:c1] += c10[k]
+                out[k][:, :-1, c0 + 1:c1 + 1] += c01[k]
+                out[k][:, 1:, c0 + 1:c1 + 1] += c11[k]
+            continue
+        # one diagonal direction: each triangle goes to its lone corner, their sum (the
+        # cell's quad) to the two corners on the diagonal
+        vl = [c[:, :, :-1] for c in vb]
+        vr = [c[:, :, 1:] for c in vb]
+        ht = [c[:, :-1] for c in hb]
+        hbot = [c[:, 1:] for c in hb]
+        if main:  # (00, 10, 11) = vl x hb at corner 10, (00, 11, 01) = vr x ht at corner 01
+            t1, t2 = cross(vl, hbot), cross(vr, ht)
+            lone = ((slice(1, None), slice(c0, c1)), (slice(None, -1), slice(c0 + 1, c1 + 1)))
+            diag = ((slice(None, -1), slice(c0, c1)), (slice(1, None), slice(c0 + 1, c1 + 1)))
+        else:  # (00, 10, 01) = vl x ht at corner 00, (01, 10, 11) = vr x hb at corner 11
+            t1, t2 = cross(vl, ht), cross(vr, hbot)
+            lone = ((slice(None, -1), slice(c0, c1)), (slice(1, None), slice(c0 + 1, c1 + 1)))
+            diag = ((slice(1, None), slice(c0, c1)), (slice(None, -1), slice(c0 + 1, c1 + 1)))
+        for k in range(len(out)):
+            out[k][(slice(None),) + lone[0]] += t1[k]
+            out[k][(slice(None),) + lone[1]] += t2[k]
+            q = t1[k].add_(t2[k])
+            out[k][(slice(None),) + diag[0]] += q
+            out[k][(slice(None),) + diag[1]] += q
+    return out
+
+
+def _cross3(a, b):
+    ax, ay, az = a
+    bx, by, bz = b
+    return [ay * bz - az * by, az * bx - ax * bz, _cross_z(ax, ay, bx, by)]
+
+
+def _cross2(a, b):
+    return [_cross_z(a[0], a[1], b[0], b[1])]
+
+
+_cross3.n_out, _cross2.n_out = 3, 1
+
+
+def vertex_normals_scatter(points: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """:func:`vertex_normals` for any triangle list: face normals summed by ``index_add_``."""
+    B, H, W, _ = points.shape
+    v = points.reshape(B, H * W, 3)
+    f = faces.long()
+    p0, p1, p2 = v[:, f[:, 0]], v[:, f[:, 1]], v[:, f[:, 2]]  # (B, F, 3)
+    fn = torch.linalg.cross(p1 - p0, p2 - p0)  # (B, F, 3), length = 2 * area
+    n = torch.zeros_like(v)
+    for j in range(3):
+        n.index_add_(1, f[:, j], fn)
+    return n.reshape(B, H, W, 3)
+
+
+def _check_grid_points(points: torch.Tensor, faces: torch.Tensor, channels: int) -> None:
+    if points.ndim != 4 or points.shape[-1] != channels:
+        raise ValueError(f"points must be (B, H, W, {channels}), got {tuple(points.shape)}")
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"faces must be (F, 3), got {tuple(faces.shape)}")
+
+
 def vertex_normals(points: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """Area-weighted unit vertex normals of the grid mesh.
 
-    A vertex touched only by degenerate faces gets the zero vector (no exception).
+    A vertex touched only by degenerate faces gets the zero vector (no exception). On the
+    regular two-triangles-per-cell layout (:func:`grid_layout`) the face normals are summed
+    with shifted slices of the grid; any other ``faces`` go through ``index_add_``
+    (:func:`vertex_normals_scatter`). Both give the same normals up to rounding.
 
     Args:
         points: ``(B, H, W, 3)``.
@@ -231,20 +440,43 @@ def vertex_normals(points: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     Returns:
         ``(B, H, W, 3)``.
     """
-    if points.ndim != 4 or points.shape[-1] != 3:
-        raise ValueError(f"points must be (B, H, W, 3), got {tuple(points.shape)}")
+    _check_grid_points(points, faces, 3)
+    B, H, W, _ = points.shape
+    layout = grid_layout(faces, H, W)
+    if layout is None:
+        n = vertex_normals_scatter(points, faces)
+    else:
+        n = torch.stack(_grid_normal_sums(points.unbind(-1), layout, _cross3), -1)
+    return F.normalize(n, dim=-1)  # zero stays zero
+
+
+def vertex_normal_z(points: torch.Tensor, faces: torch.Tensor,
+                    out: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """z of the area-weighted (unnormalised) vertex normal, from x and y alone.
+
+    Its sign is the sign of :func:`vertex_normals`' z (up to rounding where it is 0); used by
+    the back-face test, which needs nothing else.
+
+    Args:
+        points: ``(B, H, W, 2)`` or ``(B, H, W, 3)`` (only x, y are read).
+        faces: ``(F, 3)``.
+        out: optional ``(B, H, W)`` tensor to write the result into.
+
+    Returns:
+        ``(B, H, W)``.
+    """
+    if points.ndim != 4 or points.shape[-1] not in (2, 3):
+        raise ValueError(f"points must be (B, H, W, 2) or (B, H, W, 3), got {tuple(points.shape)}")
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise ValueError(f"faces must be (F, 3), got {tuple(faces.shape)}")
     B, H, W, _ = points.shape
-    v = points.reshape(B, H * W, 3)
-    f = faces.long()
-    p0, p1, p2 = v[:, f[:, 0]], v[:, f[:, 1]], v[:, f[:, 2]]  # (B, F, 3)
-    fn = torch.linalg.cross(p1 - p0, p2 - p0)  # (B, F, 3), length = 2 * area
-    n = torch.zeros_like(v)
-    for j in range(3):
-        n.index_add_(1, f[:, j], fn)
-    n = F.normalize(n, dim=-1)  # zero stays zero
-    return n.reshape(B, H, W, 3)
+    layout = grid_layout(faces, H, W)
+    if layout is None:
+        xyz = points if points.shape[-1] == 3 else F.pad(points, (0, 1))
+        nz = vertex_normals_scatter(xyz, faces)[..., 2]
+        return nz if out is None else out.copy_(nz)
+    return _grid_normal_sums((points[..., 0], points[..., 1]), layout, _cross2,
+                             None if out is None else [out])[0]
 
 
 def landmark_weights(uv: torch.Tensor, height: int, width: int):

@@ -5,7 +5,7 @@ Data form: ``theta (B, 6 + D)`` = (r (3) rad, t (2) px, log s (1), alpha (D)) in
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import torch
 from torch import nn
@@ -13,7 +13,8 @@ from torch import nn
 from .geometry import (axis_angle_to_matrix, morphable, project_orthographic, rotate, scale,
                        translate)
 
-__all__ = ["ThetaParts", "split_theta", "check_theta", "theta_to_points", "GridGenerator"]
+__all__ = ["ThetaParts", "split_theta", "check_theta", "theta_to_points", "stack_basis",
+           "theta_to_points2d", "project_stacked", "GridGenerator"]
 
 
 class ThetaParts(NamedTuple):
@@ -63,6 +64,75 @@ def theta_to_points(theta: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor
     rotated = rotate(shape, axis_angle_to_matrix(r))  # (B, H, W, 3)
     points2d = translate(scale(project_orthographic(rotated), log_s), t)  # (B, H, W, 2)
     return points2d, rotated
+
+
+def stack_basis(mean: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
+    """Mean, basis and a ones row stacked, for :func:`theta_to_points2d`.
+
+    Args:
+        mean: ``(H, W, 3)``.
+        basis: ``(D, H, W, 3)``.
+
+    Returns:
+        ``(3 (D + 1) + 1, H W)``: rows 3 d + j hold coordinate j of component d (d = 0 the
+        mean, d = 1 + i basis i) at every grid vertex k = row W + col; the last row is 1.
+    """
+    H, W, _ = mean.shape
+    D = basis.shape[0]
+    parts = torch.cat([mean[None], basis], 0).reshape(D + 1, H * W, 3)  # (D + 1, N, 3)
+    rows = parts.permute(0, 2, 1).reshape(3 * (D + 1), H * W)  # (3 (D + 1), N)
+    return torch.cat([rows, mean.new_ones(1, H * W)], 0)
+
+
+def theta_to_points2d(theta: torch.Tensor, stacked: torch.Tensor, height: int, width: int,
+                      factor: Optional[torch.Tensor] = None,
+                      offset: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """The projected grid points as one matrix product (the STN's fast path).
+
+    ``points2d = s P R (mean + basis . alpha) + t`` is linear in the stacked model: with
+    ``M = s [[1, 0, 0], [0, -1, 0]] R`` (2 x 3) and c = (1, alpha), vertex k lands at
+    ``sum_d c_d M X_d,k + t``, so all batch items come from one
+    ``(2 B, 3 (D + 1) + 1) @ (3 (D + 1) + 1, H W)`` product and no ``(B, H, W, 3)`` shape is
+    built. Same values as :func:`theta_to_points` up to rounding. With ``factor`` and
+    ``offset`` (``(2,)`` each) the result is ``points2d * factor + offset`` (e.g. grid_sample's
+    normalised coordinates), folded into the same product.
+
+    Args:
+        theta: ``(B, 6 + D)``.
+        stacked: ``(3 (D + 1) + 1, H W)`` from :func:`stack_basis`.
+        height, width: the grid size H, W.
+        factor, offset: ``(2,)`` or None.
+
+    Returns:
+        ``(B, H, W, 2)``, a permuted view of contiguous ``(B, 2, H, W)`` coordinate planes.
+    """
+    B = theta.shape[0]
+    Q = 3 * (theta.shape[1] - 6 + 1) + 1
+    if stacked.shape != (Q, height * width):
+        raise ValueError(f"stacked must be ({Q}, {height * width}), got {tuple(stacked.shape)}")
+    planes = project_stacked(theta, stacked, factor, offset)  # (B, 2, H W)
+    return planes.view(B, 2, height, width).permute(0, 2, 3, 1)  # (B, H, W, 2)
+
+
+def project_stacked(theta: torch.Tensor, stacked: torch.Tensor,
+                    factor: Optional[torch.Tensor] = None,
+                    offset: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """``(B, 2, K)``: the projection of K stacked columns (any subset of the grid vertices),
+    as in :func:`theta_to_points2d` (x plane, then y plane)."""
+    r, t, log_s, alpha = split_theta(theta)
+    B, D = alpha.shape
+    Q = 3 * (D + 1) + 1
+    R = axis_angle_to_matrix(r)  # (B, 3, 3)
+    M = torch.stack([R[:, 0], -R[:, 1]], 1) * torch.exp(log_s)[:, None, None]  # (B, 2, 3)
+    if factor is not None:
+        M = M * factor[:, None]
+        t = t * factor
+    if offset is not None:
+        t = t + offset
+    c = torch.cat([torch.ones_like(alpha[:, :1]), alpha], 1)  # (B, D + 1)
+    K = (M[:, :, None, :] * c[:, None, :, None]).reshape(B, 2, 3 * (D + 1))  # (B, 2, Q - 1)
+    K = torch.cat([K, t[:, :, None]], 2).reshape(2 * B, Q)  # (2 B, Q)
+    return (K @ stacked).view(B, 2, stacked.shape[1])
 
 
 class GridGenerator(nn.Module):

@@ -245,6 +245,25 @@ class GeometryImageModel(nn.Module):
         return (getattr(self, _buffer_name(name, "uv")),
                 getattr(self, _buffer_name(name, "available")))
 
+    def stacked_basis(self) -> torch.Tensor:
+        """``(3 (D + 1) + 1, H W)``: mean, basis and a ones row stacked (the STN's fast path,
+        :func:`~mmstn_runtime.grid.stack_basis`).
+
+        Cached while mean and basis are unchanged buffers; rebuilt (and differentiable) on
+        every call when they are trainable parameters that require grad.
+        """
+        from .grid import stack_basis
+        mean, basis = self.mean, self.basis
+        if mean.requires_grad or basis.requires_grad:
+            return stack_basis(mean, basis)
+        key = (mean.data_ptr(), mean._version, basis.data_ptr(), basis._version,
+               mean.dtype, str(mean.device))
+        cached = getattr(self, "_stacked_cache", None)
+        if cached is None or cached[0] != key:
+            cached = (key, stack_basis(mean, basis), mean, basis)
+            self._stacked_cache = cached
+        return cached[1]
+
     def width_mm(self) -> float:
         """Extent of the valid mean along x, in mm (used to pick a default scale)."""
         m = self.valid > 0

@@ -5,26 +5,58 @@ Data form: ``images (B, C, H, W)`` float, ``theta (B, 6 + D)``; outputs on the m
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import Optional
 
 import torch
 from torch import nn
 
-from .geometry import landmarks_2d
-from .grid import check_theta, theta_to_points
-from .sampling import bilinear_sample
-from .visibility import VISIBILITY_MODES, visibility_mask
+import torch.nn.functional as F
+
+from .geometry import landmark_weights
+from .grid import check_theta, project_stacked, theta_to_points, theta_to_points2d
+from .visibility import VISIBILITY_MODES, normals_mask, visibility_mask
 
 __all__ = ["STNOutput", "MorphableSTN", "check_images"]
 
 
-class STNOutput(NamedTuple):
-    texture: torch.Tensor  # (B, C, H', W') sampled * mask
-    sampled: torch.Tensor  # (B, C, H', W') unmasked
-    mask: torch.Tensor  # (B, 1, H', W') in {0, 1}, no gradient
-    points: torch.Tensor  # (B, H', W', 2) pixels
-    landmarks: torch.Tensor  # (B, L, 2) pixels (all L points of the set; see `available`)
-    theta: torch.Tensor  # (B, 6 + D)
+class STNOutput:
+    """What :class:`MorphableSTN` returns; unpacks and indexes like the tuple of its fields.
+
+    Fields: ``texture (B, C, H', W')`` = sampled x mask; ``sampled (B, C, H', W')`` unmasked;
+    ``mask (B, 1, H', W')`` in {0, 1}, no gradient; ``points (B, H', W', 2)`` pixels;
+    ``landmarks (B, L, 2)`` pixels (all L points of the set; see ``available``);
+    ``theta (B, 6 + D)``. ``sampled`` and ``points`` are computed (with their gradients) on
+    first access: the head's forward and backward pass need neither.
+    """
+
+    _fields = ("texture", "sampled", "mask", "points", "landmarks", "theta")
+    __slots__ = ("texture", "mask", "landmarks", "theta", "_sampled", "_points", "_make")
+
+    def __init__(self, texture, mask, landmarks, theta, make_sampled, make_points):
+        self.texture, self.mask, self.landmarks, self.theta = texture, mask, landmarks, theta
+        self._sampled = self._points = None
+        self._make = (make_sampled, make_points)
+
+    @property
+    def sampled(self) -> torch.Tensor:
+        if self._sampled is None:
+            self._sampled = self._make[0]()
+        return self._sampled
+
+    @property
+    def points(self) -> torch.Tensor:
+        if self._points is None:
+            self._points = self._make[1]()
+        return self._points
+
+    def __iter__(self):
+        return (getattr(self, f) for f in self._fields)
+
+    def __len__(self) -> int:
+        return len(self._fields)
+
+    def __getitem__(self, i):
+        return tuple(self)[i]
 
 
 def check_images(images) -> None:
@@ -80,14 +112,53 @@ class MorphableSTN(nn.Module):
             raise ValueError(f"theta must be ({images.shape[0]}, {self.model.n_params}), "
                              f"got {tuple(theta.shape)}")
         m = self.model
-        theta = theta.to(m.mean.dtype)
-        points, rotated = theta_to_points(theta, m.mean, m.basis)  # (B, H', W', 2), (B, H', W', 3)
-        sampled = bilinear_sample(images.to(points.dtype), points)  # (B, C, H', W')
-        mask = visibility_mask(rotated.detach(), m.faces, m.valid, self.visibility)
-        texture = sampled * mask
+        dt = m.mean.dtype
+        theta = theta.to(dt)
+        Hm, Wm = m.height, m.width
+        H, W = images.shape[-2:]
+        stacked = m.stacked_basis()
+        # grid_sample's coordinates straight from the product: x_n = 2 x / (W - 1) - 1
+        factor = torch.tensor([2.0 / (W - 1), 2.0 / (H - 1)], dtype=dt, device=theta.device)
+        offset = -torch.ones_like(factor)
+        images = images.to(dt)
+        grid = theta_to_points2d(theta, stacked, Hm, Wm, factor, offset)  # (B, H', W', 2)
+        mask = self._mask(theta, grid)  # (B, 1, H', W')
+        # masked-out vertices sample far outside the image, where grid_sample (zeros padding)
+        # returns 0 with zero gradient to image and grid: texture = sampled * mask exactly,
+        # without a multiply forward and backward. In place on the product's output, which
+        # autograd does not keep (mm saves its inputs).
+        with torch.no_grad():
+            grid.masked_fill_(mask.permute(0, 2, 3, 1) == 0, -4.0)
+        texture = F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros",
+                                align_corners=True)  # (B, C, H', W')
+
+        def make_sampled():
+            g = theta_to_points2d(theta, stacked, Hm, Wm, factor, offset)
+            return F.grid_sample(images, g, mode="bilinear", padding_mode="zeros",
+                                 align_corners=True)
+
+        def make_points():
+            return theta_to_points2d(theta, stacked, Hm, Wm)  # (B, H', W', 2) px
+
         if self.landmark_set is not None:
             uv, _ = m.landmarks(self.landmark_set)
-            lms = landmarks_2d(points, uv)  # (B, L, 2)
+            index, weight = landmark_weights(uv, Hm, Wm)  # (L, 4)
+            corners = project_stacked(theta, stacked[:, index.reshape(-1)])  # (B, 2, 4 L)
+            lms = (corners.view(-1, 2, *index.shape) * weight).sum(-1).transpose(1, 2)  # (B, L, 2)
         else:
-            lms = points.new_zeros(points.shape[0], 0, 2)
-        return STNOutput(texture, sampled, mask, points, lms, theta)
+            lms = theta.new_zeros(theta.shape[0], 0, 2)
+        return STNOutput(texture, mask, lms, theta, make_sampled, make_points)
+
+    @torch.no_grad()
+    def _mask(self, theta: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+        """``(B, 1, H', W')``: visibility x valid, no gradient."""
+        m = self.model
+        if self.visibility == "normals":
+            # the normalised grid is s (x, -y) of the rotated points, scaled by positive
+            # factors and shifted: its normals' z has the opposite sign of the rotated one's
+            return normals_mask(grid, m.faces, m.valid, image_frame=True)
+        if self.visibility == "none":
+            keep = (m.valid > 0).to(grid.dtype)
+            return keep[None, None].expand(grid.shape[0], 1, *keep.shape).contiguous()
+        _, rotated = theta_to_points(theta, m.mean, m.basis)
+        return visibility_mask(rotated, m.faces, m.valid, self.visibility)

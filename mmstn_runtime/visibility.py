@@ -12,10 +12,12 @@ from typing import Optional
 
 import torch
 
-from .geometry import axis_angle_to_matrix, matrix_to_axis_angle, morphable, rotate, vertex_normals
+from .geometry import (axis_angle_to_matrix, matrix_to_axis_angle, morphable, rotate,
+                       vertex_normal_z, vertex_normals)
+from ._threads import intra_op_threads
 from .tolerances import ZBUFFER_BARY_SLACK, ZBUFFER_CELL_EDGES, ZBUFFER_SLOPE_CAP, ZBUFFER_TOLERANCE_CELLS
 
-__all__ = ["normals_visibility", "zbuffer_visibility", "visibility_mask",
+__all__ = ["normals_visibility", "normals_mask", "zbuffer_visibility", "visibility_mask",
            "yaw_pitch_to_axis_angle", "visibility_disagreement", "VISIBILITY_MODES"]
 
 VISIBILITY_MODES = ("normals", "zbuffer", "none")
@@ -32,6 +34,8 @@ def _check_rotated(rotated: torch.Tensor, faces: torch.Tensor) -> None:
 def normals_visibility(rotated: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """The paper's test: a vertex is visible where its rotated normal has z > 0.
 
+    The sign of the area-weighted normal's z needs x and y only (:func:`vertex_normal_z`).
+
     Args:
         rotated: ``(B, H, W, 3)``.
         faces: ``(F, 3)``, oriented so the unrotated mean's normals point +z.
@@ -40,7 +44,47 @@ def normals_visibility(rotated: torch.Tensor, faces: torch.Tensor) -> torch.Tens
         ``(B, H, W)`` bool.
     """
     _check_rotated(rotated, faces)
-    return vertex_normals(rotated, faces)[..., 2] > 0
+    return vertex_normal_z(rotated, faces) > 0
+
+
+def _cpu_chunk(points: torch.Tensor) -> int:
+    # on the CPU, batch chunks of about 0.5 MB per coordinate plane stay in cache (measured
+    # at 224 x 224, B = 32, one thread: 2 items per chunk 8.6-9.3 ms, all 32 at once 12.6-20.7)
+    if points.device.type != "cpu":
+        return points.shape[0]
+    return max(1, (1 << 17) // (points.shape[1] * points.shape[2]))
+
+
+@torch.no_grad()
+def normals_mask(points: torch.Tensor, faces: torch.Tensor, valid: Optional[torch.Tensor] = None,
+                 image_frame: bool = False) -> torch.Tensor:
+    """The back-face mask as the STN uses it: ``(B, 1, H, W)`` float in {0, 1}.
+
+    Args:
+        points: ``(B, H, W, 2)`` or ``(B, H, W, 3)``: the rotated points (mm), or, with
+            ``image_frame=True``, their projection ``s (x, -y) + t`` in pixels or any
+            positively scaled coordinates of it (grid_sample's): the y flip reverses the
+            orientation, so there a vertex is visible where the normal's z is < 0.
+        faces: ``(F, 3)``.
+        valid: ``(H, W)`` or None; the mask is 0 where ``valid == 0``.
+
+    Returns:
+        ``(B, 1, H, W)``, dtype of ``points``; equal to
+        ``visibility_mask(rotated, faces, valid, "normals")``.
+    """
+    if points.ndim != 4 or points.shape[-1] not in (2, 3):
+        raise ValueError(f"points must be (B, H, W, 2) or (B, H, W, 3), got {tuple(points.shape)}")
+    B, H, W, _ = points.shape
+    out = points.new_empty(B, 1, H, W)
+    keep = None if valid is None else (valid > 0).to(points.dtype)
+    step = _cpu_chunk(points)
+    with intra_op_threads(1, points.device):  # small ops: see _threads
+        for b0 in range(0, B, step):
+            nz = vertex_normal_z(points[b0:b0 + step], faces, out=out[b0:b0 + step, 0])  # (b, H, W)
+            nz = nz.lt_(0) if image_frame else nz.gt_(0)  # 1.0 where visible
+            if keep is not None:
+                nz.mul_(keep)
+    return out
 
 
 def _grid_edge_length(v: torch.Tensor, faces: torch.Tensor) -> float:
@@ -172,7 +216,7 @@ def visibility_mask(rotated: torch.Tensor, faces: torch.Tensor, valid: Optional[
         ``(B, 1, H, W)`` float in {0, 1}, dtype of ``rotated``.
     """
     if mode == "normals":
-        vis = normals_visibility(rotated, faces)
+        return normals_mask(rotated, faces, valid)
     elif mode == "zbuffer":
         vis = zbuffer_visibility(rotated, faces, **kwargs)
     elif mode == "none":

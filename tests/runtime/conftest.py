@@ -1,9 +1,21 @@
+import os
+
 import pytest
 import torch
 
 from mmstn_runtime.model import GeometryImageModel
 
 from .fixture_model import write_fixture_model
+
+
+@pytest.fixture(scope="session", autouse=True)
+def one_intra_op_thread():
+    """The runtime tests run many small tensor operations, which on a busy 2-core machine
+    stall on the thread pool (the localiser gradcheck took 97 s on 2 threads, 0.65 s on 1)."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
 
 
 @pytest.fixture(scope="session")
@@ -32,3 +44,22 @@ def small64(small_model_path):
 
 
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+
+
+SFM_DIR = os.path.normpath(os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "data", "sfm"))
+
+
+@pytest.fixture(scope="session")
+def sfm_model_path(tmp_path_factory):
+    """The real Surrey Face Model at 224 x 224, D = 5 + 5, built once per session (~1 s)."""
+    if not os.path.isfile(os.path.join(SFM_DIR, "sfm_shape_3448.bin")):
+        pytest.skip(f"needs the SFM files in {SFM_DIR}")
+    from mmstn_assets import pipeline
+    path = tmp_path_factory.mktemp("sfm") / "sfm224.h5"
+    pipeline.build("sfm", path, 224, 5, 5, show_progress=False, folder=SFM_DIR)
+    return str(path)
+
+
+@pytest.fixture(scope="session")
+def sfm_model(sfm_model_path):
+    return GeometryImageModel.from_file(sfm_model_path)

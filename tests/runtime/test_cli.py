@@ -1,7 +1,6 @@
 import json
-import shutil
 
-import pytest
+import numpy as np
 from click.testing import CliRunner
 
 from mmstn_runtime.cli import main
@@ -84,3 +83,49 @@ def test_missing_file_is_usage_error(model_path, tmp_path):
     r = run("fit", model_path, "--image", str(tmp_path / "none.png"), "--landmarks",
             f"{FACES}/takeo.pts", "--out", str(tmp_path / "o"))
     assert r.exit_code == 2 and "does not exist" in r.output
+
+
+def _aflw21_from_ibug(pts68):
+    """AFLW-21 points from iBUG-68 ones: a coinciding iBUG point where there is one, the mean
+    of the defining iBUG points for the eye and mouth centres, a placeholder for the ears
+    (the model has no ears: unavailable, so not used)."""
+    from mmstn_assets.landmark_sets import AFLW21_FROM_IBUG
+    out = []
+    for _, members in AFLW21_FROM_IBUG:
+        idx = [m - 1 for m in members] or [0]
+        out.append(pts68[idx].mean(0))
+    return np.asarray(out)
+
+
+def test_fit_aflw21(sfm_model_path, tmp_path):
+    """--landmark-set aflw21 with a 21-point file: the 19 available points are used, they fit
+    to under 3 px (measured 1.60 px; the iBUG-68 fit: 1.73 px over 50 points) and the face lands
+    where the iBUG-68 fit puts it."""
+    from mmstn_runtime.io import read_pts, write_pts
+    pts = tmp_path / "takeo.pts"
+    write_pts(pts, _aflw21_from_ibug(read_pts(f"{FACES}/takeo.pts")))
+    out = tmp_path / "out"
+    r = run("fit", sfm_model_path, "--image", f"{FACES}/takeo.ppm", "--landmarks", str(pts),
+            "--landmark-set", "aflw21", "--out", str(out / "aflw"))
+    assert r.exit_code == 0, r.output
+    doc = json.loads((out / "aflw" / "takeo.json").read_text())
+    assert doc["landmark_set"] == "aflw21" and doc["n_landmarks_used"] == 19
+    e = doc["landmark_error_px"]["per_point"]
+    assert len(e) == 21 and e[12] is None and e[16] is None
+    assert doc["landmark_error_px"]["mean"] < 3.0
+    r = run("fit", sfm_model_path, "--image", f"{FACES}/takeo.ppm", "--landmarks",
+            f"{FACES}/takeo.pts", "--out", str(out / "ibug"))
+    assert r.exit_code == 0, r.output
+    ref = json.loads((out / "ibug" / "takeo.json").read_text())
+    assert np.allclose(doc["theta"]["t"], ref["theta"]["t"], atol=3.0)  # px
+    # pitch and scale trade off on near-frontal inner points (measured: pitch 0.0 vs 0.38 rad,
+    # log s -0.496 vs -0.434): compare where the face lands and its size only
+    assert abs(doc["theta"]["log_s"] - ref["theta"]["log_s"]) < 0.1
+    from PIL import Image
+    assert Image.open(out / "aflw" / "takeo_texture.png").size == (224, 224)
+
+
+def test_aflw21_count_mismatch(sfm_model_path, tmp_path):
+    r = run("fit", sfm_model_path, "--image", f"{FACES}/takeo.ppm", "--landmarks",
+            f"{FACES}/takeo.pts", "--landmark-set", "aflw21", "--out", str(tmp_path / "o"))
+    assert _error_line(r) == f"Error: {FACES}/takeo.pts: has 68 points, landmark set 'aflw21' has 21"

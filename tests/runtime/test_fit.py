@@ -45,6 +45,15 @@ class TestFitLandmarks:
         assert (res.theta[:, :3].double() - th[:, :3]).abs().max() < 0.01  # rad
         assert (res.theta[:, 3:5].double() - th[:, 3:5]).abs().max() < 0.5  # px
 
+    def test_pose_only(self, model64):
+        """fit_shape=False: alpha stays 0 and a pose-only target is recovered exactly."""
+        th, _ = synthetic(model64)
+        th[:, 6:] = 0
+        pts, _ = theta_to_points(th, model64.mean, model64.basis)
+        lm = landmarks_2d(pts, model64.landmarks("ibug68")[0])
+        res = fit_landmarks(model64, lm, fit_shape=False, prior_weight=0.0)
+        assert bool((res.theta[:, 6:] == 0).all()) and (res.theta - th).abs().max() < 1e-6
+
     def test_confidence_and_nan(self, model64):
         th, lm = synthetic(model64, 1)
         conf = torch.ones(1, 68, dtype=D64)
@@ -79,3 +88,76 @@ class TestFitLandmarks:
         th, lm = synthetic(m.cpu(), 2)
         res = fit_landmarks(m.cuda(), lm.cuda(), prior_weight=0.0)
         assert (res.theta.cpu() - th).abs().max() < 1e-6
+
+
+PHOTOS = ["image_0010", "einstein", "breakingbad", "takeo"]
+
+
+def _rodrigues(r):
+    th = np.linalg.norm(r)
+    K = np.array([[0, -r[2], r[1]], [r[2], 0, -r[0]], [-r[1], r[0], 0]])
+    if th < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th ** 2 * K @ K
+
+
+@pytest.fixture(scope="module")
+def fitted(sfm_model):
+    lm = torch.tensor(np.stack([read_pts(f"{FACES}/{p}.pts") for p in PHOTOS]))
+    return lm, fit_landmarks(sfm_model, lm)
+
+
+class TestRealPhotos:
+    """The real SFM geometry image (224 x 224, 5 + 5 components) on the four photos."""
+
+    def test_optimal(self, sfm_model, fitted):
+        """fit_landmarks' objective is within 5 % of the best that scipy's least_squares
+        finds from 21 starts (Procrustes, its mirror and 19 random starts around it)."""
+        from scipy.optimize import least_squares
+
+        from mmstn_runtime.fit import model_landmarks, procrustes_pose
+
+        lm, res = fitted
+        X0, Xb = (x.numpy() for x in model_landmarks(sfm_model, "ibug68"))
+        avail = sfm_model.landmarks("ibug68")[1].numpy()
+        X0, Xb = X0[avail], Xb[:, avail]
+        a_ld, a_pr = math.sqrt(0.8998), math.sqrt(0.1)
+        rng = np.random.default_rng(0)
+        for i, name in enumerate(PHOTOS):
+            y = lm[i].numpy()[avail]
+
+            def residuals(th):
+                X = X0 + np.einsum("d,dlc->lc", th[6:], Xb)
+                Y = X @ _rodrigues(th[:3]).T
+                p = np.exp(th[5]) * np.stack([Y[:, 0], -Y[:, 1]], 1) + th[3:5]
+                return np.concatenate([a_ld * (p - y).ravel(), a_pr * th[6:]])
+
+            R, t, ls = procrustes_pose(torch.from_numpy(X0), torch.from_numpy(y)[None],
+                                       torch.ones(1, len(y), dtype=D64))
+            from mmstn_runtime.geometry import matrix_to_axis_angle
+            flip = torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=D64))
+            starts = []
+            for k, Rk in enumerate([R[0], flip @ R[0] @ flip] + [R[0]] * 19):
+                th0 = np.zeros(16)
+                th0[:3] = matrix_to_axis_angle(Rk[None])[0].numpy()
+                th0[3:5], th0[5] = t[0].numpy(), float(ls[0])
+                if k >= 2:
+                    th0[:3] += rng.normal(0, 0.3, 3)
+                    th0[3:5] += rng.normal(0, 5, 2)
+                    th0[5] += rng.normal(0, 0.1)
+                    th0[6:] = rng.normal(0, 1, 10)
+                starts.append(th0)
+            best = min(2 * least_squares(residuals, th0, method="lm", xtol=1e-12, ftol=1e-12).cost
+                       for th0 in starts)
+            ours = float(res.cost[i])
+            print(f"{name}: fit_landmarks {ours:.4f}, least_squares best of 21 {best:.4f}")
+            assert ours <= 1.05 * best, (name, ours, best)
+            assert abs(float((residuals(res.theta[i].numpy()) ** 2).sum()) - ours) < 1e-6 * ours
+
+    def test_image_0010_error(self, fitted):
+        """Mean error over the 50 available inner points of image_0010 (measured 5.65 px)
+        beats eos-py's 6.1 px with 63 + 6 coefficients."""
+        _, res = fitted
+        print(f"image_0010 mean error {float(res.mean_error[0]):.3f} px")
+        assert int(res.usable[0].sum()) == 50
+        assert float(res.mean_error[0]) < 6.1

@@ -227,3 +227,85 @@ class TestLandmarks2d:
         pts = torch.randn(2, 4, 5, 2, dtype=D64, requires_grad=True)
         uv = torch.tensor([[0.33, 0.71], [0.9, 0.05]], dtype=D64)
         assert torch.autograd.gradcheck(lambda p: landmarks_2d(p, uv), (pts,))
+
+
+def cell_faces(main):
+    """Two triangles per cell, cell diagonal (r, c)-(r+1, c+1) where ``main`` (H-1, W-1) is True,
+    else (r, c+1)-(r+1, c); triangles t and t + (H-1)(W-1) cover cell t (the assets' layout)."""
+    Hc, Wc = main.shape
+    W = Wc + 1
+    r, c = np.meshgrid(np.arange(Hc), np.arange(Wc), indexing="ij")
+    k = (r * W + c).reshape(-1)
+    m = main.reshape(-1)
+    k00, k01, k10, k11 = k, k + 1, k + W, k + W + 1
+    t1 = np.where(m[:, None], np.stack([k00, k10, k11], -1), np.stack([k00, k10, k01], -1))
+    t2 = np.where(m[:, None], np.stack([k00, k11, k01], -1), np.stack([k01, k10, k11], -1))
+    return torch.from_numpy(np.concatenate([t1, t2])).long()
+
+
+def scatter_normals(points, faces):
+    """Straightforward reference: face normals (cross products) summed per vertex in a loop."""
+    B, H, W, _ = points.shape
+    v = points.reshape(B, H * W, 3)
+    n = torch.zeros_like(v)
+    for a, b, c in faces.tolist():
+        fn = torch.linalg.cross(v[:, b] - v[:, a], v[:, c] - v[:, a])
+        n[:, a] += fn
+        n[:, b] += fn
+        n[:, c] += fn
+    return n.reshape(B, H, W, 3)
+
+
+class TestFastNormals:
+    """vertex_normals / vertex_normal_z on the regular grid equal a scatter reference."""
+
+    def layouts(self, H, W, g):
+        half = np.zeros((H - 1, W - 1), bool)
+        half[:, : (W - 1) // 2] = True  # the SFM build: main diagonal left of the midline
+        rnd = torch.rand(H - 1, W - 1, generator=g).numpy() < 0.5
+        return {"fixture": np.zeros((H - 1, W - 1), bool), "midline": half, "random": rnd,
+                "all-main": np.ones((H - 1, W - 1), bool)}
+
+    def test_layout_detection(self):
+        from mmstn_runtime.geometry import grid_layout
+        g = torch.Generator().manual_seed(0)
+        for name, main in self.layouts(6, 9, g).items():
+            faces = cell_faces(main)
+            lay = grid_layout(faces, 6, 9)
+            assert lay is not None and torch.equal(lay.main, torch.from_numpy(main)), name
+            rolled = faces[:, [1, 2, 0]]  # a cyclic rotation is the same triangle
+            assert torch.equal(grid_layout(rolled, 6, 9).main, torch.from_numpy(main))
+        from .fixture_model import grid_faces
+        f = torch.from_numpy(grid_faces(6, 9)).long()
+        assert grid_layout(f, 6, 9).blocks == ((0, 8, False),)
+        assert grid_layout(f[:, [0, 2, 1]], 6, 9) is None  # flipped orientation
+        assert grid_layout(f[:-1], 6, 9) is None  # a cell with one triangle
+        assert grid_layout(f, 9, 6) is None
+
+    @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+    def test_random_grids(self, dtype):
+        """Random surfaces and every layout: same normals as the per-face reference."""
+        from mmstn_runtime.geometry import vertex_normal_z, vertex_normals_scatter
+        g = torch.Generator().manual_seed(1)
+        H, W = 7, 10
+        for name, main in self.layouts(H, W, g).items():
+            faces = cell_faces(main)
+            y, x = torch.meshgrid(-torch.arange(H, dtype=D64), torch.arange(W, dtype=D64), indexing="ij")
+            pts = torch.stack([x, y, torch.zeros_like(x)], -1)[None] + 0.4 * torch.randn(3, H, W, 3, generator=g, dtype=D64)
+            pts = pts.to(dtype)
+            ref = scatter_normals(pts.double(), faces)
+            tol = 1e-12 if dtype == torch.float64 else 1e-4
+            assert torch.allclose(vertex_normals_scatter(pts, faces).double(), ref, atol=tol), name
+            fast = vertex_normals(pts, faces)
+            assert fast.dtype == dtype
+            assert torch.allclose(fast.double(), torch.nn.functional.normalize(ref, dim=-1), atol=tol), name
+            assert torch.allclose(vertex_normal_z(pts, faces).double(), ref[..., 2], atol=tol), name
+            assert torch.allclose(vertex_normal_z(pts[..., :2], faces).double(), ref[..., 2], atol=tol)
+            # any other triangle list goes through the scatter path
+            assert torch.allclose(vertex_normal_z(pts, faces[:-1]).double(), scatter_normals(pts.double(), faces[:-1])[..., 2], atol=tol)
+
+    def test_gradcheck(self):
+        g = torch.Generator().manual_seed(2)
+        faces = cell_faces(self.layouts(4, 5, g)["midline"])
+        pts = torch.randn(2, 4, 5, 3, generator=g, dtype=D64, requires_grad=True)
+        assert torch.autograd.gradcheck(lambda p: vertex_normals(p, faces), (pts,))

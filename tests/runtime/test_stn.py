@@ -66,6 +66,43 @@ class TestGrid:
         assert torch.autograd.gradcheck(lambda x: gen(x), (th,))
 
 
+class TestPoints2d:
+    """The STN's fast grid generator: one matrix product over the stacked model."""
+
+    def test_matches_theta_to_points(self, model64):
+        from mmstn_runtime.grid import stack_basis, theta_to_points2d
+        th = make_theta(model64, 3)
+        ref, _ = theta_to_points(th, model64.mean, model64.basis)
+        st = stack_basis(model64.mean, model64.basis)
+        assert st.shape == (3 * (model64.n_basis + 1) + 1, 32 * 32)
+        p = theta_to_points2d(th, st, 32, 32)
+        assert p.shape == (3, 32, 32, 2) and torch.allclose(p, ref, atol=1e-10)
+        f, o = torch.tensor([0.5, 2.0], dtype=D64), torch.tensor([-1.0, 3.0], dtype=D64)
+        assert torch.allclose(theta_to_points2d(th, st, 32, 32, f, o), ref * f + o, atol=1e-10)
+        with pytest.raises(ValueError, match=r"^stacked must be \(16, 1024\), got \(15, 1024\)$"):
+            theta_to_points2d(th, st[:-1], 32, 32)
+
+    def test_gradcheck(self, small64):
+        from mmstn_runtime.grid import stack_basis, theta_to_points2d
+        th = make_theta(small64).requires_grad_()
+        st = stack_basis(small64.mean, small64.basis).requires_grad_()
+        f = torch.tensor([0.3, 0.2], dtype=D64)
+        assert torch.autograd.gradcheck(lambda t, s: theta_to_points2d(t, s, 6, 7, f, -f), (th, st))
+
+    def test_stacked_cache(self, model_path):
+        from mmstn_runtime.model import GeometryImageModel
+        m = GeometryImageModel.from_file(model_path, dtype=D64)
+        a = m.stacked_basis()
+        assert m.stacked_basis() is a
+        m.basis.add_(1.0)  # in place: a new version, a new stack
+        b = m.stacked_basis()
+        assert b is not a and torch.allclose(b[3:6], a[3:6] + 1)
+        t = GeometryImageModel.from_file(model_path, dtype=D64, trainable_basis=True)
+        stn = MorphableSTN(t, visibility="none")
+        stn(torch.rand(1, 3, 64, 64, dtype=D64), make_theta(t, 1)).texture.sum().backward()
+        assert t.basis.grad is not None and float(t.basis.grad.abs().sum()) > 0
+
+
 class TestSampling:
     def test_normalise(self):
         p = torch.tensor([[0.0, 0.0], [9.0, 4.0], [4.5, 2.0]])
@@ -144,6 +181,80 @@ class TestMorphableSTN:
             stn(torch.zeros(1, 3, 8, 8))
         with pytest.raises(ValueError, match=r"^visibility must be one of normals, zbuffer, none, got 'x'$"):
             MorphableSTN(model32, visibility="x")
+
+    def test_matches_composition(self, model64):
+        """Texture, mask, landmarks and their gradients equal the plain composition
+        theta_to_points -> bilinear_sample -> visibility_mask -> multiply."""
+        from mmstn_runtime.visibility import visibility_mask
+        stn = MorphableSTN(model64)
+        th = make_theta(model64, 4, seed=5)
+        th[:, 1] *= 2.5
+        g = torch.Generator().manual_seed(0)
+        img = torch.rand(4, 3, 64, 60, generator=g, dtype=D64)
+        w = torch.rand(4, 3, 32, 32, generator=g, dtype=D64)
+        wl = torch.rand(4, 68, 2, generator=g, dtype=D64)
+        results = []
+        for fast in (True, False):
+            t = th.clone().requires_grad_()
+            i = img.clone().requires_grad_()
+            if fast:
+                out = stn(i, t)
+                tex, mask, lms = out.texture, out.mask, out.landmarks
+            else:
+                p, rot = theta_to_points(t, model64.mean, model64.basis)
+                mask = visibility_mask(rot.detach(), model64.faces, model64.valid, "normals")
+                tex = bilinear_sample(i, p) * mask
+                lms = landmarks_2d(p, model64.landmarks("ibug68")[0])
+            ((tex * w).sum() + (lms * wl).sum()).backward()
+            results.append((tex, mask, lms, t.grad, i.grad))
+        for a, b in zip(*results):
+            assert torch.allclose(a, b, atol=1e-9)
+        assert 0 < float(results[0][1].mean()) < 1
+
+    @pytest.mark.parametrize("visibility", ["none", "normals", "zbuffer"])
+    def test_valid_masked(self, small_model_path, visibility):
+        """Vertices off the surface (valid = 0) are masked in every mode."""
+        from mmstn_runtime.model import GeometryImageModel
+        m = GeometryImageModel.from_file(small_model_path, dtype=D64)
+        m.valid[0, :3] = 0
+        th = torch.zeros(2, m.n_params, dtype=D64)
+        th[:, 0:3] = torch.tensor([[0.1, 0.2, 0.05], [-0.1, -0.3, 0.0]])
+        th[:, 3:5] = 5.3
+        th[:, 5] = math.log(0.05)
+        out = MorphableSTN(m, visibility=visibility)(torch.rand(2, 3, 12, 12, dtype=D64) + 0.5, th)
+        assert bool((out.mask[:, 0, 0, :3] == 0).all()) and bool((out.texture[:, :, 0, :3] == 0).all())
+        assert float(out.sampled[:, :, 0, :3].min()) >= 0.5  # inside the image
+        assert float(out.mask.mean()) > 0.5
+        assert torch.equal(out.texture, out.sampled * out.mask)
+
+    def test_lazy_fields(self, model64):
+        """sampled and points are computed on first access, with gradients; the output
+        unpacks like a tuple of its six fields."""
+        stn = MorphableSTN(model64)
+        th = make_theta(model64, 2).requires_grad_()
+        out = stn(position_image(64, 64).expand(2, 2, 64, 64), th)
+        texture, sampled, mask, points, lms, theta = out
+        assert len(out) == 6 and out[3] is points and out.points is points
+        assert torch.equal(texture, sampled * mask)
+        p, _ = theta_to_points(th, model64.mean, model64.basis)
+        assert torch.allclose(points, p)
+        points.sum().backward()
+        assert th.grad is not None and bool(th.grad[:, 3:5].eq(32 * 32).all())
+
+    @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+    def test_mask_matches_visibility(self, model_path, dtype):
+        """The STN's mask (from the projected grid) is visibility_mask(rotated, "normals")."""
+        from mmstn_runtime.grid import theta_to_points
+        from mmstn_runtime.model import GeometryImageModel
+        from mmstn_runtime.visibility import visibility_mask
+        m = GeometryImageModel.from_file(model_path, dtype=dtype)
+        th = make_theta(m, 16, seed=3, dtype=dtype)
+        th[:, 1] *= 2.5  # yaw up to +-72 degrees: a good part of the face turns away
+        out = MorphableSTN(m)(torch.rand(16, 3, 64, 48, dtype=dtype), th)
+        ref = visibility_mask(theta_to_points(th, m.mean, m.basis)[1], m.faces, m.valid, "normals")
+        assert 0.02 < float(1 - ref.mean()) < 0.5
+        # float32: the sign of a z within rounding of 0 may differ
+        assert int((out.mask != ref).sum()) <= (0 if dtype == torch.float64 else 2)
 
     @pytest.mark.parametrize("visibility", ["normals", "zbuffer"])
     def test_gradcheck(self, small64, visibility):
