@@ -148,5 +148,15 @@ def _overlay(path, photo, points, valid, given, fitted, usable, max_lines: int =
     plt.close(fig)
 
 
+def _register_training_commands() -> None:
+    """synth, train, eval, normalize, average (mmstn_runtime.cli_train)."""
+    from .cli_train import register
+
+    register(main)
+
+
+_register_training_commands()
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -260,7 +260,10 @@ class GeometryImageModel(nn.Module):
                mean.dtype, str(mean.device))
         cached = getattr(self, "_stacked_cache", None)
         if cached is None or cached[0] != key:
-            cached = (key, stack_basis(mean, basis), mean, basis)
+            # never cache an inference tensor: one built under torch.inference_mode() could not
+            # be saved for backward by a later training step
+            with torch.inference_mode(False), torch.no_grad():
+                cached = (key, stack_basis(mean, basis), mean, basis)
             self._stacked_cache = cached
         return cached[1]
 

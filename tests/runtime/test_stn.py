@@ -277,3 +277,21 @@ class TestMorphableSTN:
         out = MorphableSTN(m, visibility="zbuffer")(torch.rand(2, 3, 64, 64, device="cuda"),
                                                      make_theta(m, 2, dtype=torch.float32).cuda())
         assert out.texture.is_cuda
+
+
+def test_inference_mode_first_call_does_not_break_training(model_path):
+    """The model's stacked-basis cache built under inference_mode still serves a backward pass."""
+    from mmstn_runtime.model import GeometryImageModel
+    from mmstn_runtime.stn import MorphableSTN
+
+    model = GeometryImageModel.from_file(model_path)
+    stn = MorphableSTN(model, landmark_set=None)
+    images = torch.rand(2, 3, 64, 64)
+    theta = torch.zeros(2, model.n_params)
+    theta[:, 3:5] = 32.0
+    theta[:, 5] = -1.0
+    with torch.inference_mode():
+        stn(images, theta)
+    theta.requires_grad_(True)
+    stn(images, theta).texture.sum().backward()
+    assert theta.grad is not None and torch.isfinite(theta.grad).all()

@@ -1,0 +1,322 @@
+"""Command line for learning and using the localiser: ``synth``, ``train``, ``eval``,
+``normalize``, ``average``.
+
+``from mmstn_runtime.cli_train import register; register(main_group)`` adds the commands to
+the ``mmstn`` group; ``python -m mmstn_runtime.cli_train`` (or ``torchrun ... -m
+mmstn_runtime.cli_train train ...``) runs them standalone. A thin layer over
+:mod:`~mmstn_runtime.synth`, :mod:`~mmstn_runtime.train`, :mod:`~mmstn_runtime.evaluate` and
+:mod:`~mmstn_runtime.normalize`: library errors become ``Error: ...`` lines (exit 1).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+
+import click
+
+__all__ = ["register", "cli", "COMMANDS"]
+
+
+def _fail(e) -> click.ClickException:
+    return click.ClickException(str(e).splitlines()[0] if str(e) else type(e).__name__)
+
+
+def _load_model(path):
+    import torch
+
+    from .model import GeometryImageModel, ModelFormatError
+    try:
+        return GeometryImageModel.from_file(path, dtype=torch.float32)
+    except ModelFormatError as e:
+        raise _fail(e) from None
+
+
+def _load_checkpoint(checkpoint, model_path):
+    from .train import load_for_inference
+    from .model import ModelFormatError
+    try:
+        return load_for_inference(checkpoint, model_path)
+    except (ValueError, OSError, KeyError, RuntimeError, ModelFormatError) as e:
+        raise _fail(e) from None
+
+
+def _threads(n):
+    import torch
+    if n:
+        torch.set_num_threads(n)
+
+
+checkpoint_option = click.option("--checkpoint", "checkpoint", required=True,
+                                 type=click.Path(exists=True, dir_okay=False),
+                                 help="checkpoint.pt of `mmstn train`.")
+model_option = click.option("--model", "model_path", default=None,
+                            type=click.Path(exists=True, dir_okay=False),
+                            help="Model file (default: the one in the checkpoint's config).")
+threads_option = click.option("--threads", default=0, show_default=True,
+                              help="torch CPU threads (0 = torch's default).")
+
+
+@click.command("synth")
+@click.argument("model_path", metavar="MODEL", type=click.Path(exists=True, dir_okay=False))
+@click.option("-n", "n", default=1000, show_default=True, help="Number of renders.")
+@click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Output folder (images/ + labels.h5).")
+@click.option("--seed", default=0, show_default=True, help="Render i uses rng([seed, i]).")
+@click.option("--size", default=128, show_default=True, help="Image side in pixels.")
+@click.option("--vis-size", default=0, show_default=True,
+              help="Grid side of the stored uv visibility (0 = the model grid).")
+@click.option("--render-size", default=0, show_default=True,
+              help="Grid side of the ray-cast mesh (0 = the model grid; smaller is faster).")
+@click.option("--max-yaw", default=75.0, show_default=True, help="Yaw range ± (degrees).")
+@click.option("--max-pitch", default=30.0, show_default=True, help="Pitch range ± (degrees).")
+@click.option("--max-roll", default=20.0, show_default=True, help="Roll range ± (degrees).")
+@click.option("--progress/--no-progress", default=True, help="tqdm progress bar.")
+def synth_cmd(model_path, n, out_dir, seed, size, vis_size, render_size, max_yaw, max_pitch,
+              max_roll, progress):
+    """Render synthetic faces of MODEL by ray casting, with exact labels.
+
+    Random identity/expression alpha ~ N(0, I), pose, scale, translation, procedural symmetric
+    skin textures and backgrounds; stores theta, 2D landmarks with visibility and the exact
+    visibility of the grid in (u, v). Deterministic for a seed.
+
+    Example: mmstn synth build/model.h5 -n 5000 -o data/synth/train --seed 0
+    """
+    from .synth import SynthSettings, synthesize
+
+    model = _load_model(model_path)
+    st = SynthSettings(size=size, vis_size=vis_size or None, render_size=render_size or None,
+                       max_yaw=max_yaw, max_pitch=max_pitch, max_roll=max_roll)
+    try:
+        info = synthesize(model, n, out_dir, seed=seed, settings=st, progress=progress)
+    except ValueError as e:
+        raise _fail(e) from None
+    click.echo(f"rendered {info['n']} faces to {out_dir} in {info['seconds']:.1f} s "
+               f"({info['per_image_ms']:.1f} ms each, {size} px)")
+
+
+@click.command("train")
+@click.argument("config", type=click.Path(exists=True, dir_okay=False))
+@click.option("--data", "data", required=True, type=click.Path(exists=True),
+              help="Dataset: folder (synthetic, iBUG, unlabelled; with train/ and val/ inside, "
+                   "or split by data.val_fraction) or an AFLW .sqlite file.")
+@click.option("--val", "val", default=None, type=click.Path(exists=True),
+              help="Validation dataset (default: see --data).")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Run folder: checkpoint.pt, metrics.csv, curves.png.")
+@click.option("--max-steps", default=0, show_default=True, help="Stop after N steps (0 = config).")
+@click.option("--resume", is_flag=True, help="Continue from RUN_DIR/checkpoint.pt exactly.")
+@click.option("--strict", is_flag=True, help="Fail on an unreadable image instead of skipping it.")
+@click.option("--progress/--no-progress", default=None, help="tqdm progress bar (default: config).")
+def train_cmd(config, data, val, out_dir, max_steps, resume, strict, progress):
+    """Train the localiser with the paper's losses (landmark, prior, Siamese, symmetry).
+
+    Runs on one process, or on N with torchrun (gloo on CPU, NCCL on GPU):
+    torchrun --nproc_per_node=2 -m mmstn_runtime.cli_train train CONFIG ...
+
+    Example: mmstn train configs/synthetic.toml --data data/synth --out runs/synthetic
+    """
+    from .data.readers import DatasetError
+    from .model import ModelFormatError
+    from .train import ConfigError, load_config, main
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        cfg = load_config(config)
+        if strict:
+            cfg["data"]["strict"] = True
+        result = main(cfg, data, out_dir, max_steps=max_steps or None, resume=resume, val=val,
+                      progress=progress)
+    except (ConfigError, DatasetError, ModelFormatError, ImportError, KeyError) as e:
+        raise _fail(e) from None
+    except ValueError as e:
+        raise _fail(e) from None
+    if result["rank"] == 0:
+        v = result["val"]
+        figs = ", ".join(f"{k} {v[k]:.4g}" for k in ("landmark_px", "nme", "yaw_deg") if k in v)
+        click.echo(f"trained to step {result['step']} in {result['wall_s']:.0f} s"
+                   + (f"; validation: {figs}" if figs else "")
+                   + (f"; skipped {result['skipped']} unreadable image(s)" if result["skipped"] else ""))
+
+
+@click.command("eval")
+@checkpoint_option
+@click.argument("dataset", type=click.Path(exists=True))
+@click.option("--out", "out_dir", default=None, type=click.Path(file_okay=False),
+              help="Folder for metrics.json, per_landmark.csv and ced.png "
+                   "(default: next to the checkpoint, eval-DATASET).")
+@click.option("--kind", default="auto", show_default=True,
+              type=click.Choice(["auto", "ibug", "aflw", "unlabelled", "synthetic"]))
+@click.option("--crop", default=None, type=click.Choice(["auto", "rect", "landmarks", "none"]),
+              help="Face crop (default: the training config's).")
+@click.option("--margin", default=None, type=float, help="Crop side / face extent.")
+@click.option("--batch-size", default=16, show_default=True)
+@model_option
+@threads_option
+def eval_cmd(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, model_path, threads):
+    """Landmark error (mean, median, per landmark), NME and a CED curve of a checkpoint.
+
+    On synthetic renders also yaw/pitch/roll, alpha and texture errors.
+
+    Example: mmstn eval --checkpoint runs/synthetic/checkpoint.pt data/synth/val
+    """
+    import functools
+
+    import numpy as np
+    from torch.utils.data import DataLoader
+
+    from .data import FaceDataset, collate_with_flips, open_records
+    from .data.readers import DatasetError
+    from .evaluate import evaluate, write_ced_png
+
+    _threads(threads)
+    stn, localiser, cfg = _load_checkpoint(checkpoint, model_path)
+    try:
+        _, recs = open_records(dataset, kind, None, cfg["model"]["landmark_set"])
+    except DatasetError as e:
+        raise _fail(e) from None
+    if not recs:
+        raise click.ClickException(f"{dataset}: no images")
+    ds = FaceDataset(recs, cfg["data"]["input_size"], crop or cfg["data"]["crop"],
+                     cfg["data"]["margin"] if margin is None else margin,
+                     n_landmarks=len(stn.model.landmarks(stn.landmark_set)[0]),
+                     n_params=stn.model.n_params)
+    loader = DataLoader(ds, batch_size=batch_size, shuffle=False,
+                        collate_fn=functools.partial(collate_with_flips, scheme=ds.scheme,
+                                                     flips=False))
+    res = evaluate(stn, localiser, loader)
+    s = res["summary"]
+    out_dir = out_dir or os.path.join(os.path.dirname(os.path.abspath(checkpoint)),
+                                      "eval-" + os.path.basename(os.path.normpath(dataset)))
+    os.makedirs(out_dir, exist_ok=True)
+    names = stn.model.landmark_names(stn.landmark_set)
+    with open(os.path.join(out_dir, "per_landmark.csv"), "w", encoding="utf-8") as f:
+        f.write("index,name,mean_error_px\n")
+        for i, (n, e) in enumerate(zip(names, res["per_landmark"])):
+            f.write(f"{i},{n},{'' if not np.isfinite(e) else f'{e:.4f}'}\n")
+    with open(os.path.join(out_dir, "metrics.json"), "w", encoding="utf-8") as f:
+        json.dump({"summary": s, "per_image": res["per_image"]}, f, indent=2, default=float)
+    nme = np.array([r["nme"] for r in res["per_image"]], dtype=float)
+    write_ced_png(os.path.join(out_dir, "ced.png"), {os.path.basename(os.path.normpath(dataset)): nme})
+    rows = [("images", f"{s['n_images']}")]
+    for k, label in (("landmark_px", "landmark error (input px)"),
+                     ("landmark_image_px", "landmark error (image px)"), ("nme", "NME (IOD)"),
+                     ("yaw_deg", "yaw error (deg)"), ("pitch_deg", "pitch error (deg)"),
+                     ("roll_deg", "roll error (deg)"), ("alpha", "alpha RMS error"),
+                     ("texture", "texture RMS error")):
+        if k in s:
+            med = s.get(k + "_median")
+            scale = 100.0 if k == "nme" else 1.0
+            unit = " %" if k == "nme" else ""
+            rows.append((label, f"mean {scale * s[k]:.3f}{unit}"
+                         + (f", median {scale * med:.3f}{unit}" if med is not None else "")))
+    width = max(len(r[0]) for r in rows)
+    for a, b in rows:
+        click.echo(f"{a:<{width}}  {b}")
+    worst = [(e, n) for n, e in zip(names, res["per_landmark"]) if np.isfinite(e)]
+    if worst:
+        worst.sort(reverse=True)
+        click.echo("worst landmarks (input px): " + ", ".join(f"{n} {e:.2f}" for e, n in worst[:5]))
+    click.echo(f"wrote {out_dir}/metrics.json, per_landmark.csv, ced.png")
+
+
+@click.command("normalize")
+@checkpoint_option
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True))
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))
+@click.option("--batch-size", default=16, show_default=True)
+@click.option("--crop", default="auto", show_default=True,
+              type=click.Choice(["auto", "landmarks", "none"]),
+              help="auto: from STEM.pts beside the photo when present, else the whole photo.")
+@click.option("--margin", default=None, type=float, help="Crop side / landmark extent.")
+@click.option("--strict", is_flag=True, help="Fail on an unreadable image.")
+@model_option
+@threads_option
+def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, strict, model_path, threads):
+    """Pose-normalised textures of photos: per image STEM_texture.png, STEM_mask.png,
+    STEM.json (theta, landmarks) and a contact_sheet.png.
+
+    Example: mmstn normalize --checkpoint runs/synthetic/checkpoint.pt photos/ --out norm/
+    """
+    from .normalize import collect_images, normalize_images
+
+    _threads(threads)
+    stn, localiser, cfg = _load_checkpoint(checkpoint, model_path)
+    paths = collect_images(inputs)
+    if not paths:
+        raise click.ClickException("no images found in " + ", ".join(inputs))
+    try:
+        res = normalize_images(stn, localiser, cfg, paths, out_dir, batch_size, crop, margin, strict)
+    except ValueError as e:
+        raise _fail(e) from None
+    skipped = len(paths) - len(res)
+    click.echo(f"normalised {len(res)} image(s) to {out_dir}"
+               + (f"; skipped {skipped} unreadable" if skipped else ""))
+
+
+@click.command("average")
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True))
+@click.option("--checkpoint", default=None, type=click.Path(exists=True, dir_okay=False),
+              help="Normalise INPUTS (photos) first; without it INPUTS are `mmstn normalize` "
+                   "output folders.")
+@click.option("--out", "out_path", required=True, type=click.Path(dir_okay=False),
+              help="Average texture PNG (a STEM_coverage.png is written beside it).")
+@click.option("--batch-size", default=16, show_default=True)
+@model_option
+@threads_option
+def average_cmd(inputs, checkpoint, out_path, batch_size, model_path, threads):
+    """Mask-weighted mean of the normalised textures of many photos of one person
+    (the paper's Figure 4).
+
+    Example: mmstn average --checkpoint runs/synthetic/checkpoint.pt person/ --out mean.png
+    """
+    from .io import save_image
+    from .normalize import average_textures, collect_images, normalize_images, read_normalized
+
+    _threads(threads)
+    if checkpoint is not None:
+        stn, localiser, cfg = _load_checkpoint(checkpoint, model_path)
+        paths = collect_images(inputs)
+        res = normalize_images(stn, localiser, cfg, paths, None, batch_size)
+        textures, masks = [r["texture"] for r in res], [r["mask"] for r in res]
+    else:
+        textures, masks = [], []
+        for d in inputs:
+            if not os.path.isdir(d):
+                raise click.ClickException(f"{d}: not a folder (give --checkpoint to average photos)")
+            t, m = read_normalized(d)
+            textures += t
+            masks += m
+    if not textures:
+        raise click.ClickException("no textures to average")
+    try:
+        mean, coverage = average_textures(textures, masks)
+    except ValueError as e:
+        raise _fail(e) from None
+    d = os.path.dirname(os.path.abspath(out_path))
+    os.makedirs(d, exist_ok=True)
+    save_image(out_path, mean)
+    stem = os.path.splitext(out_path)[0]
+    save_image(stem + "_coverage.png", coverage / coverage.max().clamp_min(1))
+    click.echo(f"averaged {len(textures)} texture(s) into {out_path}")
+
+
+COMMANDS = [synth_cmd, train_cmd, eval_cmd, normalize_cmd, average_cmd]
+
+
+def register(group: click.Group) -> click.Group:
+    """Add ``synth``, ``train``, ``eval``, ``normalize`` and ``average`` to ``group``."""
+    for cmd in COMMANDS:
+        group.add_command(cmd)
+    return group
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+def cli():
+    """mmstn training commands (standalone; the same commands are registered in `mmstn`)."""
+
+
+register(cli)
+
+if __name__ == "__main__":  # pragma: no cover
+    cli()

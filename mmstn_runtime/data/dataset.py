@@ -1,0 +1,244 @@
+"""Face crops for the localiser, horizontal flips for the Siamese loss, a resumable sampler.
+
+Data form of a sample (``FaceDataset[i]``): ``image (3, S, S)`` float32 in [0, 1],
+``landmarks (L, 2)`` float32 crop pixels (NaN where missing), ``confidence (L,)`` float32,
+``theta (6 + D,)`` in crop pixels for synthetic records (else NaN), ``index``, ``ok``.
+A batch (:func:`collate_with_flips`) holds the B readable samples followed by their B
+horizontal flips: ``images (2B, 3, S, S)``, ``landmarks (2B, L, 2)``, ``confidence (2B, L)``.
+
+Crop geometry (pixel centres at integers): a square box of side ``side`` and top-left corner
+``(Lx, Ly)`` in corner coordinates (= centre coordinates + 0.5) is resized to S x S, so
+``x_crop = (x + 0.5 - Lx) * S / side - 0.5``.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from typing import Iterator, List, Optional, Sequence
+
+import numpy as np
+import torch
+from PIL import Image
+from torch.utils.data import Dataset, Sampler
+from torch.utils.data.distributed import DistributedSampler
+
+from .readers import Record
+from .schemes import flip_permutation
+
+__all__ = ["FaceDataset", "crop_box", "crop_image", "transform_points", "transform_theta",
+           "collate_with_flips", "ResumableSampler", "CROP_MODES"]
+
+log = logging.getLogger("mmstn.data")
+
+CROP_MODES = ("auto", "rect", "landmarks", "none")
+
+
+def crop_box(record: Record, image_size, mode: str = "auto", margin: float = 1.3):
+    """Square crop box ``(Lx, Ly, side)`` in corner coordinates.
+
+    ``rect``: the record's rectangle (x, y, w, h), side = margin * max(w, h), same centre;
+    ``landmarks``: the bounding box of the confident landmarks, likewise; ``none``: the
+    square of side max(W, H) centred on the image (letterbox); ``auto``: rect, else
+    landmarks (>= 2 points), else none.
+    """
+    W, H = image_size
+    if mode not in CROP_MODES:
+        raise ValueError(f"crop must be one of {', '.join(CROP_MODES)}, got {mode!r}")
+    use = None
+    if record.confidence is not None and record.landmarks is not None:
+        use = (record.confidence > 0) & np.isfinite(record.landmarks).all(1)
+    if mode == "auto":
+        if record.rect is not None:
+            mode = "rect"
+        elif use is not None and use.sum() >= 2:
+            mode = "landmarks"
+        else:
+            mode = "none"
+    if mode == "rect":
+        if record.rect is None:
+            raise ValueError(f"{record.path}: crop 'rect' but the record has no rectangle")
+        x, y, w, h = [float(v) for v in record.rect]  # corner-style rectangle
+        cx, cy, side = x + w / 2.0, y + h / 2.0, margin * max(w, h)
+    elif mode == "landmarks":
+        if use is None or use.sum() < 2:
+            raise ValueError(f"{record.path}: crop 'landmarks' needs at least 2 landmarks")
+        p = record.landmarks[use]
+        lo, hi = p.min(0), p.max(0)
+        cx, cy = (lo + hi) / 2.0 + 0.5
+        side = margin * max(float((hi - lo).max()), 1.0)
+    else:
+        cx, cy, side = W / 2.0, H / 2.0, float(max(W, H))
+    return cx - side / 2.0, cy - side / 2.0, side
+
+
+def crop_image(im: Image.Image, box, size: int) -> Image.Image:
+    """Resize the square ``box = (Lx, Ly, side)`` (corner coordinates) of ``im`` to
+    ``size x size`` (antialiased bilinear; black outside the image)."""
+    Lx, Ly, side = box
+    W, H = im.size
+    pad_l = max(0, int(math.ceil(-Lx)))
+    pad_t = max(0, int(math.ceil(-Ly)))
+    pad_r = max(0, int(math.ceil(Lx + side - W)))
+    pad_b = max(0, int(math.ceil(Ly + side - H)))
+    if pad_l or pad_t or pad_r or pad_b:
+        canvas = Image.new(im.mode, (W + pad_l + pad_r, H + pad_t + pad_b))
+        canvas.paste(im, (pad_l, pad_t))
+        im, Lx, Ly = canvas, Lx + pad_l, Ly + pad_t
+    return im.resize((size, size), Image.BILINEAR, box=(Lx, Ly, Lx + side, Ly + side))
+
+
+def transform_points(points: np.ndarray, box, size: int) -> np.ndarray:
+    """Image pixels -> crop pixels: ``(p + 0.5 - L) * size / side - 0.5``; ``points (..., 2)``."""
+    Lx, Ly, side = box
+    k = size / side
+    out = np.array(points, dtype=np.float64, copy=True)
+    out[..., 0] = (out[..., 0] + 0.5 - Lx) * k - 0.5
+    out[..., 1] = (out[..., 1] + 0.5 - Ly) * k - 0.5
+    return out
+
+
+def transform_theta(theta: np.ndarray, box, size: int) -> np.ndarray:
+    """theta of the full image -> theta of the crop (t as points, log s + log(size / side))."""
+    theta = np.array(theta, dtype=np.float64, copy=True)
+    theta[3:5] = transform_points(theta[3:5], box, size)
+    theta[5] += math.log(size / box[2])
+    return theta
+
+
+class FaceDataset(Dataset):
+    """Cropped, resized faces from a list of :class:`Record`.
+
+    Args:
+        records: from :mod:`mmstn_runtime.data.readers`.
+        size: crop side S in pixels (the localiser input).
+        crop: one of ``CROP_MODES``.
+        margin: box side / face extent.
+        n_landmarks: L for records without landmarks.
+        n_params: 6 + D for the NaN theta of non-synthetic records.
+        cache: keep the cropped 8-bit images in memory after the first read.
+        strict: raise on an unreadable image instead of marking it.
+    """
+
+    def __init__(self, records: Sequence[Record], size: int = 224, crop: str = "auto",
+                 margin: float = 1.3, n_landmarks: Optional[int] = None, n_params: int = 16,
+                 cache: bool = False, strict: bool = False):
+        if crop not in CROP_MODES:
+            raise ValueError(f"crop must be one of {', '.join(CROP_MODES)}, got {crop!r}")
+        self.records = list(records)
+        self.size = int(size)
+        self.crop = crop
+        self.margin = float(margin)
+        schemes = {r.scheme for r in self.records if r.scheme is not None}
+        if len(schemes) > 1:
+            raise ValueError(f"records mix landmark schemes {sorted(schemes)}")
+        self.scheme = schemes.pop() if schemes else None
+        if n_landmarks is None:
+            n_landmarks = next((len(r.confidence) for r in self.records if r.confidence is not None), 0)
+        self.n_landmarks = int(n_landmarks)
+        self.n_params = int(n_params)
+        self.strict = strict
+        self._cache = {} if cache else None
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def _load(self, rec: Record):
+        try:
+            with Image.open(rec.path) as im:
+                im = im.convert("RGB")
+                im.load()
+        except (OSError, SyntaxError, ValueError) as e:
+            if self.strict:
+                raise ValueError(f"{rec.path}: not a readable image ({type(e).__name__})") from None
+            return None
+        return im
+
+    def __getitem__(self, i: int) -> dict:
+        rec = self.records[i]
+        S, L = self.size, self.n_landmarks
+        cached = self._cache.get(i) if self._cache is not None else None
+        if cached is None:
+            im = self._load(rec)
+            if im is None:
+                return {"ok": False, "index": i, "path": rec.path}
+            box = crop_box(rec, im.size, self.crop, self.margin)
+            pix = np.asarray(crop_image(im, box, S), dtype=np.uint8)
+            if self._cache is not None:
+                self._cache[i] = (pix, box)
+        else:
+            pix, box = cached
+        image = torch.from_numpy(np.ascontiguousarray(pix.transpose(2, 0, 1))).float() / 255.0
+        if rec.landmarks is not None:
+            lms = transform_points(rec.landmarks, box, S)
+            conf = np.asarray(rec.confidence, np.float32)
+        else:
+            lms = np.full((L, 2), np.nan)
+            conf = np.zeros(L, np.float32)
+        theta = (transform_theta(rec.extra["theta"], box, S) if "theta" in rec.extra
+                 else np.full(self.n_params, np.nan))
+        return {"ok": True, "index": i, "image": image,
+                "landmarks": torch.from_numpy(lms.astype(np.float32)),
+                "confidence": torch.from_numpy(conf), "theta": torch.from_numpy(theta),
+                "box": torch.tensor(box, dtype=torch.float64)}
+
+
+def collate_with_flips(samples: List[dict], scheme: Optional[str], flips: bool = True) -> dict:
+    """Stack the readable samples and append their horizontal flips.
+
+    Returns a dict with ``images (2B, 3, S, S)`` (or B without flips), ``landmarks``,
+    ``confidence``, ``theta (B, 6 + D)`` (originals only), ``index (B,)``, ``n`` = B,
+    ``n_skipped`` (unreadable images) and ``skipped`` (their paths).
+    """
+    good = [s for s in samples if s["ok"]]
+    skipped = [s["path"] for s in samples if not s["ok"]]
+    if not good:
+        return {"n": 0, "n_skipped": len(skipped), "skipped": skipped}
+    images = torch.stack([s["image"] for s in good])
+    lms = torch.stack([s["landmarks"] for s in good])
+    conf = torch.stack([s["confidence"] for s in good])
+    batch = {"n": len(good), "n_skipped": len(skipped), "skipped": skipped,
+             "theta": torch.stack([s["theta"] for s in good]),
+             "index": torch.tensor([s["index"] for s in good]),
+             "box": torch.stack([s["box"] for s in good])}
+    if flips:
+        S = images.shape[-1]
+        if scheme is not None and lms.shape[1]:
+            perm = torch.from_numpy(flip_permutation(scheme))
+            flms = lms[:, perm].clone()
+            flms[..., 0] = (S - 1) - flms[..., 0]
+            fconf = conf[:, perm]
+        else:
+            flms, fconf = lms.clone(), conf.clone()
+        images = torch.cat([images, images.flip(-1)])
+        lms = torch.cat([lms, flms])
+        conf = torch.cat([conf, fconf])
+    batch.update(images=images, landmarks=lms, confidence=conf)
+    return batch
+
+
+class ResumableSampler(Sampler):
+    """A :class:`DistributedSampler` (``set_epoch`` reshuffles) that can start mid-epoch.
+
+    Rank r of W takes positions r, r + W, ... of the epoch's permutation, so the union of the
+    ranks' first k batches of size B / W equals the first k batches of size B of one process.
+    ``skip`` local samples are dropped at the start of the next iteration (the resume point).
+    """
+
+    def __init__(self, dataset, num_replicas: int = 1, rank: int = 0, shuffle: bool = True,
+                 seed: int = 0, drop_last: bool = True):
+        self.base = DistributedSampler(dataset, num_replicas=num_replicas, rank=rank,
+                                       shuffle=shuffle, seed=seed, drop_last=drop_last)
+        self.skip = 0
+
+    def set_epoch(self, epoch: int, skip: int = 0) -> None:
+        self.base.set_epoch(epoch)
+        self.skip = int(skip)
+
+    def __iter__(self) -> Iterator[int]:
+        it = iter(self.base)
+        for _ in range(self.skip):
+            next(it, None)
+        return it
+
+    def __len__(self) -> int:
+        return max(0, len(self.base) - self.skip)

@@ -1,0 +1,44 @@
+"""Config files: shipped configs load, unknown keys and bad values fail clearly."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from mmstn_runtime.train import ConfigError, DEFAULT_CONFIG, load_config
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+
+
+@pytest.mark.parametrize("name", ["synthetic.toml", "paper-aflw.toml"])
+def test_shipped_configs_load(name):
+    cfg = load_config(CONFIGS / name)
+    assert cfg["loss"]["landmark"] == 0.8998 and cfg["loss"]["prior"] == 0.1
+    assert cfg["loss"]["siamese"] == 1e-4 and cfg["loss"]["symmetry"] == 1e-4
+    assert cfg["optim"]["head_lr_mult"] == 4.0 and cfg["optim"]["batch_size"] == 32
+
+
+def test_paper_defaults():
+    """The defaults are the paper's recipe."""
+    assert DEFAULT_CONFIG["loss"] == {"landmark": 0.8998, "prior": 0.1, "siamese": 1e-4,
+                                      "symmetry": 1e-4, "equivariant_siamese": False}
+    assert DEFAULT_CONFIG["optim"]["head_lr_mult"] == 4.0
+    assert DEFAULT_CONFIG["optim"]["batch_size"] == 32
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[optim]\nlrr = 0.1\n", "unknown key 'optim.lrr' (known keys in [optim]: name, lr,"),
+    ("[optimiser]\nlr = 0.1\n", "unknown section [optimiser]"),
+    ("[optim]\nlr = 'fast'\n", "optim.lr must be float, got 'fast'"),
+    ("[optim]\nbatch_size = 3.5\n", "optim.batch_size must be int, got 3.5"),
+    ("[localiser]\nbackbone = 'vgg19'\n", "localiser.backbone must be one of compact, vgg16"),
+    ("[data\n", "not valid TOML"),
+])
+def test_errors_name_key_and_file(tmp_path, text, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as e:
+        load_config(path)
+    assert str(e.value).startswith(f"{path}: ")
+    assert message in str(e.value)
+    assert "\n" not in str(e.value)

@@ -1,0 +1,159 @@
+"""Training: the loss falls, checkpoints are atomic, resume is exact, torchrun matches."""
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from mmstn_runtime.train import load_config, main, save_checkpoint
+
+ROOT = Path(__file__).resolve().parents[2]
+PY = sys.executable
+
+
+def _rows(run):
+    with open(os.path.join(run, "metrics.csv"), newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _losses(run):
+    return [(int(r["step"]), float(r["loss"])) for r in _rows(run) if r["loss"]]
+
+
+def _cli(*args, env=None, **kw):
+    e = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    e.update(env or {})
+    return subprocess.Popen([PY, "-m", "mmstn_runtime.cli_train", *args], cwd=ROOT, env=e,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **kw)
+
+
+def test_few_steps_reduce_loss(tmp_path, tiny_config, tiny_synth):
+    """30 steps on 12 tiny renders lower the training loss and write the run folder."""
+    cfg = load_config(tiny_config)
+    res = main(cfg, tiny_synth, tmp_path / "run", max_steps=30)
+    assert res["step"] == 30
+    losses = [v for _, v in _losses(tmp_path / "run")]
+    assert len(losses) == 30
+    first, last = sum(losses[:5]) / 5, sum(losses[-5:]) / 5
+    assert last < 0.7 * first, (first, last)
+    for name in ("checkpoint.pt", "metrics.csv", "curves.png"):
+        assert (tmp_path / "run" / name).is_file()
+    ck = torch.load(tmp_path / "run" / "checkpoint.pt", map_location="cpu", weights_only=False)
+    assert ck["step"] == 30 and ck["config"]["optim"]["batch_size"] == 4
+    assert {"torch", "numpy", "python"} <= set(ck["rng"]) and "sampler" in ck
+    rows = _rows(tmp_path / "run")
+    assert rows[0]["step"] == "0" and rows[0]["val_landmark_px"]  # the untrained localiser
+    assert rows[-1]["val_nme"] and rows[-1]["val_yaw_deg"] and rows[-1]["val_texture"]
+
+
+def test_checkpoint_atomic_on_failure(tmp_path, monkeypatch):
+    """A save that dies half-way leaves the previous checkpoint intact."""
+    path = tmp_path / "checkpoint.pt"
+    save_checkpoint(path, {"step": 1, "w": torch.ones(3)})
+
+    def broken_save(obj, f, *a, **k):
+        f.write(b"partial")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", broken_save)
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint(path, {"step": 2, "w": torch.zeros(3)})
+    monkeypatch.undo()
+    ck = torch.load(path, weights_only=False)
+    assert ck["step"] == 1 and torch.equal(ck["w"], torch.ones(3))
+
+
+def test_checkpoint_never_half_written(tmp_path):
+    """A process saving checkpoints in a loop is SIGKILLed: the file always loads."""
+    code = ("import torch, sys; sys.path.insert(0, %r)\n"
+            "from mmstn_runtime.train import save_checkpoint\n"
+            "x = torch.randn(1_000_000)\n"
+            "for i in range(10000):\n"
+            "    save_checkpoint(%r, {'i': i, 'x': x + i})\n" % (str(ROOT), str(tmp_path / "c.pt")))
+    for delay in (0.8, 1.3):
+        p = subprocess.Popen([PY, "-c", code])
+        t0 = time.time()
+        while not (tmp_path / "c.pt").exists() and time.time() - t0 < 30:
+            time.sleep(0.01)
+        time.sleep(delay)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        ck = torch.load(tmp_path / "c.pt", weights_only=False)
+        assert torch.equal(ck["x"][:3], ck["x"][:3]) and float(ck["x"][0] - ck["x"][0]) == 0
+        assert ck["x"].numel() == 1_000_000
+
+
+def test_sigkill_resume_is_exact(tmp_path, tiny_config, tiny_synth):
+    """Killed mid-epoch with SIGKILL and resumed, a run ends at the same step with weights
+    equal to an uninterrupted run's (deterministic mode)."""
+    steps = "20"
+    a = _cli("train", tiny_config, "--data", tiny_synth, "--out", str(tmp_path / "a"),
+             "--max-steps", steps)
+    out_a = a.communicate(timeout=120)[0].decode()
+    assert a.returncode == 0, out_a
+    b = _cli("train", tiny_config, "--data", tiny_synth, "--out", str(tmp_path / "b"),
+             "--max-steps", steps, env={"MMSTN_TEST_STEP_DELAY": "0.15"})
+    ck_path = tmp_path / "b" / "checkpoint.pt"
+    t0 = time.time()
+    killed_at = None
+    while time.time() - t0 < 120 and b.poll() is None:
+        if ck_path.exists():
+            step = torch.load(ck_path, map_location="cpu", weights_only=False)["step"]
+            if step >= 7:  # 3 steps per epoch, checkpoints every 3: kill between checkpoints
+                time.sleep(0.2)
+                os.kill(b.pid, signal.SIGKILL)
+                killed_at = step
+                break
+        time.sleep(0.02)
+    b.wait()
+    assert killed_at is not None and b.returncode == -signal.SIGKILL
+    assert torch.load(ck_path, map_location="cpu", weights_only=False)["step"] < int(steps)
+    c = _cli("train", tiny_config, "--data", tiny_synth, "--out", str(tmp_path / "b"),
+             "--max-steps", steps, "--resume")
+    out_c = c.communicate(timeout=120)[0].decode()
+    assert c.returncode == 0, out_c
+    ka = torch.load(tmp_path / "a" / "checkpoint.pt", map_location="cpu", weights_only=False)
+    kb = torch.load(ck_path, map_location="cpu", weights_only=False)
+    assert ka["step"] == kb["step"] == int(steps)
+    for k, v in ka["localiser"].items():
+        assert torch.equal(v, kb["localiser"][k]), k
+    la, lb = _losses(tmp_path / "a"), _losses(tmp_path / "b")
+    assert la == lb  # the metrics rows after the last checkpoint were replaced, not duplicated
+
+
+def test_torchrun_two_processes_match_one(tmp_path, tiny_config, tiny_synth):
+    """2 CPU processes (gloo) with the same global batch follow the one-process loss curve.
+
+    Tolerance: 1e-5 relative at step 1, 2 % per step over 6 Adam steps (measured: < 1e-4).
+    The loss terms are rescaled to the global batch and BatchNorm runs over the global batch
+    (AllReduceBatchNorm2d), so only float rounding differs.
+    """
+    torchrun = Path(PY).with_name("torchrun")
+    if not torchrun.exists():
+        pytest.skip("torchrun not installed")
+    one = _cli("train", tiny_config, "--data", tiny_synth, "--out", str(tmp_path / "one"),
+               "--max-steps", "6")
+    out = one.communicate(timeout=120)[0].decode()
+    assert one.returncode == 0, out
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    two = subprocess.run([str(torchrun), "--nproc_per_node=2", "--master_port=29531",
+                          "-m", "mmstn_runtime.cli_train", "train", tiny_config, "--data",
+                          tiny_synth, "--out", str(tmp_path / "two"), "--max-steps", "6"],
+                         cwd=ROOT, env=env, capture_output=True, timeout=180)
+    assert two.returncode == 0, two.stdout.decode()[-2000:] + two.stderr.decode()[-2000:]
+    l1, l2 = _losses(tmp_path / "one"), _losses(tmp_path / "two")
+    assert [s for s, _ in l1] == [s for s, _ in l2] == list(range(1, 7))
+    assert abs(l1[0][1] - l2[0][1]) <= 1e-5 * abs(l1[0][1])
+    for (_, a), (_, b) in zip(l1, l2):
+        assert abs(a - b) <= 0.02 * abs(a), (l1, l2)
+    assert l1[-1][1] != l1[0][1]
+    print("max relative difference", max(abs(a - b) / abs(a) for (_, a), (_, b) in zip(l1, l2)))
+    ck = torch.load(tmp_path / "two" / "checkpoint.pt", map_location="cpu", weights_only=False)
+    assert ck["world_size"] == 2 and len(ck["rng"]) == 2
