@@ -49,6 +49,8 @@ __all__ = [
     "fetch",
     "list_recipes",
     "load_recipe",
+    "recipe_from_dict",
+    "resolve",
     "sha256_file",
 ]
 
@@ -374,16 +376,19 @@ def _download(url: str, dest: Path, sha256: str, label: str, progress: bool) -> 
             # timeouts, resets, truncated bodies, bad URLs, disk full
             raise RecipeError(f"{label}: download failed: {type(err).__name__}: {err} "
                               f"(from {url})") from None
-        got = h.hexdigest()
-        if got != sha256:
-            raise RecipeError(f"{label}: sha256 mismatch, expected {sha256}, got {got} "
-                              f"(from {url})")
-        _make_readable(tmp)
-        os.replace(tmp, dest)
+        _install_verified(tmp, dest, h.hexdigest(), sha256, label, url)
     finally:
         if fd != -1:
             os.close(fd)
         tmp.unlink(missing_ok=True)
+
+
+def _install_verified(tmp: Path, dest: Path, got: str, expected: str, label: str, origin: str) -> None:
+    """Rename the verified temp file into place; a checksum mismatch is a RecipeError."""
+    if got != expected:
+        raise RecipeError(f"{label}: sha256 mismatch, expected {expected}, got {got} (from {origin})")
+    _make_readable(tmp)
+    os.replace(tmp, dest)
 
 
 def _progress_bar(label: str, total: int | None, progress: bool):
@@ -421,12 +426,7 @@ def _extract_member(archive_path: Path, member: str, dest: Path, f: RecipeFile,
                     zlib.error) as err:
                 raise RecipeError(f"{f.name}: cannot extract {member!r}: "
                                   f"{type(err).__name__}: {err} (from {origin})") from None
-        got = h.hexdigest()
-        if got != f.sha256:
-            raise RecipeError(f"{f.name}: sha256 mismatch, expected {f.sha256}, got {got} "
-                              f"(from {origin}!{member})")
-        _make_readable(tmp)
-        os.replace(tmp, dest)
+        _install_verified(tmp, dest, h.hexdigest(), f.sha256, f.name, f"{origin}!{member}")
     finally:
         if fd != -1:
             os.close(fd)
