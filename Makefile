@@ -72,7 +72,7 @@ bench: $(STAMP)
 	$(PY) bench/bench_assets.py
 
 lint: $(STAMP)
-	$(PY) -m pyflakes mmstn_assets mmstn_runtime data_recipes tests bench 2>/dev/null || true
+	$(PY) -m pyflakes mmstn_assets mmstn_runtime data_recipes tests bench
 
 clean:
 	rm -rf $(BUILD)

@@ -8,7 +8,32 @@ Standard library only (tqdm is imported lazily for download progress); no torch,
 See docs/data.md for the recipes and the lookup order (mirror, cache, download).
 """
 
-from . import recipe as _recipe
-from .recipe import *  # noqa: F401,F403  (the public names are recipe.__all__)
+from .recipe import (
+    Archive,
+    Recipe,
+    RecipeError,
+    RecipeFile,
+    default_cache,
+    default_mirror,
+    fetch,
+    list_recipes,
+    load_recipe,
+    recipe_from_dict,
+    resolve,
+    sha256_file,
+)
 
-__all__ = list(_recipe.__all__)
+__all__ = [
+    "Archive",
+    "Recipe",
+    "RecipeError",
+    "RecipeFile",
+    "default_cache",
+    "default_mirror",
+    "fetch",
+    "list_recipes",
+    "load_recipe",
+    "recipe_from_dict",
+    "resolve",
+    "sha256_file",
+]

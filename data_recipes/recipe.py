@@ -39,20 +39,6 @@ try:  # Python >= 3.11
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
-__all__ = [
-    "Archive",
-    "Recipe",
-    "RecipeError",
-    "RecipeFile",
-    "default_cache",
-    "default_mirror",
-    "fetch",
-    "list_recipes",
-    "load_recipe",
-    "recipe_from_dict",
-    "resolve",
-    "sha256_file",
-]
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 REPO_ROOT = PACKAGE_DIR.parent

@@ -54,14 +54,19 @@ def _source_kwargs(options: dict) -> dict:
 
 
 class _Errors:
-    """Turn AssetError (and data recipe errors) into click errors."""
+    """Turn AssetError, data recipe errors and OS errors (unwritable output) into one-line click errors."""
 
     def __enter__(self):
         return self
 
     def __exit__(self, kind, value, _tb):
-        if value is not None and isinstance(value, AssetError) or (value is not None and type(value).__name__ == "RecipeError"):
+        if value is None:
+            return False
+        if isinstance(value, AssetError) or type(value).__name__ == "RecipeError":
             raise click.ClickException(str(value)) from None
+        if isinstance(value, OSError):
+            where = value.filename if value.filename is not None else "output"
+            raise click.ClickException(f"{where}: {value.strerror or value}") from None
         return False
 
 
@@ -204,7 +209,7 @@ def _summary_lines(path, image, problems) -> list[str]:
         f"{path}: {image.source} geometry image {image.height}x{image.width}, "
         f"{image.n_identity} identity + {image.n_expression} expression components",
         f"  schema v{geometry_image.FORMAT_VERSION}: " + ("valid" if not problems else "; ".join(problems)),
-        f"  landmark sets: " + ", ".join(f"{n} ({int(s.available.sum())}/{len(s.names)} available)" for n, s in image.landmarks.items()),
+        "  landmark sets: " + ", ".join(f"{n} ({int(s.available.sum())}/{len(s.names)} available)" for n, s in image.landmarks.items()),
     ]
     if q:
         m, a = q["mirror_error_mm"], q["cell_area_ratio"]

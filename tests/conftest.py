@@ -11,6 +11,16 @@ SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SFM_DIR = SHARED_DATA / "sfm"
 FACES_DIR = SHARED_DATA / "faces"
 
+def pytest_sessionstart(session):
+    """With MMSTN_REQUIRE_DATA=1 (set by .ci/run) missing shared data fails the run instead of skipping tests."""
+    import os
+
+    if os.environ.get("MMSTN_REQUIRE_DATA") == "1":
+        missing = [str(p) for p in (SFM_DIR / "sfm_shape_3448.bin", FACES_DIR / "image_0010.pts", SHARED_DATA / "bfm" / "BFM_UV.mat") if not p.is_file()]
+        if missing:
+            raise pytest.UsageError(f"MMSTN_REQUIRE_DATA=1 but shared data is missing: {', '.join(missing)}")
+
+
 needs_sfm = pytest.mark.skipif(not (SFM_DIR / "sfm_shape_3448.bin").is_file(), reason="../shared/data/sfm is not present")
 
 

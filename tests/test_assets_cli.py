@@ -173,3 +173,12 @@ def test_sfm_build_and_fetch_commands(tmp_path):
     fetched = run("fetch", "sfm")
     assert fetched.exit_code == 0 and "sfm_shape_3448.bin" in fetched.output
     assert "no recipe named 'no-such-recipe'" in one_line_error(run("fetch", "no-such-recipe"))
+
+
+def test_unwritable_output_is_a_one_line_error(disk, tmp_path):
+    _, _, _, mesh_path, basis_path = disk
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("x")
+    line = one_line_error(run("build", "--source", "generic", "--mesh", mesh_path, "--basis", basis_path,
+                              "--n-identity", 3, "--n-expression", 0, "--size", 32, "--quiet", "-o", blocker / "model.h5"))
+    assert line.startswith(f"Error: {blocker}")

@@ -36,7 +36,7 @@ def test_blendshape_basis_is_orthogonal_and_keeps_the_second_moment():
 
 
 def test_acceptance_figures(sfm_build):
-    """0 flips, full coverage, valid everywhere, mirror error and cell areas within the paper's, landmarks < 0.5 mm."""
+    """0 flips, full coverage, valid everywhere, mirror error and cell areas better than the paper's, landmarks < 0.15 mm."""
     _, image, prepared = sfm_build
     q = image.quality
     assert prepared.report["symmetric_topology"] and prepared.report["weights"] == "cotangent"
@@ -44,9 +44,13 @@ def test_acceptance_figures(sfm_build):
     assert q["grid_coverage"] == 1.0
     assert (image.valid >= 1).all() and (image.valid == 2).any()
     assert np.isfinite(image.mean).all() and np.isfinite(image.basis).all()
-    assert q["mirror_error_mm"]["p50"] <= 0.66 and q["mirror_error_mm"]["p95"] <= 1.29
-    assert q["cell_area_ratio"]["p5"] >= 0.5 and q["cell_area_ratio"]["p95"] <= 2.0
-    assert q["landmark_error_mm"]["ibug68"]["mean"] <= 0.5
+    assert prepared.report["mirror_mode"] == "right half flattened, left half by mirror projection onto it"
+    # acceptance: median <= 0.66, p95 <= 1.29 mm (the paper's); measured 0.269 / 0.506, so the
+    # bounds sit near the measurement to catch a fall-back to the topological embedding (0.50 / 1.15)
+    assert q["mirror_error_mm"]["p50"] <= 0.30 and q["mirror_error_mm"]["p95"] <= 0.55
+    assert q["cell_area_ratio"]["p5"] >= 0.57 and q["cell_area_ratio"]["p95"] <= 1.78  # the paper's BFM figures
+    assert q["cell_area_ratio"]["p1"] >= 0.45 and q["cell_area_ratio"]["min"] > 0.05
+    assert q["landmark_error_mm"]["ibug68"]["mean"] <= 0.15
     assert image.mean.shape == (224, 224, 3) and image.basis.shape == (10, 224, 224, 3)
 
 

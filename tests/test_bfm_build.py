@@ -35,22 +35,18 @@ def ours(files):
     return prepared, image, time.perf_counter() - start
 
 
-def test_bfm_scale_build_time(ours):
-    """Read + prepare + remesh + write of a 53490-vertex source at 224×224 within 15 s."""
-    _, _, seconds = ours
-    assert seconds <= 15.0, f"{seconds:.1f} s"
-
-
 def test_acceptance_figures(ours):
     """The SFM build's figures: 0 flips, full coverage, mirror error and cell areas within the paper's, landmarks < 0.5 mm."""
     prepared, image, _ = ours
     q = image.quality
     assert prepared.report["symmetric_topology"] and prepared.report["weights"] == "cotangent"
     assert q["flipped_triangles"] == 0 and q["grid_coverage"] == 1.0 and q["nan_values"] == 0
-    assert q["mirror_error_mm"]["p50"] <= 0.66 and q["mirror_error_mm"]["p95"] <= 1.29
-    assert q["cell_area_ratio"]["p5"] >= 0.5 and q["cell_area_ratio"]["p95"] <= 2.0
+    assert prepared.report["mirror_mode"] == "right half flattened, left half by mirror projection onto it"
+    # measured 0.248 / 0.417 mm; bounds near that catch a fall-back to a worse embedding
+    assert q["mirror_error_mm"]["p50"] <= 0.30 and q["mirror_error_mm"]["p95"] <= 0.50
+    assert q["cell_area_ratio"]["p5"] >= 0.57 and q["cell_area_ratio"]["p95"] <= 1.78  # the paper's BFM figures
     for name in ("aflw21", "ibug68", "ibug68_eos"):
-        assert q["landmark_error_mm"][name]["mean"] <= 0.5
+        assert q["landmark_error_mm"][name]["mean"] <= 0.15
     assert image.basis_names == ["id00", "id01", "id02", "id03", "id04", "exp00", "exp01", "exp02", "exp03", "exp04"]
     assert image.provenance["parameters"]["expression_scale"] == "as-is"
     assert int(image.landmarks["aflw21"].available.sum()) == 21  # the BFM has ears

@@ -90,7 +90,8 @@ def test_anl_reader(tmp_path):
     np.testing.assert_array_equal(available, [True, False, True])
     anl.write_anl(tmp_path / "y.anl", index, ["header"], available)
     again = anl.read_anl(tmp_path / "y.anl", 10)
-    np.testing.assert_array_equal(again[0], index) and np.testing.assert_array_equal(again[1], available)
+    np.testing.assert_array_equal(again[0], index)
+    np.testing.assert_array_equal(again[1], available)
     path.write_text("0\n")
     with pytest.raises(AssetError, match=r"line 1: vertex 0 is outside 1..10 \(.anl indices are 1-based\)"):
         anl.read_anl(path, 10)

@@ -72,7 +72,7 @@ def test_public_recipes_are_pinned_to_commits():
         for f in load_recipe(name).files:
             assert f"/{commit}/" in f.url
     faces = load_recipe("faces")
-    assert f"/ce984207a51c2edd2e7568a64fec9b98ef61aeed/examples/data/image_0010.png" in \
+    assert "/ce984207a51c2edd2e7568a64fec9b98ef61aeed/examples/data/image_0010.png" in \
         faces.file("image_0010.png").url
 
 
