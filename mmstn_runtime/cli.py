@@ -13,6 +13,8 @@ import click
 import numpy as np
 import torch
 
+from .atomic import atomic_path
+
 __all__ = ["main"]
 
 
@@ -54,8 +56,7 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
     Example: mmstn fit build/model.h5 --image a.png --landmarks a.pts --out fits/
     """
     from .fit import fit_landmarks
-    from .io import load_image, read_pts, save_image
-    from .stn import MorphableSTN
+    from .io import load_image, read_pts
 
     if len(images) != len(landmark_files):
         raise click.ClickException(f"got {len(images)} --image but {len(landmark_files)} "
@@ -91,6 +92,21 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
         result = fit_landmarks(model, lms, landmark_set=landmark_set)
     except ValueError as e:
         raise click.ClickException(f"fit: {e}") from None
+    try:
+        _write_fits(out_dir, stems, images, landmark_files, model_path, model, landmark_set,
+                    visibility, photos, pts, result)
+    except OSError as e:
+        raise click.ClickException(f"{e.filename or out_dir}: {e.strerror or e}") from None
+    click.echo(f"fitted {len(stems)} image(s) to {out_dir}: mean landmark error "
+               + ", ".join(f"{s} {float(e):.2f} px" for s, e in zip(stems, result.mean_error)))
+
+
+def _write_fits(out_dir, stems, images, landmark_files, model_path, model, landmark_set,
+                visibility, photos, pts, result) -> None:
+    """Per image: <stem>.json, _texture.png, _mask.png, _overlay.png (each written atomically)."""
+    from .io import save_image
+    from .stn import MorphableSTN
+
     os.makedirs(out_dir, exist_ok=True)
     stn = MorphableSTN(model, landmark_set=landmark_set, visibility=visibility)
     D = model.n_basis
@@ -111,12 +127,10 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
             "n_landmarks_used": int(result.usable[i].sum()),
             "objective": float(result.cost[i]),
         }
-        with open(os.path.join(out_dir, f"{stem}.json"), "w", encoding="utf-8") as f:
-            json.dump(doc, f, indent=2)
+        with atomic_path(os.path.join(out_dir, f"{stem}.json")) as temporary:
+            temporary.write_text(json.dumps(doc, indent=2), encoding="utf-8")
         _overlay(os.path.join(out_dir, f"{stem}_overlay.png"), photos[i][0], out.points[0],
                  model.valid, pts[i], out.landmarks[0].numpy(), result.usable[i].numpy())
-    click.echo(f"fitted {len(stems)} image(s) to {out_dir}: mean landmark error "
-               + ", ".join(f"{s} {float(e):.2f} px" for s, e in zip(stems, result.mean_error)))
 
 
 def _overlay(path, photo, points, valid, given, fitted, usable, max_lines: int = 24):
@@ -144,7 +158,8 @@ def _overlay(path, photo, points, valid, given, fitted, usable, max_lines: int =
     ax.set_xlim(-0.5, W - 0.5)
     ax.set_ylim(H - 0.5, -0.5)
     ax.axis("off")
-    fig.savefig(path, dpi=100)
+    with atomic_path(path) as temporary:
+        fig.savefig(temporary, dpi=100, format="png")
     plt.close(fig)
 
 

@@ -11,6 +11,8 @@ import numpy as np
 import torch
 from PIL import Image
 
+from .atomic import atomic_path
+
 __all__ = ["read_pts", "write_pts", "load_image", "save_image"]
 
 
@@ -67,11 +69,9 @@ def write_pts(path, points) -> None:
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 2:
         raise ValueError(f"points must be (N, 2), got {points.shape}")
-    with open(path, "w", encoding="utf-8") as f:
-        f.write(f"version: 1\nn_points: {len(points)}\n{{\n")
-        for x, y in points:
-            f.write(f"{x:.6f} {y:.6f}\n")
-        f.write("}\n")
+    lines = [f"{x:.6f} {y:.6f}" for x, y in points]
+    with atomic_path(path) as temporary:
+        temporary.write_text(f"version: 1\nn_points: {len(points)}\n{{\n" + "\n".join(lines) + "\n}\n", encoding="utf-8")
 
 
 def load_image(path, mode: str = "RGB") -> torch.Tensor:
@@ -100,4 +100,7 @@ def save_image(path, image: torch.Tensor) -> None:
     if x.ndim != 3 or x.shape[0] not in (1, 3):
         raise ValueError(f"image must be (C, H, W) with C = 1 or 3, got {tuple(image.shape)}")
     a = (x.clamp(0, 1).numpy().transpose(1, 2, 0) * 255.0 + 0.5).astype(np.uint8)
-    Image.fromarray(a[..., 0] if a.shape[-1] == 1 else a).save(path)
+    picture = Image.fromarray(a[..., 0] if a.shape[-1] == 1 else a)
+    image_format = Image.registered_extensions().get(os.path.splitext(str(path))[1].lower(), "PNG")
+    with atomic_path(path) as temporary:
+        picture.save(temporary, format=image_format)

@@ -1,11 +1,13 @@
 import json
+from pathlib import Path
 
 import numpy as np
+import pytest
 from click.testing import CliRunner
 
 from mmstn_runtime.cli import main
 
-FACES = "../shared/data/faces"
+FACES = str(Path(__file__).resolve().parents[3] / "shared" / "data" / "faces")
 
 
 def run(*args):
@@ -129,3 +131,32 @@ def test_aflw21_count_mismatch(sfm_model_path, tmp_path):
     r = run("fit", sfm_model_path, "--image", f"{FACES}/takeo.ppm", "--landmarks",
             f"{FACES}/takeo.pts", "--landmark-set", "aflw21", "--out", str(tmp_path / "o"))
     assert _error_line(r) == f"Error: {FACES}/takeo.pts: has 68 points, landmark set 'aflw21' has 21"
+
+
+def test_fit_into_an_unwritable_folder_is_a_one_line_error(model_path, tmp_path):
+    """An output folder that cannot be made gives `Error: <path>: <reason>`, exit 1, and no files."""
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    r = run("fit", model_path, "--image", f"{FACES}/takeo.ppm", "--landmarks", f"{FACES}/takeo.pts",
+            "--out", str(blocker / "out"))
+    assert r.exit_code == 1
+    lines = [line for line in r.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"Error: {blocker}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+def test_outputs_are_written_atomically(tmp_path, monkeypatch):
+    """A failing image save leaves neither the target nor a temporary file behind."""
+    import torch
+    from PIL import Image
+
+    from mmstn_runtime.io import save_image
+
+    def broken(self, fp, *args, **kwargs):
+        Path(fp).write_bytes(b"partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(Image.Image, "save", broken)
+    with pytest.raises(OSError, match="disk full"):
+        save_image(tmp_path / "x.png", torch.rand(3, 4, 4))
+    assert list(tmp_path.iterdir()) == []
