@@ -91,8 +91,8 @@ def test_evaluate_reports_a_known_offset_as_error_and_nme(tiny_model_path):
              "box": torch.tensor([[0.0, 0.0, 64.0, 64.0]])}
     result = evaluate(stn, _FixedLocaliser(theta), _OneBatch(batch), scheme="ibug68")
     row = result["per_image"][0]
-    assert math.isclose(row["landmark_px"], 5.0, abs_tol=1e-6)
+    assert math.isclose(row["landmark_px"], 5.0, abs_tol=1e-5)
     assert available[[36, 45]].all()  # the outer eye corners define the NME
     iod = float(torch.linalg.vector_norm(target[0, 36] - target[0, 45]))
     assert math.isclose(row["nme"], 5.0 / iod, rel_tol=1e-6)  # evaluate measures in float32
-    np.testing.assert_allclose(result["per_landmark"][available.numpy()], 5.0, atol=1e-6)
+    np.testing.assert_allclose(result["per_landmark"][available.numpy()], 5.0, atol=1e-5)  # float32
