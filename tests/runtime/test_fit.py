@@ -12,7 +12,7 @@ from mmstn_runtime.io import read_pts
 from .conftest import cuda
 
 D64 = torch.float64
-FACES = "../shared/data/faces"
+FACES = str(__import__("pathlib").Path(__file__).resolve().parents[3] / "shared" / "data" / "faces")
 
 
 def synthetic(model, B=4, seed=0):
@@ -154,10 +154,28 @@ class TestRealPhotos:
             assert ours <= 1.05 * best, (name, ours, best)
             assert abs(float((residuals(res.theta[i].numpy()) ** 2).sum()) - ours) < 1e-6 * ours
 
-    def test_image_0010_error(self, fitted):
-        """Mean error over the 50 available inner points of image_0010 (measured 5.65 px)
-        beats eos-py's 6.1 px with 63 + 6 coefficients."""
-        _, res = fitted
-        print(f"image_0010 mean error {float(res.mean_error[0]):.3f} px")
-        assert int(res.usable[0].sum()) == 50
-        assert float(res.mean_error[0]) < 6.1
+    def test_image_0010_error_beats_eos(self, fitted):
+        """Mean error over the 50 mapped inner points of image_0010 (measured 5.65 px) is below
+        eos-py's fit_shape_and_pose (63 + 6 coefficients, contour fitting), run here on the same points."""
+        import importlib.util
+        from pathlib import Path
+
+        from PIL import Image
+
+        bench = Path(__file__).resolve().parents[2] / "bench" / "bench_fit.py"
+        spec = importlib.util.spec_from_file_location("bench_fit", bench)
+        bench_fit = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(bench_fit)
+        sfm = str(Path(FACES).parent / "sfm")
+        eos_fit, eos_project, mapping = bench_fit.load_eos(sfm)
+        lm, res = fitted
+        width, height = Image.open(f"{FACES}/{PHOTOS[0]}.png").size
+        points = lm[0].numpy()
+        mesh, pose, _, _ = eos_fit(points, width, height)
+        common = np.array(sorted(i - 1 for i in mapping))
+        eos_error = float(np.linalg.norm(eos_project(mesh, pose, width, height)[common] - points[common], axis=1).mean())
+        ours = float(res.mean_error[0])
+        print(f"image_0010 mean error: fit_landmarks {ours:.3f} px, eos-py {eos_error:.3f} px")
+        assert int(res.usable[0].sum()) == 50 and len(common) == 50
+        assert 5.5 < eos_error < 6.6  # the shared README's figure for eos-py is 6.1 px
+        assert ours < eos_error
