@@ -118,4 +118,6 @@ class TestZBuffer:
 def test_disagreement(model32):
     d = visibility_disagreement(model32, n_poses=8, seed=0)
     assert set(d) >= {"mislabelled", "disagreement", "n_poses"}
-    assert 0.0 <= d["mislabelled"] < 0.5 and len(d["mislabelled_per_pose"]) == 8
+    # the fixture face mislabels 2.3 % (SFM model: 2.9 %, docs/runtime.md); frontal-ish poses none
+    assert 0.005 < d["mislabelled"] < 0.05 and len(d["mislabelled_per_pose"]) == 8
+    assert min(d["mislabelled_per_pose"]) == 0.0 and max(d["mislabelled_per_pose"]) > 0.02
