@@ -68,17 +68,32 @@ def test_centred_frame(sfm_build):
 
 
 def test_remesh_is_linear(sfm_build):
-    """remesh(source model(alpha)) equals the file's mean + basis·alpha to 1e-4 mm."""
+    """remesh(source model(alpha)) equals the file's mean + basis·alpha to 1e-4 mm.
+
+    The source model is evaluated at the grid's uv independently of remesh.py: matplotlib's
+    trapezoid-map point location in the uv triangulation and barycentric weights from a 2×2 solve.
+    """
+    from matplotlib.tri import Triangulation
+
     path, image, prepared = sfm_build
     stored = geometry_image.read_model(path)
+    uv, faces = prepared.uv, prepared.faces
+    grid = pipeline.remesh.grid_uv(224, 224)
+    # nudge the grid inside the square so boundary points are found by the point locator
+    inside = 0.5 + (grid - 0.5) * (1 - 1e-9)
+    triangle = Triangulation(uv[:, 0], uv[:, 1], faces).get_trifinder()(inside[:, 0], inside[:, 1])
+    assert (triangle >= 0).all()
+    corners = uv[faces[triangle]]  # (P, 3, 2)
+    edges = np.stack([corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]], axis=-1)  # (P, 2, 2)
+    l12 = np.linalg.solve(edges, (grid - corners[:, 0])[..., None])[..., 0]
+    weights = np.column_stack([1 - l12.sum(1), l12])
     rng = np.random.default_rng(1)
     for _ in range(3):
         alpha = rng.normal(size=len(prepared.basis))
-        shaped = prepared.vertices + np.tensordot(alpha, prepared.basis, axes=1)
-        single = pipeline.remesh.locate(pipeline.remesh.grid_uv(224, 224), prepared.uv, prepared.faces)
-        remeshed = pipeline.remesh.remesh_fields(single, shaped, 224, 224)
+        shaped = prepared.vertices + np.tensordot(alpha, prepared.basis, axes=1)  # (N', 3) mm
+        reference = np.einsum("pk,pkd->pd", weights, shaped[faces[triangle]]).reshape(224, 224, 3)
         from_file = stored.mean.astype(np.float64) + np.tensordot(alpha, stored.basis.astype(np.float64), axes=1)
-        assert np.abs(remeshed - from_file).max() < tolerances.LINEARITY_MM
+        assert np.abs(reference - from_file).max() < tolerances.LINEARITY_MM
 
 
 def test_two_builds_are_identical(sfm_build, tmp_path):
