@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -266,8 +267,12 @@ def preview(model, out_dir, sigma, components):
     """
     from . import preview as pictures
 
+    if not math.isfinite(sigma) or sigma <= 0:
+        raise click.BadParameter(f"must be a positive finite number, got {sigma}", param_hint="--sigma")
     with _Errors():
         image = geometry_image.read_model(model)
+        if components > image.basis.shape[0]:
+            raise click.BadParameter(f"the model has {image.basis.shape[0]} components, asked for {components}", param_hint="--components")
         written = pictures.write_previews(image, out_dir, sigma=sigma, components=components)
     for path in written:
         click.echo(str(path))

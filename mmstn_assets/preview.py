@@ -43,6 +43,7 @@ def area_distortion(vertices: np.ndarray, uv: np.ndarray, faces: np.ndarray) -> 
 
 
 def plot_embedding(image: GeometryImage, path: Path) -> Path:
+    """``source/uv`` as a wireframe coloured by log2 area distortion, midline and landmarks on it."""
     plt = _figure()
     uv, faces = image.source_uv.astype(float), image.source_faces
     distortion = area_distortion(image.source_vertices.astype(float), uv, faces)
@@ -65,6 +66,7 @@ def plot_embedding(image: GeometryImage, path: Path) -> Path:
 
 
 def plot_geometry_image(image: GeometryImage, path: Path) -> Path:
+    """The mean ``(H, W, 3)`` as RGB, ``valid``, the mirror-error map (mm) and the cell-area map."""
     plt = _figure()
     mean = image.mean.astype(float)
     lo, hi = mean.reshape(-1, 3).min(0), mean.reshape(-1, 3).max(0)
@@ -117,6 +119,7 @@ def render_shaded(points: np.ndarray, faces: np.ndarray, resolution: int = 256, 
 
 
 def plot_renders(image: GeometryImage, path: Path, sigma: float = 2.0, components: int = 3) -> Path:
+    """Shaded frontal renders of the mean and of mean ± sigma along the first identity and expression components."""
     plt = _figure()
     faces = image.faces.astype(np.int64)
     mean = image.mean.reshape(-1, 3).astype(float)

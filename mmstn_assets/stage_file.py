@@ -24,6 +24,7 @@ _ARRAYS = ("vertices", "basis", "faces", "fill_face", "mirror", "uv")
 
 
 def write_prepared(path, prepared: PreparedModel) -> None:
+    """Write ``prepared`` (arrays over the closed mesh's N' vertices, mm) to ``path`` atomically."""
     with atomic_path(path) as temporary, h5py.File(temporary, "w") as f:
         f.attrs.update({
             "format": FORMAT, "format_version": FORMAT_VERSION, "source": prepared.source,
@@ -42,6 +43,7 @@ def write_prepared(path, prepared: PreparedModel) -> None:
 
 
 def read_prepared(path) -> PreparedModel:
+    """Read an embedding file; AssetError naming ``path`` when it is not one (format, version, datasets)."""
     try:
         f = h5py.File(path, "r")
     except FileNotFoundError:
