@@ -28,3 +28,24 @@ def atomic_path(path):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(temporary)
         raise
+
+
+def write_text(path, text: str) -> None:
+    """Write ``text`` (utf-8) to ``path`` atomically."""
+    with atomic_path(path) as temporary:
+        temporary.write_text(text, encoding="utf-8")
+
+
+def save_pil(picture, path) -> None:
+    """Save a PIL image to ``path`` atomically, in the format of its extension (PNG by default)."""
+    from PIL import Image
+
+    image_format = Image.registered_extensions().get(os.path.splitext(str(path))[1].lower(), "PNG")
+    with atomic_path(path) as temporary:
+        picture.save(temporary, format=image_format)
+
+
+def save_figure(figure, path, **kwargs) -> None:
+    """``figure.savefig`` to ``path`` atomically (PNG)."""
+    with atomic_path(path) as temporary:
+        figure.savefig(temporary, format="png", **kwargs)

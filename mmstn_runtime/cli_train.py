@@ -15,6 +15,8 @@ import os
 
 import click
 
+from .atomic import write_text
+
 __all__ = ["register", "cli", "COMMANDS"]
 
 
@@ -33,12 +35,17 @@ def _load_model(path):
 
 
 def _load_checkpoint(checkpoint, model_path):
-    from .train import load_for_inference
+    import pickle
+
     from .model import ModelFormatError
+    from .train import load_for_inference
     try:
         return load_for_inference(checkpoint, model_path)
-    except (ValueError, OSError, KeyError, RuntimeError, ModelFormatError) as e:
+    except ModelFormatError as e:
         raise _fail(e) from None
+    except (ValueError, OSError, KeyError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
+        text = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise click.ClickException(f"{checkpoint}: not a readable mmstn checkpoint ({type(e).__name__}: {text})") from None
 
 
 def _threads(n):
@@ -190,12 +197,9 @@ def eval_cmd(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, model
                                       "eval-" + os.path.basename(os.path.normpath(dataset)))
     os.makedirs(out_dir, exist_ok=True)
     names = stn.model.landmark_names(stn.landmark_set)
-    with open(os.path.join(out_dir, "per_landmark.csv"), "w", encoding="utf-8") as f:
-        f.write("index,name,mean_error_px\n")
-        for i, (n, e) in enumerate(zip(names, res["per_landmark"])):
-            f.write(f"{i},{n},{'' if not np.isfinite(e) else f'{e:.4f}'}\n")
-    with open(os.path.join(out_dir, "metrics.json"), "w", encoding="utf-8") as f:
-        json.dump({"summary": s, "per_image": res["per_image"]}, f, indent=2, default=float)
+    rows = [f"{i},{n},{'' if not np.isfinite(e) else f'{e:.4f}'}" for i, (n, e) in enumerate(zip(names, res["per_landmark"]))]
+    write_text(os.path.join(out_dir, "per_landmark.csv"), "index,name,mean_error_px\n" + "\n".join(rows) + "\n")
+    write_text(os.path.join(out_dir, "metrics.json"), json.dumps({"summary": s, "per_image": res["per_image"]}, indent=2, default=float))
     nme = np.array([r["nme"] for r in res["per_image"]], dtype=float)
     write_ced_png(os.path.join(out_dir, "ced.png"), {os.path.basename(os.path.normpath(dataset)): nme})
     rows = [("images", f"{s['n_images']}")]

@@ -21,6 +21,7 @@ from typing import Dict, List, Optional
 import numpy as np
 import torch
 
+from .atomic import save_figure
 from .data.schemes import OUTER_EYE_CORNERS
 from .geometry import axis_angle_to_matrix
 
@@ -182,5 +183,5 @@ def write_ced_png(path, curves: Dict[str, np.ndarray], max_nme: float = 0.2) -> 
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    save_figure(fig, path, dpi=100)
     plt.close(fig)

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from .atomic import atomic_path
+from .atomic import atomic_path, save_pil
 
 __all__ = ["read_pts", "write_pts", "load_image", "save_image"]
 
@@ -100,7 +100,4 @@ def save_image(path, image: torch.Tensor) -> None:
     if x.ndim != 3 or x.shape[0] not in (1, 3):
         raise ValueError(f"image must be (C, H, W) with C = 1 or 3, got {tuple(image.shape)}")
     a = (x.clamp(0, 1).numpy().transpose(1, 2, 0) * 255.0 + 0.5).astype(np.uint8)
-    picture = Image.fromarray(a[..., 0] if a.shape[-1] == 1 else a)
-    image_format = Image.registered_extensions().get(os.path.splitext(str(path))[1].lower(), "PNG")
-    with atomic_path(path) as temporary:
-        picture.save(temporary, format=image_format)
+    save_pil(Image.fromarray(a[..., 0] if a.shape[-1] == 1 else a), path)

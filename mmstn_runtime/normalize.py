@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
+from .atomic import save_pil, write_text
 from .data import FaceDataset, Record, collate_with_flips, list_images
 from .data.readers import IMAGE_EXTENSIONS
 from .io import read_pts
@@ -117,8 +118,8 @@ def normalize_images(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
                 else:
                     stems[stem] = 0
                 res["stem"] = stem
-                _to_pil(res["texture"]).save(os.path.join(out_dir, f"{stem}_texture.png"))
-                _to_pil(res["mask"]).save(os.path.join(out_dir, f"{stem}_mask.png"))
+                save_pil(_to_pil(res["texture"]), os.path.join(out_dir, f"{stem}_texture.png"))
+                save_pil(_to_pil(res["mask"]), os.path.join(out_dir, f"{stem}_mask.png"))
                 t = res["theta"].tolist()
                 D = stn.model.n_basis
                 doc = {"image": os.path.abspath(path), "landmark_set": stn.landmark_set,
@@ -126,10 +127,9 @@ def normalize_images(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
                        "crop_box": {"left": box[0], "top": box[1], "side": box[2]},
                        "landmarks": [None if not a else [float(x), float(y)]
                                      for (x, y), a in zip(res["landmarks"], available)]}
-                with open(os.path.join(out_dir, f"{stem}.json"), "w", encoding="utf-8") as f:
-                    json.dump(doc, f, indent=2)
+                write_text(os.path.join(out_dir, f"{stem}.json"), json.dumps(doc, indent=2))
     if out_dir is not None and sheet and results:
-        contact_sheet(results).save(os.path.join(out_dir, "contact_sheet.png"))
+        save_pil(contact_sheet(results), os.path.join(out_dir, "contact_sheet.png"))
     return results
 
 
