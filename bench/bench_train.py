@@ -1,7 +1,7 @@
 """Training throughput of the compact localiser and the STN's share of a step.
 
     .venv/bin/python bench/bench_train.py [--model build/model.h5] [--grid 112] [--input 128]
-        [--batch 32] [--steps 10] [--threads 1]
+        [--batch 32] [--steps 10] [--threads 1] [--pool spatial|avg]
 
 One step = localiser forward on B images + their B flips, the STN (grid generator, sampler,
 mask), the four losses, backward and an Adam step: the loop of ``mmstn train`` without data
@@ -25,6 +25,7 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=32, help="images per step (+ as many flips)")
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--pool", default="spatial", help="compact backbone pooling: spatial, avg")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -33,7 +34,8 @@ def main(argv=None):
     from mmstn_runtime.stn import MorphableSTN
 
     cfg = merge_config({"model": {"path": a.model, "grid_size": a.grid},
-                        "data": {"input_size": a.input}, "optim": {"lr": 1e-4}})
+                        "data": {"input_size": a.input}, "optim": {"lr": 1e-4},
+                        "localiser": {"pool": a.pool}})
     model = load_model(cfg)
     loc = build_localiser(cfg, model)
     stn = MorphableSTN(model, None, cfg["model"]["landmark_set"])

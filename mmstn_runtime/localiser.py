@@ -13,20 +13,54 @@ from typing import List, Optional
 import torch
 from torch import nn
 
-__all__ = ["Localiser", "compact_backbone", "theta_bias", "BACKBONES"]
+__all__ = ["Localiser", "compact_backbone", "theta_bias", "BACKBONES", "COMPACT_POOLS"]
 
 BACKBONES = ("compact", "vgg16", "resnet18", "resnet50")
 
 
-def compact_backbone(in_channels: int = 3, width: int = 32) -> nn.Module:
-    """A five-stage stride-2 CNN with global average pooling; returns features (B, 8 * width)."""
+class _CoordChannels(nn.Module):
+    """Appends two channels holding x and y in [-1, 1] (CoordConv)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, _, H, W = x.shape
+        ys = torch.linspace(-1.0, 1.0, H, dtype=x.dtype, device=x.device)
+        xs = torch.linspace(-1.0, 1.0, W, dtype=x.dtype, device=x.device)
+        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+        return torch.cat([x, gx.expand(B, 1, H, W), gy.expand(B, 1, H, W)], 1)
+
+
+#: pooling of the compact backbone: "avg" (global average pooling, the first version) or
+#: "spatial" (CoordConv input, a 4 x 4 grid of features flattened: keeps where things are)
+COMPACT_POOLS = ("avg", "spatial")
+
+
+def compact_backbone(in_channels: int = 3, width: int = 32, pool: str = "avg",
+                     grid: int = 4, reduce: int = 64) -> nn.Module:
+    """A five-stage stride-2 CNN (3 x 3 conv, BatchNorm, ReLU).
+
+    ``pool="avg"``: global average pooling, features ``(B, 8 * width)``.
+    ``pool="spatial"``: x / y coordinate channels on the input (CoordConv), a 1 x 1 conv to
+    ``reduce`` channels and an adaptive average pooling to ``grid x grid`` (the identity at a
+    128 px input), flattened: features ``(B, reduce * grid * grid)``, which keep the position
+    of the face parts that a global average discards.
+    """
+    if pool not in COMPACT_POOLS:
+        raise ValueError(f"pool must be one of {', '.join(COMPACT_POOLS)}, got {pool!r}")
     layers: List[nn.Module] = []
     c = in_channels
+    if pool == "spatial":
+        layers.append(_CoordChannels())
+        c += 2
     for i, out in enumerate([width, width, 2 * width, 4 * width, 8 * width]):
         layers += [nn.Conv2d(c, out, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(out),
                    nn.ReLU(inplace=True)]
         c = out
-    layers += [nn.AdaptiveAvgPool2d(1), nn.Flatten()]
+    if pool == "avg":
+        layers += [nn.AdaptiveAvgPool2d(1), nn.Flatten()]
+    else:
+        layers += [nn.Conv2d(c, reduce, 1, bias=False), nn.BatchNorm2d(reduce),
+                   nn.ReLU(inplace=True), nn.AdaptiveAvgPool2d(grid), nn.Flatten()]
+        c = reduce * grid * grid
     net = nn.Sequential(*layers)
     net.out_features = c
     return net
@@ -83,11 +117,12 @@ class Localiser(nn.Module):
         weights: optional ``.pth`` state dict for a torchvision backbone.
         in_channels: image channels (compact backbone).
         init_std: standard deviation of the last layer's initial weights.
+        pool: the compact backbone's pooling, one of ``COMPACT_POOLS``.
     """
 
     def __init__(self, n_basis: int, input_size=224, model_width_mm: float = 150.0,
                  backbone: str = "compact", weights: Optional[str] = None, in_channels: int = 3,
-                 init_std: float = 1e-3, fill: float = 0.6):
+                 init_std: float = 1e-3, fill: float = 0.6, pool: str = "avg"):
         super().__init__()
         if backbone not in BACKBONES:
             raise ValueError(f"backbone must be one of {', '.join(BACKBONES)}, got {backbone!r}")
@@ -95,7 +130,7 @@ class Localiser(nn.Module):
             if weights is not None:
                 raise ValueError("weights apply to torchvision backbones only; load a compact "
                                  "localiser with load_state_dict")
-            self.backbone = compact_backbone(in_channels)
+            self.backbone = compact_backbone(in_channels, pool=pool)
         else:
             self.backbone = _torchvision_backbone(backbone, weights)
         self.head = nn.Linear(self.backbone.out_features, 6 + n_basis)

@@ -35,7 +35,7 @@ from torch.utils.data import DataLoader
 from .data import FaceDataset, ResumableSampler, collate_with_flips, open_records
 from .data.readers import DatasetError
 from .data.resample import resample_model
-from .localiser import BACKBONES, Localiser
+from .localiser import BACKBONES, COMPACT_POOLS, Localiser
 from .losses import landmark_loss, prior_loss, siamese_loss, symmetry_loss
 from .model import GeometryImageModel
 from .stn import MorphableSTN
@@ -53,7 +53,8 @@ DEFAULT_CONFIG: Dict[str, dict] = {
     "data": {"kind": "auto", "input_size": 224, "crop": "auto", "margin": 1.3,
              "val_fraction": 0.1, "cache": False, "num_workers": 0, "strict": False,
              "image_root": ""},
-    "localiser": {"backbone": "compact", "weights": "", "fill": 0.6, "init_std": 1e-3},
+    "localiser": {"backbone": "compact", "weights": "", "fill": 0.6, "init_std": 1e-3,
+                  "pool": "spatial"},
     "loss": {"landmark": 0.8998, "prior": 0.1, "siamese": 1e-4, "symmetry": 1e-4,
              "equivariant_siamese": False},
     "optim": {"name": "adam", "lr": 1e-4, "momentum": 0.9, "weight_decay": 0.0,
@@ -69,6 +70,7 @@ _CHOICES = {
     ("data", "kind"): ("auto", "ibug", "aflw", "unlabelled", "synthetic"),
     ("data", "crop"): ("auto", "rect", "landmarks", "none"),
     ("localiser", "backbone"): BACKBONES,
+    ("localiser", "pool"): COMPACT_POOLS,
     ("optim", "name"): ("adam", "sgd", "adamw"),
     ("optim", "schedule"): ("cosine", "constant", "step"),
     ("run", "device"): ("auto", "cpu", "cuda"),
@@ -173,7 +175,9 @@ def build_localiser(cfg, model) -> Localiser:
     lc = cfg["localiser"]
     return Localiser.for_model(model, cfg["data"]["input_size"], backbone=lc["backbone"],
                                weights=lc["weights"] or None, fill=lc["fill"],
-                               init_std=lc["init_std"])
+                               init_std=lc["init_std"],
+                               # checkpoints written before the key existed used "avg"
+                               pool=lc.get("pool", "avg"))
 
 
 def _records(path, cfg):

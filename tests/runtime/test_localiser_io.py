@@ -35,7 +35,25 @@ class TestLocaliser:
         x = torch.rand(1, 3, 16, 16, dtype=torch.float64, requires_grad=True)
         assert torch.autograd.gradcheck(loc, (x,), atol=1e-5)
 
+    @pytest.mark.parametrize("size", [16, 64, 128])
+    def test_spatial_pool(self, size):
+        """The compact backbone's spatial variant: CoordConv input, 4 x 4 x 64 features
+        flattened, the same initial theta as the global-average one."""
+        loc = Localiser(4, input_size=size, model_width_mm=140.0, pool="spatial")
+        assert loc.backbone.out_features == 64 * 4 * 4
+        th = loc(torch.rand(2, 3, size, size))
+        assert th.shape == (2, 10)
+        assert torch.allclose(th[:, 3:5], torch.tensor((size - 1) / 2.0), atol=0.5)
+        assert torch.allclose(th[:, 5], torch.tensor(math.log(0.6 * size / 140.0)), atol=0.05)
+
+    def test_gradcheck_spatial(self):
+        loc = Localiser(1, input_size=16, init_std=0.1, pool="spatial").double().eval()
+        x = torch.rand(1, 3, 16, 16, dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(loc, (x,), atol=1e-5)
+
     def test_exceptions(self):
+        with pytest.raises(ValueError, match=r"^pool must be one of avg, spatial, got 'max'$"):
+            Localiser(4, pool="max")
         with pytest.raises(ValueError, match=r"^backbone must be one of compact, vgg16, resnet18, resnet50, got 'x'$"):
             Localiser(4, backbone="x")
 

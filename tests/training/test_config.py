@@ -32,6 +32,7 @@ def test_paper_defaults():
     ("[optim]\nlr = 'fast'\n", "optim.lr must be float, got 'fast'"),
     ("[optim]\nbatch_size = 3.5\n", "optim.batch_size must be int, got 3.5"),
     ("[localiser]\nbackbone = 'vgg19'\n", "localiser.backbone must be one of compact, vgg16"),
+    ("[localiser]\npool = 'max'\n", "localiser.pool must be one of avg, spatial, got 'max'"),
     ("[data\n", "not valid TOML"),
 ])
 def test_errors_name_key_and_file(tmp_path, text, message):
