@@ -16,6 +16,7 @@ Siamese) use the all-reduced mask count of the global batch.
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import functools
@@ -377,11 +378,16 @@ def save_checkpoint(path, obj) -> None:
     tmp = f"{path}.tmp.{os.getpid()}"
     buf = io.BytesIO()
     torch.save(obj, buf)
-    with open(tmp, "wb") as f:
-        f.write(buf.getbuffer())
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(buf.getbuffer())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
     try:  # make the rename itself durable
         fd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
         try:
@@ -539,7 +545,9 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
     state = {"step": 0, "epoch": 0, "batch_in_epoch": 0, "world": world, "device": device,
              "max_steps": horizon, "sums": np.zeros(5), "n_sum": 0, "images": 0.0,
              "seconds": 0.0, "skipped": 0, "last_val": {}}
-    resumed = resume and os.path.isfile(ckpt_path)
+    if resume and not os.path.isfile(ckpt_path):
+        raise ValueError(f"{ckpt_path}: --resume given but there is no checkpoint to continue from")
+    resumed = resume
     sched_horizon = horizon
     if resumed:
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)

@@ -18,3 +18,14 @@ def test_a_corrupt_checkpoint_is_a_one_line_error(command, tmp_path):
     lines = [line for line in result.output.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith(f"Error: {junk}: not a readable mmstn checkpoint (UnpicklingError")
     assert not (tmp_path / "out").exists()
+
+
+def test_resume_without_a_checkpoint_is_an_error(tmp_path, tiny_config, tiny_synth):
+    """--resume promises to continue exactly; with nothing to continue from it must not start afresh."""
+    run_dir = tmp_path / "run"
+    result = CliRunner().invoke(main, ["train", str(tiny_config), "--data", str(tiny_synth), "--out", str(run_dir),
+                                       "--max-steps", "1", "--resume"])
+    assert result.exit_code == 1, result.output
+    lines = [line for line in result.output.splitlines() if line.strip() and line.startswith("Error")]
+    assert lines == [f"Error: {run_dir / 'checkpoint.pt'}: --resume given but there is no checkpoint to continue from"]
+    assert not (run_dir / "checkpoint.pt").exists()

@@ -74,7 +74,7 @@ def test_checkpoint_never_half_written(tmp_path):
     """A process saving checkpoints in a loop is SIGKILLed: the file always loads."""
     code = ("import torch, sys; sys.path.insert(0, %r)\n"
             "from mmstn_runtime.train import save_checkpoint\n"
-            "x = torch.randn(1_000_000)\n"
+            "x = torch.randn(1_000_000, generator=torch.Generator().manual_seed(0))\n"
             "for i in range(10000):\n"
             "    save_checkpoint(%r, {'i': i, 'x': x + i})\n" % (str(ROOT), str(tmp_path / "c.pt")))
     for delay in (0.8, 1.3):
@@ -86,8 +86,9 @@ def test_checkpoint_never_half_written(tmp_path):
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
         ck = torch.load(tmp_path / "c.pt", weights_only=False)
-        assert torch.equal(ck["x"][:3], ck["x"][:3]) and float(ck["x"][0] - ck["x"][0]) == 0
-        assert ck["x"].numel() == 1_000_000
+        # the saver writes x + i with x from torch.manual_seed(0): the file is one complete save
+        base = torch.randn(1_000_000, generator=torch.Generator().manual_seed(0))
+        assert torch.equal(ck["x"], base + ck["i"])
 
 
 def test_sigkill_resume_is_exact(tmp_path, tiny_config, tiny_synth):
@@ -131,7 +132,7 @@ def test_sigkill_resume_is_exact(tmp_path, tiny_config, tiny_synth):
 def test_torchrun_two_processes_match_one(tmp_path, tiny_config, tiny_synth):
     """2 CPU processes (gloo) with the same global batch follow the one-process loss curve.
 
-    Tolerance: 1e-5 relative at step 1, 2 % per step over 6 Adam steps (measured: < 1e-4).
+    Tolerance: 1e-5 relative at step 1, 1e-3 per step over 6 Adam steps (measured: < 1e-4).
     The loss terms are rescaled to the global batch and BatchNorm runs over the global batch
     (AllReduceBatchNorm2d), so only float rounding differs.
     """
@@ -143,7 +144,12 @@ def test_torchrun_two_processes_match_one(tmp_path, tiny_config, tiny_synth):
     out = one.communicate(timeout=120)[0].decode()
     assert one.returncode == 0, out
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
-    two = subprocess.run([str(torchrun), "--nproc_per_node=2", "--master_port=29531",
+    import socket
+
+    with socket.socket() as probe:  # a free port, not a fixed one another job may hold
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    two = subprocess.run([str(torchrun), "--nproc_per_node=2", f"--master_port={port}",
                           "-m", "mmstn_runtime.cli_train", "train", tiny_config, "--data",
                           tiny_synth, "--out", str(tmp_path / "two"), "--max-steps", "6"],
                          cwd=ROOT, env=env, capture_output=True, timeout=180)
@@ -152,7 +158,7 @@ def test_torchrun_two_processes_match_one(tmp_path, tiny_config, tiny_synth):
     assert [s for s, _ in l1] == [s for s, _ in l2] == list(range(1, 7))
     assert abs(l1[0][1] - l2[0][1]) <= 1e-5 * abs(l1[0][1])
     for (_, a), (_, b) in zip(l1, l2):
-        assert abs(a - b) <= 0.02 * abs(a), (l1, l2)
+        assert abs(a - b) <= 1e-3 * abs(a), (l1, l2)
     assert l1[-1][1] != l1[0][1]
     print("max relative difference", max(abs(a - b) / abs(a) for (_, a), (_, b) in zip(l1, l2)))
     ck = torch.load(tmp_path / "two" / "checkpoint.pt", map_location="cpu", weights_only=False)
