@@ -68,8 +68,7 @@ def compact_backbone(in_channels: int = 3, width: int = 32, pool: str = "avg",
 
 def _torchvision_backbone(name: str, weights_path: Optional[str]):
     try:
-        import torchvision  # noqa: F401  (optional dependency: the [vision] extra)
-        from torchvision import models
+        from torchvision import models  # optional dependency: the [vision] extra
     except ImportError:
         raise ImportError(f"backbone {name!r} needs torchvision (pip install 'mmstn[vision]'); "
                           f"use backbone='compact' without it") from None

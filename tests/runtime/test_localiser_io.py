@@ -58,8 +58,10 @@ class TestLocaliser:
             Localiser(4, backbone="x")
 
     def test_torchvision_optional(self):
+        import importlib
+
         try:
-            import torchvision  # noqa: F401
+            importlib.import_module("torchvision")
         except ImportError:
             with pytest.raises(ImportError, match="needs torchvision"):
                 Localiser(4, backbone="resnet18")
