@@ -39,6 +39,7 @@ class TestLocaliser:
     def test_spatial_pool(self, size):
         """The compact backbone's spatial variant: CoordConv input, 4 x 4 x 64 features
         flattened, the same initial theta as the global-average one."""
+        torch.manual_seed(0)  # the last layer's small random weights move theta by a few 0.01
         loc = Localiser(4, input_size=size, model_width_mm=140.0, pool="spatial")
         assert loc.backbone.out_features == 64 * 4 * 4
         th = loc(torch.rand(2, 3, size, size))
