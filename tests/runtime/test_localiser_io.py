@@ -44,8 +44,12 @@ class TestLocaliser:
         assert loc.backbone.out_features == 64 * 4 * 4
         th = loc(torch.rand(2, 3, size, size))
         assert th.shape == (2, 10)
-        assert torch.allclose(th[:, 3:5], torch.tensor((size - 1) / 2.0), atol=0.5)
-        assert torch.allclose(th[:, 5], torch.tensor(math.log(0.6 * size / 140.0)), atol=0.05)
+        # the bias is exactly the paper's start (face centred, model width filling 60 %) ...
+        expected = torch.tensor([(size - 1) / 2.0, (size - 1) / 2.0, math.log(0.6 * size / 140.0)])
+        assert torch.allclose(loc.head.bias.detach()[3:6], expected, atol=1e-6)
+        # ... and the small weights (std 1e-3 over 1024 features) move theta only a little
+        assert torch.allclose(th[:, 3:5], expected[:2], atol=0.5)
+        assert torch.allclose(th[:, 5], expected[2], atol=0.15)
 
     def test_gradcheck_spatial(self):
         loc = Localiser(1, input_size=16, init_std=0.1, pool="spatial").double().eval()
