@@ -78,13 +78,18 @@ threads_option = click.option("--threads", default=0, show_default=True,
 @click.option("--max-yaw", default=75.0, show_default=True, help="Yaw range ± (degrees).")
 @click.option("--max-pitch", default=30.0, show_default=True, help="Pitch range ± (degrees).")
 @click.option("--max-roll", default=20.0, show_default=True, help="Roll range ± (degrees).")
+@click.option("--photo-textures", type=click.Path(exists=True, file_okay=False), default=None,
+              help="An `mmstn fit` output folder: textures extracted from real photos.")
+@click.option("--photo-fraction", default=0.5, show_default=True, type=click.FloatRange(0, 1),
+              help="Share of renders wearing a photo texture (with --photo-textures).")
 @click.option("--progress/--no-progress", default=True, help="tqdm progress bar.")
 def synth_cmd(model_path, n, out_dir, seed, size, vis_size, render_size, max_yaw, max_pitch,
-              max_roll, progress):
+              max_roll, photo_textures, photo_fraction, progress):
     """Render synthetic faces of MODEL by ray casting, with exact labels.
 
     Random identity/expression alpha ~ N(0, I), pose, scale, translation, procedural symmetric
-    skin textures and backgrounds; stores theta, 2D landmarks with visibility and the exact
+    skin textures (and, with --photo-textures, textures extracted from real photos by
+    `mmstn fit`) and backgrounds; stores theta, 2D landmarks with visibility and the exact
     visibility of the grid in (u, v). Deterministic for a seed.
 
     Example: mmstn synth build/model.h5 -n 5000 -o data/synth/train --seed 0
@@ -93,9 +98,11 @@ def synth_cmd(model_path, n, out_dir, seed, size, vis_size, render_size, max_yaw
 
     model = _load_model(model_path)
     st = SynthSettings(size=size, vis_size=vis_size or None, render_size=render_size or None,
-                       max_yaw=max_yaw, max_pitch=max_pitch, max_roll=max_roll)
+                       max_yaw=max_yaw, max_pitch=max_pitch, max_roll=max_roll,
+                       photo_fraction=photo_fraction if photo_textures else 0.0)
     try:
-        info = synthesize(model, n, out_dir, seed=seed, settings=st, progress=progress)
+        info = synthesize(model, n, out_dir, seed=seed, settings=st, progress=progress,
+                          photo_textures=photo_textures)
     except ValueError as e:
         raise _fail(e) from None
     click.echo(f"rendered {info['n']} faces to {out_dir} in {info['seconds']:.1f} s "

@@ -51,6 +51,7 @@ class SynthSettings(NamedTuple):
     fill: tuple = (0.5, 0.7)
     shift: float = 0.06
     noise: float = 0.02
+    photo_fraction: float = 0.0  # share of renders textured with a photo texture (if any are given)
 
 
 class Render(NamedTuple):
@@ -203,6 +204,34 @@ def _vertex_normals(V: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
+def load_photo_textures(folder, height: int, width: int) -> list:
+    """Textures extracted from real photos by ``mmstn fit`` (``STEM_texture.png`` + ``STEM_mask.png``).
+
+    Each texture is resized to the render grid ``(H, W)`` and completed by bilateral symmetry:
+    where the mask hides a texel but its mirror (row, W−1−col) is visible, the mirror's colour is
+    used. Returns ``[(texture (H, W, 3) float in [0, 1], known (H, W) bool), ...]``, sorted by
+    name; texels unknown on both sides are filled per render with the procedural skin texture.
+    """
+    from PIL import Image
+
+    folder = os.fspath(folder)
+    out = []
+    for name in sorted(os.listdir(folder)):
+        if not name.endswith("_texture.png"):
+            continue
+        mask_path = os.path.join(folder, name[: -len("_texture.png")] + "_mask.png")
+        if not os.path.isfile(mask_path):
+            raise ValueError(f"{mask_path}: missing (every STEM_texture.png of `mmstn fit` needs its STEM_mask.png)")
+        texture = np.asarray(Image.open(os.path.join(folder, name)).convert("RGB").resize((width, height), Image.BILINEAR), np.float64) / 255.0
+        known = np.asarray(Image.open(mask_path).convert("L").resize((width, height), Image.NEAREST)) > 127
+        mirrored = ~known & known[:, ::-1]
+        texture = np.where(mirrored[..., None], texture[:, ::-1], texture)
+        out.append((texture, known | mirrored))
+    if not out:
+        raise ValueError(f"{folder}: no STEM_texture.png files (run `mmstn fit ... --out {folder}` first)")
+    return out
+
+
 def _bilinear(grid: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Bilinear interpolation of ``grid (H, W, C)`` at ``uv (L, 2)`` -> ``(L, C)``."""
     H, W = grid.shape[:2]
@@ -220,7 +249,7 @@ class _ModelArrays:
     precomputed (texture fields, the visibility grid)."""
 
     def __init__(self, model: GeometryImageModel, vis_size: Optional[int],
-                 render_size: Optional[int] = None):
+                 render_size: Optional[int] = None, photo_textures=None):
         from .data.resample import grid_cell_faces, resample_model
 
         self.width_mm = model.width_mm()
@@ -237,6 +266,7 @@ class _ModelArrays:
         self.H, self.W = self.mean.shape[:2]
         self.D = self.basis.shape[0]
         self.fields = texture_fields(self.H, self.W, uv68)
+        self.photo_textures = load_photo_textures(photo_textures, self.H, self.W) if photo_textures else []
         vs = vis_size or model.height
         self.vis_size = vs
         rows = np.rint(np.linspace(0, model.height - 1, vs)).astype(int)
@@ -273,6 +303,9 @@ def render_one(arrays: _ModelArrays, rng, settings: SynthSettings,
     s = rng.uniform(*settings.fill) * S / A.width_mm
     t = (S - 1) / 2.0 + rng.uniform(-settings.shift, settings.shift, 2) * S
     albedo = skin_texture(rng, A.fields).reshape(-1, 3)
+    if A.photo_textures and rng.uniform() < settings.photo_fraction:  # no draw without photos
+        photo, known = A.photo_textures[int(rng.integers(len(A.photo_textures)))]
+        albedo = np.where(known.reshape(-1, 1), photo.reshape(-1, 3), albedo)
     light = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.3, 0.6), 1.0])
     light /= np.linalg.norm(light)
     ambient = rng.uniform(0.35, 0.65)
@@ -339,8 +372,11 @@ def render_one(arrays: _ModelArrays, rng, settings: SynthSettings,
 
 def synthesize(model: GeometryImageModel, n: int, out_dir, seed: int = 0,
                settings: SynthSettings = SynthSettings(), progress: bool = True,
-               start: int = 0) -> dict:
+               start: int = 0, photo_textures=None) -> dict:
     """Render ``n`` faces into ``out_dir`` (``images/`` + ``labels.h5``); deterministic for a seed.
+
+    ``photo_textures``: an ``mmstn fit`` output folder; ``settings.photo_fraction`` of the renders
+    then wear one of its textures (see :func:`load_photo_textures`).
 
     Returns:
         a summary dict (counts, seconds, settings).
@@ -357,7 +393,7 @@ def synthesize(model: GeometryImageModel, n: int, out_dir, seed: int = 0,
         raise ValueError(f"size must be >= 8 pixels, got {settings.size}")
     out_dir = os.fspath(out_dir)
     os.makedirs(os.path.join(out_dir, "images"), exist_ok=True)
-    A = _ModelArrays(model, settings.vis_size, settings.render_size)
+    A = _ModelArrays(model, settings.vis_size, settings.render_size, photo_textures)
     names, thetas, poses, vis = [], [], [], []
     lms = {k: ([], []) for k in A.sets}
     t0 = time.perf_counter()
