@@ -9,6 +9,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+
+from mmstn_assets.errors import AssetError
 from click.testing import CliRunner
 
 from mmstn_assets import geometry_image, matlab, pipeline
@@ -89,7 +91,7 @@ def test_uv_npy_on_a_mesh_with_a_hole(tmp_path):
     np.testing.assert_array_equal(prepared.uv[: len(vertices)], uv)
     assert prepared.report["new_vertices"] > 0
     assert np.all((prepared.uv[len(vertices):] > 0.3) & (prepared.uv[len(vertices):] < 0.7))
-    with pytest.raises(Exception, match=r"the embedding must be \(169, 2\)"):
+    with pytest.raises(AssetError, match=r"the embedding must be \(169, 2\)"):
         prepare(model, 1, 0, uv=uv[:-1])
 
 

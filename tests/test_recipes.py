@@ -259,6 +259,7 @@ def test_download_with_progress_bar(tmp_path, capsys):
         paths = fetch(_recipe(url), mirror=False, cache=tmp_path / "cache", progress=True,
                       files=["alpha.bin"])
     assert sha256_file(paths["alpha.bin"]) == hashlib.sha256(PAYLOAD["alpha.bin"]).hexdigest()
+    assert "alpha.bin" in capsys.readouterr().err  # tqdm names the file it downloads
 
 
 def test_corrupted_download_is_an_error_and_leaves_nothing(tmp_path):

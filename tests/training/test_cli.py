@@ -49,8 +49,8 @@ def test_train_unknown_key(tmp_path, tiny_synth):
     r = CliRunner().invoke(cli, ["train", str(bad), "--data", tiny_synth, "--out",
                                  str(tmp_path / "run")])
     assert r.exit_code == 1
-    assert r.output.strip().splitlines()[-1].startswith(
-        f"Error: {bad}: unknown key 'optim.learning_rate'")
+    lines = [line for line in r.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"Error: {bad}: unknown key 'optim.learning_rate'")
 
 
 def test_synth_cli(tmp_path, tiny_model_path):
