@@ -36,11 +36,9 @@ class Embedding:
 
     uv: np.ndarray
     midline: np.ndarray  # (P,) vertex path top -> bottom
-    right_face: np.ndarray  # (M,) bool, face on the subject's right half (u <= 0.5)
     weights: str  # "cotangent" or "mean-value"
     flipped: int  # flipped triangles of the final embedding
     flipped_cotangent: int  # flipped triangles of the cotangent attempt
-    mirrored: bool  # True when one half was reflected onto the other
     mode: str = ""  # how the left half got its uv (see MODES)
 
 
@@ -202,7 +200,7 @@ def _bad_triangles(uv: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.union1d(igl.flipped_triangles(upright, faces), collapsed)
 
 
-def _count_flipped(uv: np.ndarray, faces: np.ndarray) -> int:
+def count_flipped(uv: np.ndarray, faces: np.ndarray) -> int:
     """Fold-overs, counted by libigl in a y-up frame (u, 1 - v) where +z faces are counter-clockwise."""
     upright = np.column_stack([uv[:, 0], 1.0 - uv[:, 1]])
     return int(len(igl.flipped_triangles(upright, faces)))
@@ -211,11 +209,11 @@ def _count_flipped(uv: np.ndarray, faces: np.ndarray) -> int:
 def _flatten_half(vertices, faces, boundary, boundary_uv) -> tuple[np.ndarray, str, int, int]:
     """Harmonic map of one half (compact vertex numbering); cotangent first, mean-value fallback."""
     uv = igl.harmonic(vertices, faces, boundary, boundary_uv, 1)
-    flipped_cot = _count_flipped(uv, faces)
+    flipped_cot = count_flipped(uv, faces)
     if flipped_cot == 0:
         return uv, "cotangent", 0, 0
     uv = _solve_fixed(mean_value_laplacian(vertices, faces), boundary, boundary_uv)
-    return uv, "mean-value", _count_flipped(uv, faces), flipped_cot
+    return uv, "mean-value", count_flipped(uv, faces), flipped_cot
 
 
 def _sub_mesh(faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -361,10 +359,8 @@ def symmetric_embedding(vertices: np.ndarray, faces: np.ndarray, mirror: np.ndar
     return Embedding(
         uv=uv,
         midline=path,
-        right_face=right,
         weights=weights,
-        flipped=_count_flipped(uv, faces),
+        flipped=count_flipped(uv, faces),
         flipped_cotangent=sum(r[2] for r in results),
-        mirrored=one_half,
         mode=MODES[used_mode] if used_mode in MODES else used_mode,
     )

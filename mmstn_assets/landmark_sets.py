@@ -52,27 +52,3 @@ AFLW21_FROM_IBUG = (
     ("ChinCenter", (9,)),
 )
 assert len(AFLW21_FROM_IBUG) == 21
-
-#: the original code's horizontal-flip permutation of AFLW-21 (1-based)
-AFLW21_FLIP = (6, 5, 4, 3, 2, 1, 12, 11, 10, 9, 8, 7, 17, 16, 15, 14, 13, 20, 19, 18, 21)
-
-
-def ibug_flip_permutation() -> list[int]:
-    """1-based iBUG-68 index of each point's mirror (horizontal flip of the image)."""
-    pairs = {}
-    jaw = list(range(1, 18))
-    pairs.update(zip(jaw, reversed(jaw)))
-    brows = list(range(18, 28))
-    pairs.update(zip(brows, reversed(brows)))
-    for p in range(28, 32):
-        pairs[p] = p
-    nostrils = list(range(32, 37))
-    pairs.update(zip(nostrils, reversed(nostrils)))
-    eyes = dict(zip(range(37, 43), (46, 45, 44, 43, 48, 47)))
-    pairs.update(eyes)
-    pairs.update({v: k for k, v in eyes.items()})
-    outer = dict(zip(range(49, 61), (55, 54, 53, 52, 51, 50, 49, 60, 59, 58, 57, 56)))
-    pairs.update(outer)
-    inner = dict(zip(range(61, 69), (65, 64, 63, 62, 61, 68, 67, 66)))
-    pairs.update(inner)
-    return [pairs[i] for i in range(1, 69)]

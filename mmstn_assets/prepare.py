@@ -83,15 +83,11 @@ def prepare(model: LinearFaceModel, n_identity: int = 5, n_expression: int = 5, 
 
 
 def given_embedding(uv: np.ndarray, faces: np.ndarray) -> flatten.Embedding:
-    """An ``Embedding`` record for a precomputed ``uv (N, 2)``: midline u = 0.5, flips counted as libigl does."""
-    import igl
-
-    upright = np.column_stack([uv[:, 0], 1.0 - uv[:, 1]])  # y-up frame: +z faces are counter-clockwise
-    flipped = int(len(igl.flipped_triangles(upright, np.asarray(faces, dtype=np.int64))))
+    """An ``Embedding`` record for a precomputed ``uv (N, 2)``: midline u = 0.5, flips counted by flatten."""
+    flipped = flatten.count_flipped(uv, np.asarray(faces, dtype=np.int64))
     midline = np.flatnonzero(np.abs(uv[:, 0] - 0.5) < 1e-12)
-    right = uv[faces].mean(axis=1)[:, 0] < 0.5
-    return flatten.Embedding(uv=uv, midline=midline, right_face=right, weights="given", flipped=flipped,
-                             flipped_cotangent=flipped, mirrored=False, mode="given embedding (--uv)")
+    return flatten.Embedding(uv=uv, midline=midline, weights="given", flipped=flipped,
+                             flipped_cotangent=flipped, mode="given embedding (--uv)")
 
 
 def _check_uv(uv, n: int) -> np.ndarray:
