@@ -29,8 +29,9 @@ def main(argv=None):
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
-    from mmstn_runtime.train import build_localiser, load_model, make_optimizer, \
-        merge_config, step_losses
+    from mmstn_runtime.builders import build_localiser, load_model, make_optimizer
+    from mmstn_runtime.config import merge_config
+    from mmstn_runtime.objective import step_losses
     from mmstn_runtime.stn import MorphableSTN
 
     cfg = merge_config({"model": {"path": a.model, "grid_size": a.grid},

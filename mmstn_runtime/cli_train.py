@@ -38,7 +38,7 @@ def _load_checkpoint(checkpoint, model_path):
     import pickle
 
     from .model import ModelFormatError
-    from .train import load_for_inference
+    from .checkpoint import load_for_inference
     try:
         return load_for_inference(checkpoint, model_path)
     except ModelFormatError as e:
@@ -132,7 +132,8 @@ def train_cmd(config, data, val, out_dir, max_steps, resume, strict, progress):
     """
     from .data.readers import DatasetError
     from .model import ModelFormatError
-    from .train import ConfigError, load_config, main
+    from .config import ConfigError, load_config
+    from .train import main
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:

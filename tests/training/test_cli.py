@@ -10,7 +10,8 @@ import pytest
 from click.testing import CliRunner
 
 from mmstn_runtime.cli_train import COMMANDS, cli, register
-from mmstn_runtime.train import load_config, main
+from mmstn_runtime.config import load_config
+from mmstn_runtime.train import main
 
 from .conftest import write_image
 

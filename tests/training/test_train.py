@@ -12,7 +12,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from mmstn_runtime.train import load_config, main, save_checkpoint
+from mmstn_runtime.checkpoint import save_checkpoint
+from mmstn_runtime.config import load_config
+from mmstn_runtime.train import main
 
 ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
@@ -73,7 +75,7 @@ def test_checkpoint_atomic_on_failure(tmp_path, monkeypatch):
 def test_checkpoint_never_half_written(tmp_path):
     """A process saving checkpoints in a loop is SIGKILLed: the file always loads."""
     code = ("import torch, sys; sys.path.insert(0, %r)\n"
-            "from mmstn_runtime.train import save_checkpoint\n"
+            "from mmstn_runtime.checkpoint import save_checkpoint\n"
             "x = torch.randn(1_000_000, generator=torch.Generator().manual_seed(0))\n"
             "for i in range(10000):\n"
             "    save_checkpoint(%r, {'i': i, 'x': x + i})\n" % (str(ROOT), str(tmp_path / "c.pt")))

@@ -1,0 +1,89 @@
+"""What a training run is made of, built from its config: model, localiser, data, optimiser,
+learning-rate schedule."""
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import torch
+
+from .data import FaceDataset, open_records
+from .data.readers import DatasetError
+from .data.resample import resample_model
+from .localiser import Localiser
+from .model import GeometryImageModel
+
+__all__ = ["load_model", "build_localiser", "make_datasets", "make_optimizer", "make_scheduler"]
+
+
+def load_model(cfg, device=None) -> GeometryImageModel:
+    """The model of ``cfg`` on the training grid (``model.grid_size``, 0 = the file's)."""
+    model = GeometryImageModel.from_file(cfg["model"]["path"], device=device)
+    if cfg["model"]["grid_size"]:
+        model = resample_model(model, cfg["model"]["grid_size"])
+    model.landmarks(cfg["model"]["landmark_set"])
+    return model
+
+
+def build_localiser(cfg, model) -> Localiser:
+    lc = cfg["localiser"]
+    return Localiser.for_model(model, cfg["data"]["input_size"], backbone=lc["backbone"],
+                               weights=lc["weights"] or None, fill=lc["fill"],
+                               init_std=lc["init_std"],
+                               # checkpoints written before the key existed used "avg"
+                               pool=lc.get("pool", "avg"))
+
+
+def _records(path, cfg):
+    kind, recs = open_records(path, cfg["data"]["kind"], cfg["data"]["image_root"] or None,
+                              cfg["model"]["landmark_set"])
+    return recs
+
+
+def make_datasets(cfg, data, val=None, n_params: int = 16):
+    """(train, val) FaceDatasets: ``data/train`` + ``data/val`` when both exist, else ``data``
+    split by ``data.val_fraction`` (a seeded permutation), or ``val`` when given."""
+    dc = cfg["data"]
+    if val is None and os.path.isdir(os.path.join(data, "train")) \
+            and os.path.exists(os.path.join(data, "val")):
+        data, val = os.path.join(data, "train"), os.path.join(data, "val")
+    train_recs = _records(data, cfg)
+    if val is not None:
+        val_recs = _records(val, cfg)
+    else:
+        perm = np.random.default_rng(cfg["run"]["seed"]).permutation(len(train_recs))
+        n_val = int(round(dc["val_fraction"] * len(train_recs)))
+        val_recs = [train_recs[i] for i in sorted(perm[:n_val])]
+        train_recs = [train_recs[i] for i in sorted(perm[n_val:])]
+    if not train_recs:
+        raise DatasetError(f"{data}: no training images")
+    kw = dict(size=dc["input_size"], crop=dc["crop"], margin=dc["margin"], n_params=n_params,
+              cache=dc["cache"], strict=dc["strict"])
+    return FaceDataset(train_recs, **kw), (FaceDataset(val_recs, **kw) if val_recs else None)
+
+
+def make_optimizer(cfg, localiser):
+    oc = cfg["optim"]
+    groups = localiser.parameter_groups(oc["lr"], oc["head_lr_mult"], oc["head_bias_lr_mult"])
+    if oc["name"] == "sgd":
+        return torch.optim.SGD(groups, lr=oc["lr"], momentum=oc["momentum"],
+                               weight_decay=oc["weight_decay"])
+    if oc["name"] == "adamw":
+        return torch.optim.AdamW(groups, lr=oc["lr"], weight_decay=oc["weight_decay"])
+    return torch.optim.Adam(groups, lr=oc["lr"], weight_decay=oc["weight_decay"])
+
+
+def make_scheduler(cfg, optimizer, horizon: int):
+    oc = cfg["optim"]
+    warm = oc["warmup_steps"]
+
+    def factor(step):
+        w = min(1.0, (step + 1) / warm) if warm > 0 else 1.0
+        if oc["schedule"] == "cosine":
+            return w * 0.5 * (1 + math.cos(math.pi * min(step, horizon) / max(horizon, 1)))
+        if oc["schedule"] == "step":  # / 10 at 60 % and 85 % of the run
+            return w * (0.1 ** (int(step >= 0.6 * horizon) + int(step >= 0.85 * horizon)))
+        return w
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)

@@ -1,0 +1,110 @@
+"""Training configuration: every key a TOML config may set, its default and its checks.
+
+``load_config(path)`` reads a TOML file and merges it with :data:`DEFAULT_CONFIG`; an unknown
+section or key, a value of the wrong type or outside its choices is a :class:`ConfigError`
+with a one-line message naming the file and the key.
+"""
+from __future__ import annotations
+
+import copy
+import os
+from typing import Dict
+
+from .localiser import BACKBONES, COMPACT_POOLS
+
+__all__ = ["ConfigError", "DEFAULT_CONFIG", "merge_config", "load_config"]
+
+#: every key a config may set, with its default (the paper's recipe where it has one)
+DEFAULT_CONFIG: Dict[str, dict] = {
+    "model": {"path": "build/model.h5", "landmark_set": "ibug68", "grid_size": 0,
+              "visibility": "normals"},
+    "data": {"kind": "auto", "input_size": 224, "crop": "auto", "margin": 1.3,
+             "val_fraction": 0.1, "cache": False, "num_workers": 0, "strict": False,
+             "image_root": ""},
+    "localiser": {"backbone": "compact", "weights": "", "fill": 0.6, "init_std": 1e-3,
+                  "pool": "spatial"},
+    "loss": {"landmark": 0.8998, "prior": 0.1, "siamese": 1e-4, "symmetry": 1e-4,
+             "equivariant_siamese": False},
+    "optim": {"name": "adam", "lr": 1e-4, "momentum": 0.9, "weight_decay": 0.0,
+              "head_lr_mult": 4.0, "head_bias_lr_mult": 8.0, "batch_size": 32, "epochs": 30,
+              "max_steps": 0, "schedule": "cosine", "warmup_steps": 0, "grad_clip": 0.0},
+    "log": {"every": 10, "checkpoint_every": 500, "val_every_epochs": 1, "val_max_images": 0,
+            "val_at_start": True, "tensorboard": True, "progress": True},
+    "run": {"seed": 0, "deterministic": False, "threads": 0, "device": "auto"},
+}
+
+_CHOICES = {
+    ("model", "visibility"): ("normals", "zbuffer", "none"),
+    ("data", "kind"): ("auto", "ibug", "aflw", "unlabelled", "synthetic"),
+    ("data", "crop"): ("auto", "rect", "landmarks", "none"),
+    ("localiser", "backbone"): BACKBONES,
+    ("localiser", "pool"): COMPACT_POOLS,
+    ("optim", "name"): ("adam", "sgd", "adamw"),
+    ("optim", "schedule"): ("cosine", "constant", "step"),
+    ("run", "device"): ("auto", "cpu", "cuda"),
+}
+
+
+class ConfigError(ValueError):
+    """A config file with an unknown key or a value of the wrong kind (one-line message)."""
+
+
+def merge_config(user: dict, source: str = "<config>") -> dict:
+    """Defaults updated by ``user``; unknown sections/keys and wrong types raise ConfigError."""
+    cfg = copy.deepcopy(DEFAULT_CONFIG)
+    for section, values in user.items():
+        if section not in cfg:
+            raise ConfigError(f"{source}: unknown section [{section}] "
+                              f"(known: {', '.join(cfg)})")
+        if not isinstance(values, dict):
+            raise ConfigError(f"{source}: [{section}] must be a table, got {values!r}")
+        for key, value in values.items():
+            if key not in cfg[section]:
+                raise ConfigError(f"{source}: unknown key '{section}.{key}' (known keys in "
+                                  f"[{section}]: {', '.join(cfg[section])})")
+            default = cfg[section][key]
+            name = f"{section}.{key}"
+            if isinstance(default, bool):
+                ok = isinstance(value, bool)
+            elif isinstance(default, int):
+                ok = isinstance(value, int) and not isinstance(value, bool)
+            elif isinstance(default, float):
+                ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+                value = float(value) if ok else value
+            else:
+                ok = isinstance(value, str)
+            if not ok:
+                raise ConfigError(f"{source}: {name} must be {type(default).__name__}, "
+                                  f"got {value!r}")
+            choices = _CHOICES.get((section, key))
+            if choices is not None and value not in choices:
+                raise ConfigError(f"{source}: {name} must be one of {', '.join(choices)}, "
+                                  f"got {value!r}")
+            cfg[section][key] = value
+    return cfg
+
+
+def load_config(path) -> dict:
+    """Read a TOML config and merge it with :data:`DEFAULT_CONFIG` (see :func:`merge_config`).
+    Relative paths in it (``model.path``, ``localiser.weights``) are tried from the current
+    folder, then from the config's folder."""
+    try:
+        import tomllib
+    except ImportError:  # Python < 3.11
+        import tomli as tomllib
+    path = os.fspath(path)
+    try:
+        with open(path, "rb") as f:
+            user = tomllib.load(f)
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read ({e.strerror})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML ({e})") from None
+    cfg = merge_config(user, path)
+    base = os.path.dirname(os.path.abspath(path))
+    for section, key in (("model", "path"), ("localiser", "weights")):
+        p = cfg[section][key]
+        if p and not os.path.isabs(p) and not os.path.exists(p) \
+                and os.path.exists(os.path.join(base, p)):
+            cfg[section][key] = os.path.join(base, p)
+    return cfg
