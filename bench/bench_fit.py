@@ -27,9 +27,9 @@ from PIL import Image
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from mmstn_runtime.fit import fit_landmarks  # noqa: E402
+from mmstn_runtime.fitting.fit import fit_landmarks  # noqa: E402
 from mmstn_runtime.io import read_pts  # noqa: E402
-from mmstn_runtime.model import GeometryImageModel  # noqa: E402
+from mmstn_runtime.core.model import GeometryImageModel  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SHARED = os.path.normpath(os.path.join(HERE, "..", "..", "shared", "data"))

@@ -25,8 +25,8 @@ import torch.nn.functional as F
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from mmstn_runtime.model import GeometryImageModel  # noqa: E402
-from mmstn_runtime.stn import MorphableSTN  # noqa: E402
+from mmstn_runtime.core.model import GeometryImageModel  # noqa: E402
+from mmstn_runtime.core.stn import MorphableSTN  # noqa: E402
 
 
 def once(fn):

@@ -29,10 +29,10 @@ def main(argv=None):
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
-    from mmstn_runtime.builders import build_localiser, load_model, make_optimizer
-    from mmstn_runtime.config import merge_config
-    from mmstn_runtime.objective import step_losses
-    from mmstn_runtime.stn import MorphableSTN
+    from mmstn_runtime.learning.builders import build_localiser, load_model, make_optimizer
+    from mmstn_runtime.learning.config import merge_config
+    from mmstn_runtime.learning.objective import step_losses
+    from mmstn_runtime.core.stn import MorphableSTN
 
     cfg = merge_config({"model": {"path": a.model, "grid_size": a.grid},
                         "data": {"input_size": a.input}, "optim": {"lr": 1e-4},

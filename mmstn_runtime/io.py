@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from .atomic import atomic_path, save_pil
+from mmstn_runtime.atomic import atomic_path, save_pil
 
 __all__ = ["read_pts", "write_pts", "load_image", "save_image"]
 

@@ -24,5 +24,5 @@ def test_runtime_does_not_import_assets():
         "import pkgutil, importlib, mmstn_runtime\n"
         "for m in pkgutil.walk_packages(mmstn_runtime.__path__, 'mmstn_runtime.'):\n"
         "    importlib.import_module(m.name)")
-    assert "mmstn_runtime.stn" in loaded
+    assert "mmstn_runtime.core.stn" in loaded
     assert not any(name.startswith("mmstn_assets") for name in loaded)

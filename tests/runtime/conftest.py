@@ -3,7 +3,7 @@ import os
 import pytest
 import torch
 
-from mmstn_runtime.model import GeometryImageModel
+from mmstn_runtime.core.model import GeometryImageModel
 
 from .fixture_model import write_fixture_model
 

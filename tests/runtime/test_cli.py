@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from mmstn_runtime.cli import main
+from mmstn_runtime.cli.main import main
 
 FACES = str(Path(__file__).resolve().parents[3] / "shared" / "data" / "faces")
 

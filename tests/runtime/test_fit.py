@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from mmstn_runtime.fit import fit_landmarks
-from mmstn_runtime.geometry import landmarks_2d
-from mmstn_runtime.grid import theta_to_points
+from mmstn_runtime.fitting.fit import fit_landmarks
+from mmstn_runtime.core.geometry import landmarks_2d
+from mmstn_runtime.core.grid import theta_to_points
 from mmstn_runtime.io import read_pts
 
 from .conftest import cuda
@@ -83,7 +83,7 @@ class TestFitLandmarks:
 
     @cuda
     def test_cuda(self, model_path):
-        from mmstn_runtime.model import GeometryImageModel
+        from mmstn_runtime.core.model import GeometryImageModel
         m = GeometryImageModel.from_file(model_path, device="cuda", dtype=D64)
         th, lm = synthetic(m.cpu(), 2)
         res = fit_landmarks(m.cuda(), lm.cuda(), prior_weight=0.0)
@@ -115,7 +115,7 @@ class TestRealPhotos:
         finds from 21 starts (Procrustes, its mirror and 19 random starts around it)."""
         from scipy.optimize import least_squares
 
-        from mmstn_runtime.fit import model_landmarks, procrustes_pose
+        from mmstn_runtime.fitting.fit import model_landmarks, procrustes_pose
 
         lm, res = fitted
         X0, Xb = (x.numpy() for x in model_landmarks(sfm_model, "ibug68"))
@@ -134,7 +134,7 @@ class TestRealPhotos:
 
             R, t, ls = procrustes_pose(torch.from_numpy(X0), torch.from_numpy(y)[None],
                                        torch.ones(1, len(y), dtype=D64))
-            from mmstn_runtime.geometry import matrix_to_axis_angle
+            from mmstn_runtime.core.geometry import matrix_to_axis_angle
             flip = torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=D64))
             starts = []
             for k, Rk in enumerate([R[0], flip @ R[0] @ flip] + [R[0]] * 19):

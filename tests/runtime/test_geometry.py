@@ -5,7 +5,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from mmstn_runtime.geometry import (axis_angle_to_matrix, landmarks_2d, matrix_to_axis_angle,
+from mmstn_runtime.core.geometry import (axis_angle_to_matrix, landmarks_2d, matrix_to_axis_angle,
                                     morphable, project_orthographic, rotate, scale, skew,
                                     translate, vertex_normals)
 
@@ -267,7 +267,7 @@ class TestFastNormals:
                 "all-main": np.ones((H - 1, W - 1), bool)}
 
     def test_layout_detection(self):
-        from mmstn_runtime.geometry import grid_layout
+        from mmstn_runtime.core.geometry import grid_layout
         g = torch.Generator().manual_seed(0)
         for name, main in self.layouts(6, 9, g).items():
             faces = cell_faces(main)
@@ -285,7 +285,7 @@ class TestFastNormals:
     @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
     def test_random_grids(self, dtype):
         """Random surfaces and every layout: same normals as the per-face reference."""
-        from mmstn_runtime.geometry import vertex_normal_z, vertex_normals_scatter
+        from mmstn_runtime.core.geometry import vertex_normal_z, vertex_normals_scatter
         g = torch.Generator().manual_seed(1)
         H, W = 7, 10
         for name, main in self.layouts(H, W, g).items():

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from mmstn_runtime.io import load_image, read_pts, write_pts
-from mmstn_runtime.localiser import Localiser, theta_bias
+from mmstn_runtime.learning.localiser import Localiser, theta_bias
 
 FACES = "../shared/data/faces"
 

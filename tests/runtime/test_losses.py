@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from mmstn_runtime.losses import landmark_loss, prior_loss, siamese_loss, symmetry_loss
+from mmstn_runtime.core.losses import landmark_loss, prior_loss, siamese_loss, symmetry_loss
 
 D64 = torch.float64
 

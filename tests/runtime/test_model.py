@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 import torch
 
-from mmstn_runtime.geometry import vertex_normals
-from mmstn_runtime.model import GeometryImageModel, ModelFormatError
+from mmstn_runtime.core.geometry import vertex_normals
+from mmstn_runtime.core.model import GeometryImageModel, ModelFormatError
 
 from .conftest import cuda
 from .fixture_model import write_fixture_model

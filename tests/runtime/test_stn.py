@@ -3,10 +3,10 @@ import math
 import pytest
 import torch
 
-from mmstn_runtime.geometry import landmarks_2d
-from mmstn_runtime.grid import GridGenerator, check_theta, split_theta, theta_to_points
-from mmstn_runtime.sampling import bilinear_sample, pixels_to_normalized
-from mmstn_runtime.stn import MorphableSTN, STNOutput
+from mmstn_runtime.core.geometry import landmarks_2d
+from mmstn_runtime.core.grid import GridGenerator, check_theta, split_theta, theta_to_points
+from mmstn_runtime.core.sampling import bilinear_sample, pixels_to_normalized
+from mmstn_runtime.core.stn import MorphableSTN, STNOutput
 
 from .conftest import cuda
 
@@ -70,7 +70,7 @@ class TestPoints2d:
     """The STN's fast grid generator: one matrix product over the stacked model."""
 
     def test_matches_theta_to_points(self, model64):
-        from mmstn_runtime.grid import stack_basis, theta_to_points2d
+        from mmstn_runtime.core.grid import stack_basis, theta_to_points2d
         th = make_theta(model64, 3)
         ref, _ = theta_to_points(th, model64.mean, model64.basis)
         st = stack_basis(model64.mean, model64.basis)
@@ -83,14 +83,14 @@ class TestPoints2d:
             theta_to_points2d(th, st[:-1], 32, 32)
 
     def test_gradcheck(self, small64):
-        from mmstn_runtime.grid import stack_basis, theta_to_points2d
+        from mmstn_runtime.core.grid import stack_basis, theta_to_points2d
         th = make_theta(small64).requires_grad_()
         st = stack_basis(small64.mean, small64.basis).requires_grad_()
         f = torch.tensor([0.3, 0.2], dtype=D64)
         assert torch.autograd.gradcheck(lambda t, s: theta_to_points2d(t, s, 6, 7, f, -f), (th, st))
 
     def test_stacked_cache(self, model_path):
-        from mmstn_runtime.model import GeometryImageModel
+        from mmstn_runtime.core.model import GeometryImageModel
         m = GeometryImageModel.from_file(model_path, dtype=D64)
         a = m.stacked_basis()
         assert m.stacked_basis() is a
@@ -157,7 +157,7 @@ class TestMorphableSTN:
         assert torch.allclose(out.landmarks, landmarks_2d(p, model64.landmarks("ibug68")[0]))
 
     def test_with_localiser(self, model32):
-        from mmstn_runtime.localiser import Localiser
+        from mmstn_runtime.learning.localiser import Localiser
         loc = Localiser.for_model(model32, input_size=48)
         stn = MorphableSTN(model32, loc)
         out = stn(torch.rand(2, 3, 48, 48))
@@ -185,7 +185,7 @@ class TestMorphableSTN:
     def test_matches_composition(self, model64):
         """Texture, mask, landmarks and their gradients equal the plain composition
         theta_to_points -> bilinear_sample -> visibility_mask -> multiply."""
-        from mmstn_runtime.visibility import visibility_mask
+        from mmstn_runtime.core.visibility import visibility_mask
         stn = MorphableSTN(model64)
         th = make_theta(model64, 4, seed=5)
         th[:, 1] *= 2.5
@@ -214,7 +214,7 @@ class TestMorphableSTN:
     @pytest.mark.parametrize("visibility", ["none", "normals", "zbuffer"])
     def test_valid_masked(self, small_model_path, visibility):
         """Vertices off the surface (valid = 0) are masked in every mode."""
-        from mmstn_runtime.model import GeometryImageModel
+        from mmstn_runtime.core.model import GeometryImageModel
         m = GeometryImageModel.from_file(small_model_path, dtype=D64)
         m.valid[0, :3] = 0
         th = torch.zeros(2, m.n_params, dtype=D64)
@@ -244,9 +244,9 @@ class TestMorphableSTN:
     @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
     def test_mask_matches_visibility(self, model_path, dtype):
         """The STN's mask (from the projected grid) is visibility_mask(rotated, "normals")."""
-        from mmstn_runtime.grid import theta_to_points
-        from mmstn_runtime.model import GeometryImageModel
-        from mmstn_runtime.visibility import visibility_mask
+        from mmstn_runtime.core.grid import theta_to_points
+        from mmstn_runtime.core.model import GeometryImageModel
+        from mmstn_runtime.core.visibility import visibility_mask
         m = GeometryImageModel.from_file(model_path, dtype=dtype)
         th = make_theta(m, 16, seed=3, dtype=dtype)
         th[:, 1] *= 2.5  # yaw up to +-72 degrees: a good part of the face turns away
@@ -272,7 +272,7 @@ class TestMorphableSTN:
 
     @cuda
     def test_cuda(self, model_path):
-        from mmstn_runtime.model import GeometryImageModel
+        from mmstn_runtime.core.model import GeometryImageModel
         m = GeometryImageModel.from_file(model_path, device="cuda")
         out = MorphableSTN(m, visibility="zbuffer")(torch.rand(2, 3, 64, 64, device="cuda"),
                                                      make_theta(m, 2, dtype=torch.float32).cuda())
@@ -281,8 +281,8 @@ class TestMorphableSTN:
 
 def test_inference_mode_first_call_does_not_break_training(model_path):
     """The model's stacked-basis cache built under inference_mode still serves a backward pass."""
-    from mmstn_runtime.model import GeometryImageModel
-    from mmstn_runtime.stn import MorphableSTN
+    from mmstn_runtime.core.model import GeometryImageModel
+    from mmstn_runtime.core.stn import MorphableSTN
 
     model = GeometryImageModel.from_file(model_path)
     stn = MorphableSTN(model, landmark_set=None)

@@ -3,8 +3,8 @@ import math
 import pytest
 import torch
 
-from mmstn_runtime.geometry import axis_angle_to_matrix, rotate, vertex_normals
-from mmstn_runtime.visibility import (normals_visibility, visibility_disagreement, visibility_mask,
+from mmstn_runtime.core.geometry import axis_angle_to_matrix, rotate, vertex_normals
+from mmstn_runtime.core.visibility import (normals_visibility, visibility_disagreement, visibility_mask,
                                       yaw_pitch_to_axis_angle, zbuffer_visibility)
 
 D64 = torch.float64
@@ -77,8 +77,8 @@ class TestZBuffer:
     def test_vs_brute_force(self, tmp_path_factory, yaw, pitch):
         """Occlusion found by the z-buffer agrees with an O(N F) ray test, beyond the slack
         (at most (ZBUFFER_TOLERANCE_CELLS + 0.75 ZBUFFER_SLOPE_CAP) cells)."""
-        from mmstn_runtime import tolerances as tol
-        from mmstn_runtime.model import GeometryImageModel
+        from mmstn_runtime.core import tolerances as tol
+        from mmstn_runtime.core.model import GeometryImageModel
 
         from .fixture_model import write_fixture_model
         m = GeometryImageModel.from_file(

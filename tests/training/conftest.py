@@ -48,8 +48,8 @@ def tiny_model_path(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_synth(tmp_path_factory, tiny_model_path):
     """12 renders of 32 px (train) + 4 (val) of the tiny model."""
-    from mmstn_runtime.model import GeometryImageModel
-    from mmstn_runtime.synth import SynthSettings, synthesize
+    from mmstn_runtime.core.model import GeometryImageModel
+    from mmstn_runtime.learning.synth import SynthSettings, synthesize
 
     root = tmp_path_factory.mktemp("synth")
     m = GeometryImageModel.from_file(tiny_model_path)

@@ -9,9 +9,9 @@ import click
 import pytest
 from click.testing import CliRunner
 
-from mmstn_runtime.cli_train import COMMANDS, cli, register
-from mmstn_runtime.config import load_config
-from mmstn_runtime.train import main
+from mmstn_runtime.cli.train import COMMANDS, cli, register
+from mmstn_runtime.learning.config import load_config
+from mmstn_runtime.learning.train import main
 
 from .conftest import write_image
 
@@ -113,7 +113,7 @@ def test_average_weights_by_mask():
     """Each grid point is the mean over the textures whose mask covers it."""
     import torch
 
-    from mmstn_runtime.normalize import average_textures
+    from mmstn_runtime.learning.normalize import average_textures
 
     a, b = torch.zeros(3, 2, 2), torch.ones(3, 2, 2)
     ma = torch.tensor([[[1.0, 1.0], [0.0, 0.0]]])

@@ -3,7 +3,7 @@
 import pytest
 from click.testing import CliRunner
 
-from mmstn_runtime.cli import main
+from mmstn_runtime.cli.main import main
 
 
 @pytest.mark.parametrize("command", ["eval", "normalize"])

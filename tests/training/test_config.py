@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from mmstn_runtime.config import ConfigError, DEFAULT_CONFIG, load_config
+from mmstn_runtime.learning.config import ConfigError, DEFAULT_CONFIG, load_config
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 

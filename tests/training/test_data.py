@@ -8,11 +8,11 @@ import pytest
 import torch
 from PIL import Image
 
-from mmstn_runtime.data import (AFLW_TABLES, DatasetError, FaceDataset, FLIP_PERMUTATIONS,
+from mmstn_runtime.learning.data import (AFLW_TABLES, DatasetError, FaceDataset, FLIP_PERMUTATIONS,
                                 collate_with_flips, crop_box, crop_image, flip_landmarks,
                                 flip_permutation, open_records, read_aflw_sqlite,
                                 read_ibug_folder, read_unlabelled_folder, transform_points)
-from mmstn_runtime.data.readers import Record
+from mmstn_runtime.learning.data.readers import Record
 from mmstn_runtime.io import write_pts
 
 from .conftest import write_image
@@ -187,8 +187,8 @@ class TestFlip:
     def test_mirrored_synthetic_image(self, tiny_model_path):
         """Rendering the mirrored pose gives the mirrored image, and its landmarks are the
         flipped landmarks of the original (symmetric fixture model, alpha = 0)."""
-        from mmstn_runtime.model import GeometryImageModel
-        from mmstn_runtime.synth import SynthSettings, _ModelArrays, render_one
+        from mmstn_runtime.core.model import GeometryImageModel
+        from mmstn_runtime.learning.synth import SynthSettings, _ModelArrays, render_one
 
         m = GeometryImageModel.from_file(tiny_model_path)
         A = _ModelArrays(m, None)

@@ -6,11 +6,11 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from mmstn_runtime.data.resample import resample_model
-from mmstn_runtime.evaluate import ced_curve, evaluate, pose_errors
-from mmstn_runtime.model import GeometryImageModel
-from mmstn_runtime.stn import MorphableSTN
-from mmstn_runtime.synth import euler_matrix, matrix_to_euler
+from mmstn_runtime.learning.data.resample import resample_model
+from mmstn_runtime.learning.evaluate import ced_curve, evaluate, pose_errors
+from mmstn_runtime.core.model import GeometryImageModel
+from mmstn_runtime.core.stn import MorphableSTN
+from mmstn_runtime.learning.synth import euler_matrix, matrix_to_euler
 
 
 def _rotvec(yaw, pitch, roll):

@@ -8,12 +8,12 @@ import h5py
 import numpy as np
 import torch
 
-from mmstn_runtime.data import FaceDataset, collate_with_flips, open_records
-from mmstn_runtime.model import GeometryImageModel
-from mmstn_runtime.stn import MorphableSTN
-from mmstn_runtime.synth import (SynthSettings, _ModelArrays, euler_matrix, matrix_to_euler,
+from mmstn_runtime.learning.data import FaceDataset, collate_with_flips, open_records
+from mmstn_runtime.core.model import GeometryImageModel
+from mmstn_runtime.core.stn import MorphableSTN
+from mmstn_runtime.learning.synth import (SynthSettings, _ModelArrays, euler_matrix, matrix_to_euler,
                                  render_one, synthesize)
-from mmstn_runtime.visibility import normals_visibility
+from mmstn_runtime.core.visibility import normals_visibility
 
 
 def _files(root):

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from mmstn_runtime.model import GeometryImageModel
-from mmstn_runtime.synth import SynthSettings, load_photo_textures, synthesize
+from mmstn_runtime.core.model import GeometryImageModel
+from mmstn_runtime.learning.synth import SynthSettings, load_photo_textures, synthesize
 
 
 def _write_fit_output(folder, colour, mask_left_only=False, size=16):

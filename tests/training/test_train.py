@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from mmstn_runtime.checkpoint import save_checkpoint
-from mmstn_runtime.config import load_config
-from mmstn_runtime.train import main
+from mmstn_runtime.learning.checkpoint import save_checkpoint
+from mmstn_runtime.learning.config import load_config
+from mmstn_runtime.learning.train import main
 
 ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
@@ -32,7 +32,7 @@ def _losses(run):
 def _cli(*args, env=None, **kw):
     e = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
     e.update(env or {})
-    return subprocess.Popen([PY, "-m", "mmstn_runtime.cli_train", *args], cwd=ROOT, env=e,
+    return subprocess.Popen([PY, "-m", "mmstn_runtime.cli.train", *args], cwd=ROOT, env=e,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **kw)
 
 
@@ -75,7 +75,7 @@ def test_checkpoint_atomic_on_failure(tmp_path, monkeypatch):
 def test_checkpoint_never_half_written(tmp_path):
     """A process saving checkpoints in a loop is SIGKILLed: the file always loads."""
     code = ("import torch, sys; sys.path.insert(0, %r)\n"
-            "from mmstn_runtime.checkpoint import save_checkpoint\n"
+            "from mmstn_runtime.learning.checkpoint import save_checkpoint\n"
             "x = torch.randn(1_000_000, generator=torch.Generator().manual_seed(0))\n"
             "for i in range(10000):\n"
             "    save_checkpoint(%r, {'i': i, 'x': x + i})\n" % (str(ROOT), str(tmp_path / "c.pt")))
@@ -152,7 +152,7 @@ def test_torchrun_two_processes_match_one(tmp_path, tiny_config, tiny_synth):
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
     two = subprocess.run([str(torchrun), "--nproc_per_node=2", f"--master_port={port}",
-                          "-m", "mmstn_runtime.cli_train", "train", tiny_config, "--data",
+                          "-m", "mmstn_runtime.cli.train", "train", tiny_config, "--data",
                           tiny_synth, "--out", str(tmp_path / "two"), "--max-steps", "6"],
                          cwd=ROOT, env=env, capture_output=True, timeout=180)
     assert two.returncode == 0, two.stdout.decode()[-2000:] + two.stderr.decode()[-2000:]

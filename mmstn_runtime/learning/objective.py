@@ -2,7 +2,7 @@
 batch of B images followed by their B flips.
 
 ``w_l landmark + w_p prior + w_si siamese + w_sy symmetry`` with the functions of
-:mod:`mmstn_runtime.losses`. Under DDP each rank's loss is rescaled so that the averaged
+:mod:`mmstn_runtime.core.losses`. Under DDP each rank's loss is rescaled so that the averaged
 gradient equals the gradient of the one-process loss over the global batch: sums (landmark,
 prior) are multiplied by W, normalised losses (symmetry, Siamese) use the all-reduced mask
 count of the global batch.
@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import torch
 
-from .distributed import all_reduce
-from .losses import landmark_loss, prior_loss, siamese_loss, symmetry_loss
+from mmstn_runtime.learning.distributed import all_reduce
+from mmstn_runtime.core.losses import landmark_loss, prior_loss, siamese_loss, symmetry_loss
 
 __all__ = ["step_losses"]
 

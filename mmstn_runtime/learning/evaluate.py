@@ -21,9 +21,9 @@ from typing import Dict, List, Optional
 import numpy as np
 import torch
 
-from .atomic import save_figure
-from .data.schemes import OUTER_EYE_CORNERS
-from .geometry import axis_angle_to_matrix
+from mmstn_runtime.atomic import save_figure
+from mmstn_runtime.learning.data.schemes import OUTER_EYE_CORNERS
+from mmstn_runtime.core.geometry import axis_angle_to_matrix
 
 __all__ = ["evaluate", "ced_curve", "write_ced_png", "pose_errors"]
 
@@ -38,7 +38,7 @@ def _records_of(dataset):
 
 def pose_errors(r_pred: torch.Tensor, pose_true_deg: torch.Tensor) -> torch.Tensor:
     """``|angle(pred) - true|`` in degrees, ``(B, 3)`` = yaw, pitch, roll, wrapped to [0, 180]."""
-    from .synth import matrix_to_euler
+    from mmstn_runtime.learning.synth import matrix_to_euler
 
     pred = torch.rad2deg(matrix_to_euler(axis_angle_to_matrix(r_pred.double())))
     d = (pred - pose_true_deg.double() + 180.0) % 360.0 - 180.0
@@ -152,7 +152,7 @@ def evaluate(stn, localiser, loader, device=None, scheme: Optional[str] = None) 
 
 
 def _euler_of(r: torch.Tensor) -> torch.Tensor:
-    from .synth import matrix_to_euler
+    from mmstn_runtime.learning.synth import matrix_to_euler
 
     return matrix_to_euler(axis_angle_to_matrix(r))
 

@@ -10,8 +10,8 @@ import random
 import numpy as np
 import torch
 
-from .builders import build_localiser, load_model
-from .stn import MorphableSTN
+from mmstn_runtime.learning.builders import build_localiser, load_model
+from mmstn_runtime.core.stn import MorphableSTN
 
 __all__ = ["save_checkpoint", "rng_state", "set_rng_state", "load_for_inference"]
 

@@ -3,7 +3,7 @@
 Sources: iBUG / 300-W folders (images with a sibling ``.pts``, 68 points), the AFLW SQLite
 database as distributed (``aflw.sqlite``), unlabelled image folders and the synthetic renders
 of ``mmstn synth`` (a folder with ``labels.h5``). A record holds no pixels; images are read
-by :class:`mmstn_runtime.data.dataset.FaceDataset`.
+by :class:`mmstn_runtime.learning.data.dataset.FaceDataset`.
 
 Data form per record: ``landmarks (L, 2)`` float64 pixels (NaN where missing),
 ``confidence (L,)`` float32 (0 = missing), ``rect (4,)`` = (x, y, w, h) pixels or None.
@@ -17,8 +17,8 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from ..io import read_pts
-from .schemes import SCHEME_SIZES
+from mmstn_runtime.io import read_pts
+from mmstn_runtime.learning.data.schemes import SCHEME_SIZES
 
 __all__ = ["Record", "DatasetError", "IMAGE_EXTENSIONS", "list_images", "read_ibug_folder",
            "read_aflw_sqlite", "read_unlabelled_folder", "read_synthetic", "open_records",

@@ -16,10 +16,10 @@ from typing import NamedTuple, Optional, Sequence
 
 import torch
 
-from .geometry import axis_angle_to_matrix, landmark_weights, matrix_to_axis_angle
-from ._threads import intra_op_threads
-from .losses import PAPER_WEIGHTS
-from .tolerances import MIN_LANDMARKS
+from mmstn_runtime.core.geometry import axis_angle_to_matrix, landmark_weights, matrix_to_axis_angle
+from mmstn_runtime._threads import intra_op_threads
+from mmstn_runtime.core.losses import PAPER_WEIGHTS
+from mmstn_runtime.core.tolerances import MIN_LANDMARKS
 
 __all__ = ["FitResult", "fit_landmarks", "procrustes_pose", "project_landmarks", "model_landmarks"]
 

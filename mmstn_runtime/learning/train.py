@@ -1,7 +1,7 @@
 """Training the localiser of the 3DMM-STN (the paper's recipe), on one process or with torchrun.
 
 ``main(config, data, out_dir, ...)`` as in torchvision's references/classification/train.py:
-``train_one_epoch`` and :func:`mmstn_runtime.evaluate.evaluate` are plain functions. The pieces
+``train_one_epoch`` and :func:`mmstn_runtime.learning.evaluate.evaluate` are plain functions. The pieces
 live in their own modules: :mod:`.config` (keys and defaults), :mod:`.builders` (model,
 localiser, data, optimiser), :mod:`.objective` (the loss of a step), :mod:`.distributed`
 (torchrun), :mod:`.checkpoint` (atomic save, resume state, inference loading) and
@@ -23,15 +23,15 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader
 
-from .builders import build_localiser, load_model, make_datasets, make_optimizer, make_scheduler
-from .checkpoint import rng_state, save_checkpoint, set_rng_state
-from .config import ConfigError
-from .data import ResumableSampler, collate_with_flips
-from .data.readers import DatasetError
-from .distributed import all_reduce, dist_info, pick_device, sync_batchnorm
-from .objective import step_losses
-from .run_log import append_metrics, truncate_metrics, write_curves
-from .stn import MorphableSTN
+from mmstn_runtime.learning.builders import build_localiser, load_model, make_datasets, make_optimizer, make_scheduler
+from mmstn_runtime.learning.checkpoint import rng_state, save_checkpoint, set_rng_state
+from mmstn_runtime.learning.config import ConfigError
+from mmstn_runtime.learning.data import ResumableSampler, collate_with_flips
+from mmstn_runtime.learning.data.readers import DatasetError
+from mmstn_runtime.learning.distributed import all_reduce, dist_info, pick_device, sync_batchnorm
+from mmstn_runtime.learning.objective import step_losses
+from mmstn_runtime.learning.run_log import append_metrics, truncate_metrics, write_curves
+from mmstn_runtime.core.stn import MorphableSTN
 
 __all__ = ["main", "train_one_epoch"]
 
@@ -82,7 +82,7 @@ def train_one_epoch(stn, localiser, optimizer, scheduler, loader, cfg, state, ho
 def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool = False,
          val=None, progress: Optional[bool] = None) -> dict:
     """Train; returns the last validation figures (rank 0) and the run summary."""
-    from .evaluate import evaluate
+    from mmstn_runtime.learning.evaluate import evaluate
 
     rank, world, local_rank = dist_info()
     distributed = world > 1

@@ -8,11 +8,11 @@ import os
 import numpy as np
 import torch
 
-from .data import FaceDataset, open_records
-from .data.readers import DatasetError
-from .data.resample import resample_model
-from .localiser import Localiser
-from .model import GeometryImageModel
+from mmstn_runtime.learning.data import FaceDataset, open_records
+from mmstn_runtime.learning.data.readers import DatasetError
+from mmstn_runtime.learning.data.resample import resample_model
+from mmstn_runtime.learning.localiser import Localiser
+from mmstn_runtime.core.model import GeometryImageModel
 
 __all__ = ["load_model", "build_localiser", "make_datasets", "make_optimizer", "make_scheduler"]
 

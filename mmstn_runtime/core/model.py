@@ -247,12 +247,12 @@ class GeometryImageModel(nn.Module):
 
     def stacked_basis(self) -> torch.Tensor:
         """``(3 (D + 1) + 1, H W)``: mean, basis and a ones row stacked (the STN's fast path,
-        :func:`~mmstn_runtime.grid.stack_basis`).
+        :func:`~mmstn_runtime.core.grid.stack_basis`).
 
         Cached while mean and basis are unchanged buffers; rebuilt (and differentiable) on
         every call when they are trainable parameters that require grad.
         """
-        from .grid import stack_basis
+        from mmstn_runtime.core.grid import stack_basis
         mean, basis = self.mean, self.basis
         if mean.requires_grad or basis.requires_grad:
             return stack_basis(mean, basis)

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .tolerances import SMALL_ANGLE_SQ
+from mmstn_runtime.core.tolerances import SMALL_ANGLE_SQ
 
 __all__ = [
     "skew",

@@ -18,10 +18,10 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
-from .atomic import save_pil, write_text
-from .data import FaceDataset, Record, collate_with_flips, list_images
-from .data.readers import IMAGE_EXTENSIONS
-from .io import read_pts
+from mmstn_runtime.atomic import save_pil, write_text
+from mmstn_runtime.learning.data import FaceDataset, Record, collate_with_flips, list_images
+from mmstn_runtime.learning.data.readers import IMAGE_EXTENSIONS
+from mmstn_runtime.io import read_pts
 
 __all__ = ["collect_images", "normalize_images", "average_textures", "contact_sheet",
            "theta_to_image"]
@@ -75,7 +75,7 @@ def normalize_images(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
         one dict per readable photo: ``path``, ``theta`` (photo pixels), ``landmarks (L, 2)``
         photo pixels, ``texture (C, H', W')``, ``mask (1, H', W')``, ``crop`` (PIL image).
     """
-    from .io import load_image
+    from mmstn_runtime.io import load_image
 
     S = cfg["data"]["input_size"]
     L = len(stn.model.landmarks(stn.landmark_set)[0])
@@ -176,7 +176,7 @@ def average_textures(textures: Sequence[torch.Tensor], masks: Sequence[torch.Ten
 
 def read_normalized(folder) -> tuple:
     """``(textures, masks)`` from a ``mmstn normalize`` output folder."""
-    from .io import load_image
+    from mmstn_runtime.io import load_image
 
     textures, masks = [], []
     for name in sorted(os.listdir(folder)):

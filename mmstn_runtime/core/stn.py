@@ -12,9 +12,9 @@ from torch import nn
 
 import torch.nn.functional as F
 
-from .geometry import landmark_weights
-from .grid import check_theta, project_stacked, theta_to_points, theta_to_points2d
-from .visibility import VISIBILITY_MODES, normals_mask, visibility_mask
+from mmstn_runtime.core.geometry import landmark_weights
+from mmstn_runtime.core.grid import check_theta, project_stacked, theta_to_points, theta_to_points2d
+from mmstn_runtime.core.visibility import VISIBILITY_MODES, normals_mask, visibility_mask
 
 __all__ = ["STNOutput", "MorphableSTN", "check_images"]
 
@@ -75,7 +75,7 @@ class MorphableSTN(nn.Module):
     """3D morphable model as a spatial transformer.
 
     Args:
-        model: a :class:`~mmstn_runtime.model.GeometryImageModel`.
+        model: a :class:`~mmstn_runtime.core.model.GeometryImageModel`.
         localiser: a module mapping images ``(B, C, H, W)`` to ``theta (B, 6 + D)``; may be None
             when ``forward`` is always given theta.
         landmark_set: the model's landmark set used for ``STNOutput.landmarks``.

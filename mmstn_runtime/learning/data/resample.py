@@ -12,7 +12,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..model import GeometryImageModel
+from mmstn_runtime.core.model import GeometryImageModel
 
 __all__ = ["resample_model", "grid_cell_faces"]
 

@@ -31,8 +31,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .geometry import matrix_to_axis_angle
-from .model import GeometryImageModel
+from mmstn_runtime.core.geometry import matrix_to_axis_angle
+from mmstn_runtime.core.model import GeometryImageModel
 
 __all__ = ["SynthSettings", "Render", "euler_matrix", "matrix_to_euler", "skin_texture",
            "background", "render_one", "synthesize", "VIS_DEPTH_MM"]
@@ -250,7 +250,7 @@ class _ModelArrays:
 
     def __init__(self, model: GeometryImageModel, vis_size: Optional[int],
                  render_size: Optional[int] = None, photo_textures=None):
-        from .data.resample import grid_cell_faces, resample_model
+        from mmstn_runtime.learning.data.resample import grid_cell_faces, resample_model
 
         self.width_mm = model.width_mm()
         self.sets = {}

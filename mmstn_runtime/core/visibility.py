@@ -12,10 +12,10 @@ from typing import Optional
 
 import torch
 
-from .geometry import (axis_angle_to_matrix, matrix_to_axis_angle, morphable, rotate,
+from mmstn_runtime.core.geometry import (axis_angle_to_matrix, matrix_to_axis_angle, morphable, rotate,
                        vertex_normal_z, vertex_normals)
-from ._threads import intra_op_threads
-from .tolerances import ZBUFFER_BARY_SLACK, ZBUFFER_CELL_EDGES, ZBUFFER_SLOPE_CAP, ZBUFFER_TOLERANCE_CELLS
+from mmstn_runtime._threads import intra_op_threads
+from mmstn_runtime.core.tolerances import ZBUFFER_BARY_SLACK, ZBUFFER_CELL_EDGES, ZBUFFER_SLOPE_CAP, ZBUFFER_TOLERANCE_CELLS
 
 __all__ = ["normals_visibility", "normals_mask", "zbuffer_visibility", "visibility_mask",
            "yaw_pitch_to_axis_angle", "visibility_disagreement", "VISIBILITY_MODES"]

@@ -1,11 +1,11 @@
 """Command line for learning and using the localiser: ``synth``, ``train``, ``eval``,
 ``normalize``, ``average``.
 
-``from mmstn_runtime.cli_train import register; register(main_group)`` adds the commands to
-the ``mmstn`` group; ``python -m mmstn_runtime.cli_train`` (or ``torchrun ... -m
-mmstn_runtime.cli_train train ...``) runs them standalone. A thin layer over
-:mod:`~mmstn_runtime.synth`, :mod:`~mmstn_runtime.train`, :mod:`~mmstn_runtime.evaluate` and
-:mod:`~mmstn_runtime.normalize`: library errors become ``Error: ...`` lines (exit 1).
+``from mmstn_runtime.cli.train import register; register(main_group)`` adds the commands to
+the ``mmstn`` group; ``python -m mmstn_runtime.cli.train`` (or ``torchrun ... -m
+mmstn_runtime.cli.train train ...``) runs them standalone. A thin layer over
+:mod:`~mmstn_runtime.learning.synth`, :mod:`~mmstn_runtime.learning.train`, :mod:`~mmstn_runtime.learning.evaluate` and
+:mod:`~mmstn_runtime.learning.normalize`: library errors become ``Error: ...`` lines (exit 1).
 """
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import os
 
 import click
 
-from .atomic import write_text
+from mmstn_runtime.atomic import write_text
 
 __all__ = ["register", "cli", "COMMANDS"]
 
@@ -27,7 +27,7 @@ def _fail(e) -> click.ClickException:
 def _load_model(path):
     import torch
 
-    from .model import GeometryImageModel, ModelFormatError
+    from mmstn_runtime.core.model import GeometryImageModel, ModelFormatError
     try:
         return GeometryImageModel.from_file(path, dtype=torch.float32)
     except ModelFormatError as e:
@@ -37,8 +37,8 @@ def _load_model(path):
 def _load_checkpoint(checkpoint, model_path):
     import pickle
 
-    from .model import ModelFormatError
-    from .checkpoint import load_for_inference
+    from mmstn_runtime.core.model import ModelFormatError
+    from mmstn_runtime.learning.checkpoint import load_for_inference
     try:
         return load_for_inference(checkpoint, model_path)
     except ModelFormatError as e:
@@ -94,7 +94,7 @@ def synth_cmd(model_path, n, out_dir, seed, size, vis_size, render_size, max_yaw
 
     Example: mmstn synth build/model.h5 -n 5000 -o data/synth/train --seed 0
     """
-    from .synth import SynthSettings, synthesize
+    from mmstn_runtime.learning.synth import SynthSettings, synthesize
 
     model = _load_model(model_path)
     st = SynthSettings(size=size, vis_size=vis_size or None, render_size=render_size or None,
@@ -126,14 +126,14 @@ def train_cmd(config, data, val, out_dir, max_steps, resume, strict, progress):
     """Train the localiser with the paper's losses (landmark, prior, Siamese, symmetry).
 
     Runs on one process, or on N with torchrun (gloo on CPU, NCCL on GPU):
-    torchrun --nproc_per_node=2 -m mmstn_runtime.cli_train train CONFIG ...
+    torchrun --nproc_per_node=2 -m mmstn_runtime.cli.train train CONFIG ...
 
     Example: mmstn train configs/synthetic.toml --data data/synth --out runs/synthetic
     """
-    from .data.readers import DatasetError
-    from .model import ModelFormatError
-    from .config import ConfigError, load_config
-    from .train import main
+    from mmstn_runtime.learning.data.readers import DatasetError
+    from mmstn_runtime.core.model import ModelFormatError
+    from mmstn_runtime.learning.config import ConfigError, load_config
+    from mmstn_runtime.learning.train import main
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
@@ -180,9 +180,9 @@ def eval_cmd(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, model
     import numpy as np
     from torch.utils.data import DataLoader
 
-    from .data import FaceDataset, collate_with_flips, open_records
-    from .data.readers import DatasetError
-    from .evaluate import evaluate, write_ced_png
+    from mmstn_runtime.learning.data import FaceDataset, collate_with_flips, open_records
+    from mmstn_runtime.learning.data.readers import DatasetError
+    from mmstn_runtime.learning.evaluate import evaluate, write_ced_png
 
     _threads(threads)
     stn, localiser, cfg = _load_checkpoint(checkpoint, model_path)
@@ -250,7 +250,7 @@ def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, strict,
 
     Example: mmstn normalize --checkpoint runs/synthetic/checkpoint.pt photos/ --out norm/
     """
-    from .normalize import collect_images, normalize_images
+    from mmstn_runtime.learning.normalize import collect_images, normalize_images
 
     _threads(threads)
     stn, localiser, cfg = _load_checkpoint(checkpoint, model_path)
@@ -282,8 +282,8 @@ def average_cmd(inputs, checkpoint, out_path, batch_size, model_path, threads):
 
     Example: mmstn average --checkpoint runs/synthetic/checkpoint.pt person/ --out mean.png
     """
-    from .io import save_image
-    from .normalize import average_textures, collect_images, normalize_images, read_normalized
+    from mmstn_runtime.io import save_image
+    from mmstn_runtime.learning.normalize import average_textures, collect_images, normalize_images, read_normalized
 
     _threads(threads)
     if checkpoint is not None:

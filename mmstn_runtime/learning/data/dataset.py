@@ -22,8 +22,8 @@ from PIL import Image
 from torch.utils.data import Dataset, Sampler
 from torch.utils.data.distributed import DistributedSampler
 
-from .readers import Record
-from .schemes import flip_permutation
+from mmstn_runtime.learning.data.readers import Record
+from mmstn_runtime.learning.data.schemes import flip_permutation
 
 __all__ = ["FaceDataset", "crop_box", "crop_image", "transform_points", "transform_theta",
            "collate_with_flips", "ResumableSampler", "CROP_MODES"]
@@ -109,7 +109,7 @@ class FaceDataset(Dataset):
     """Cropped, resized faces from a list of :class:`Record`.
 
     Args:
-        records: from :mod:`mmstn_runtime.data.readers`.
+        records: from :mod:`mmstn_runtime.learning.data.readers`.
         size: crop side S in pixels (the localiser input).
         crop: one of ``CROP_MODES``.
         margin: box side / face extent.

@@ -10,7 +10,7 @@ from typing import NamedTuple, Optional
 import torch
 from torch import nn
 
-from .geometry import (axis_angle_to_matrix, morphable, project_orthographic, rotate, scale,
+from mmstn_runtime.core.geometry import (axis_angle_to_matrix, morphable, project_orthographic, rotate, scale,
                        translate)
 
 __all__ = ["ThetaParts", "split_theta", "check_theta", "theta_to_points", "stack_basis",

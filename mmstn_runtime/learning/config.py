@@ -10,7 +10,7 @@ import copy
 import os
 from typing import Dict
 
-from .localiser import BACKBONES, COMPACT_POOLS
+from mmstn_runtime.learning.localiser import BACKBONES, COMPACT_POOLS
 
 __all__ = ["ConfigError", "DEFAULT_CONFIG", "merge_config", "load_config"]
 

@@ -13,7 +13,7 @@ import click
 import numpy as np
 import torch
 
-from .atomic import atomic_path
+from mmstn_runtime.atomic import atomic_path
 
 __all__ = ["main"]
 
@@ -27,7 +27,7 @@ def main():
 
 
 def _load_model(path):
-    from .model import GeometryImageModel, ModelFormatError
+    from mmstn_runtime.core.model import GeometryImageModel, ModelFormatError
     try:
         return GeometryImageModel.from_file(path, dtype=torch.float64)
     except ModelFormatError as e:
@@ -55,8 +55,8 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
 
     Example: mmstn fit build/model.h5 --image a.png --landmarks a.pts --out fits/
     """
-    from .fit import fit_landmarks
-    from .io import load_image, read_pts
+    from mmstn_runtime.fitting.fit import fit_landmarks
+    from mmstn_runtime.io import load_image, read_pts
 
     if len(images) != len(landmark_files):
         raise click.ClickException(f"got {len(images)} --image but {len(landmark_files)} "
@@ -104,8 +104,8 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
 def _write_fits(out_dir, stems, images, landmark_files, model_path, model, landmark_set,
                 visibility, photos, pts, result) -> None:
     """Per image: <stem>.json, _texture.png, _mask.png, _overlay.png (each written atomically)."""
-    from .io import save_image
-    from .stn import MorphableSTN
+    from mmstn_runtime.io import save_image
+    from mmstn_runtime.core.stn import MorphableSTN
 
     os.makedirs(out_dir, exist_ok=True)
     stn = MorphableSTN(model, landmark_set=landmark_set, visibility=visibility)
@@ -164,8 +164,8 @@ def _overlay(path, photo, points, valid, given, fitted, usable, max_lines: int =
 
 
 def _register_training_commands() -> None:
-    """synth, train, eval, normalize, average (mmstn_runtime.cli_train)."""
-    from .cli_train import register
+    """synth, train, eval, normalize, average (mmstn_runtime.cli.train)."""
+    from mmstn_runtime.cli.train import register
 
     register(main)
 

@@ -1,0 +1,1 @@
+"""Learning the localiser: data, localiser, synthetic faces, training, evaluation, normalisation."""
