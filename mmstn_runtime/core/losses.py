@@ -1,18 +1,31 @@
 """Losses of the 3DMM-STN: symmetry, Siamese flip, landmark, alpha prior.
 
 Data form: ``texture (B, C, H, W)`` (the STN output on the model grid, already multiplied by
-the mask), ``mask (B, 1, H, W)`` in {0, 1}. The mirror of grid column ``col`` is
-``W - 1 - col`` (the symmetry line is u = 0.5), so a horizontal flip of the texture is the
-bilateral mirror of the face.
+the mask, intensities in [0, 1]), ``mask (B, 1, H, W)`` in {0, 1}. The mirror of grid column
+``col`` is ``W - 1 - col`` (the symmetry line is u = 0.5), so a horizontal flip of the texture is
+the bilateral mirror of the face.
 
-Normalisation follows the original MatConvNet layers (anilbas/3DMMasSTN,
-``layer/vl_nnsymmetry.m``, ``vl_nnsiamese.m``, ``vl_nneuclideanloss.m``, ``vl_nnsse.m``):
-the symmetry and Siamese losses are a sum of squared differences over the values where both
-sides are masked in, divided by the number of masked-in values of the whole input batch
-(the original counts the non-zero texture values; we count mask x channels, which equals it
-unless a sampled colour is exactly 0). The landmark and prior losses are plain sums over
-the batch. The paper's weights are 0.8998 (landmark), 0.1 (prior), 1e-4 (Siamese),
-1e-4 (symmetry); see ``PAPER_WEIGHTS``.
+The original (anilbas/3DMMasSTN) trains on what each MatConvNet layer's *backward* returns, on
+images in 0-255 units (``layer/vl_nnsymmetry.m``, ``vl_nnsiamese.m``, ``vl_nneuclideanloss.m``,
+``vl_nnsse.m``). Its symmetry and Siamese layers divide the *forward* value by the number of
+non-zero texels, but their backward is ``2 p (x - y) mask`` with no division. Two
+normalisations of the image losses (``normalisation=``):
+
+- ``"original"`` (the default): gradient-equal to the original's backward. Intensities are
+  multiplied by :data:`INTENSITY_SCALE` (255) and the squared differences are *summed* over the
+  masked-in texels of the batch, not divided by their count. Where the original's backward is
+  not the gradient of its forward, we follow the correct gradient (documented in
+  docs/runtime.md): the Siamese backward gives the flipped image the same sign as the image
+  (``repelem``); ours gives it the opposite sign. The symmetry backward is half the true
+  gradient of its forward; our symmetry loss is half the sum, so its gradient *is* the
+  original's backward.
+- ``"mean"``: a per-texel mean on [0, 1] intensities (the forward value the original logs).
+  About 255² x (masked texel count) smaller than ``"original"``: it needs its own weights
+  (docs/runtime.md).
+
+The landmark and prior losses are plain sums over the batch, as in the original. The paper's
+weights (``dagnn_3dmmasstn.m``: 0.8998, 0.1, 1e-4, 1e-4) are :data:`PAPER_WEIGHTS`; they mean
+what the original meant with ``normalisation="original"``.
 """
 from __future__ import annotations
 
@@ -20,9 +33,14 @@ from typing import Optional
 
 import torch
 
-__all__ = ["symmetry_loss", "siamese_loss", "landmark_loss", "prior_loss", "PAPER_WEIGHTS"]
+__all__ = ["symmetry_loss", "siamese_loss", "landmark_loss", "prior_loss", "PAPER_WEIGHTS",
+           "NORMALISATIONS", "INTENSITY_SCALE"]
 
 PAPER_WEIGHTS = {"landmark": 0.8998, "prior": 0.1, "siamese": 1e-4, "symmetry": 1e-4}
+#: how the image losses are normalised (see the module docstring)
+NORMALISATIONS = ("original", "mean")
+#: intensity units of the "original" normalisation: [0, 1] textures times 255
+INTENSITY_SCALE = 255.0
 
 
 def _check_texture(texture: torch.Tensor, mask: Optional[torch.Tensor], name: str = "texture"):
@@ -37,29 +55,44 @@ def _check_texture(texture: torch.Tensor, mask: Optional[torch.Tensor], name: st
     return mask.to(texture.dtype)
 
 
-def symmetry_loss(texture: torch.Tensor, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+def _check_normalisation(normalisation: str) -> None:
+    if normalisation not in NORMALISATIONS:
+        raise ValueError(f"normalisation must be one of {', '.join(NORMALISATIONS)}, "
+                         f"got {normalisation!r}")
+
+
+def symmetry_loss(texture: torch.Tensor, mask: Optional[torch.Tensor] = None,
+                  normalisation: str = "original") -> torch.Tensor:
     """Bilateral symmetry: the texture against its horizontal mirror.
 
-    ``sum((x - flip(x))² · m · flip(m)) / (C · sum(m))`` over the batch, with flip the
-    reversal of the W axis. Each mirror pair is counted twice, as in the original.
+    With ``d = (x - flip(x)) · m · flip(m)`` (flip = reversal of the W axis), over the batch:
+
+    - ``"original"``: ``½ · sum((255 d)²)``; its gradient w.r.t. the 0-255 texture is
+      ``2 (X - flip X) m flip(m)``, the original's backward.
+    - ``"mean"``: ``sum(d²) / (C · sum(m))``; each mirror pair is counted twice (the original's
+      forward value, on [0, 1] intensities).
 
     Args:
-        texture: ``(B, C, H, W)``.
+        texture: ``(B, C, H, W)`` in [0, 1].
         mask: ``(B, 1, H, W)``; None = all ones.
+        normalisation: "original" or "mean".
 
     Returns:
         scalar.
     """
+    _check_normalisation(normalisation)
     m = _check_texture(texture, mask)
     both = m * m.flip(-1)
     delta = (texture - texture.flip(-1)) * both
+    if normalisation == "original":
+        return 0.5 * INTENSITY_SCALE ** 2 * (delta ** 2).sum()
     count = (m.sum() * texture.shape[1]).clamp_min(1)
     return (delta ** 2).sum() / count
 
 
 def siamese_loss(texture: torch.Tensor, texture_flipped: torch.Tensor,
                  mask: Optional[torch.Tensor] = None, mask_flipped: Optional[torch.Tensor] = None,
-                 equivariant: bool = False) -> torch.Tensor:
+                 equivariant: bool = False, normalisation: str = "original") -> torch.Tensor:
     """Siamese flip loss between the texture of an image and that of its horizontal flip.
 
     ``equivariant=False`` (the paper/MATLAB form) compares the two textures directly, grid
@@ -71,16 +104,23 @@ def siamese_loss(texture: torch.Tensor, texture_flipped: torch.Tensor,
     compared with the same physical surface point: it measures only the disagreement of the
     two fits and is zero for a perfectly flip-consistent localiser on an asymmetric face.
 
-    ``sum((a - b)² · m_a · m_b) / (C · (sum(m_a) + sum(m_b)))`` over the batch.
+    With ``d = (a - b) · m_a · m_b`` over the batch:
+
+    - ``"original"``: ``sum((255 d)²)``; its gradient w.r.t. the 0-255 ``a`` is the original's
+      backward ``2 (A - B) m_a m_b``, and w.r.t. ``b`` its negative (the original's
+      ``repelem`` gives ``b`` the same sign: a sign error).
+    - ``"mean"``: ``sum(d²) / (C · (sum(m_a) + sum(m_b)))`` (the original's forward value).
 
     Args:
-        texture, texture_flipped: ``(B, C, H, W)``.
+        texture, texture_flipped: ``(B, C, H, W)`` in [0, 1].
         mask, mask_flipped: ``(B, 1, H, W)``; None = all ones.
         equivariant: mirror the second texture first.
+        normalisation: "original" or "mean".
 
     Returns:
         scalar.
     """
+    _check_normalisation(normalisation)
     ma = _check_texture(texture, mask)
     mb = _check_texture(texture_flipped, mask_flipped, "texture_flipped")
     if texture_flipped.shape != texture.shape:
@@ -90,6 +130,8 @@ def siamese_loss(texture: torch.Tensor, texture_flipped: torch.Tensor,
     if equivariant:
         b, mb = b.flip(-1), mb.flip(-1)
     delta = (texture - b) * (ma * mb)
+    if normalisation == "original":
+        return INTENSITY_SCALE ** 2 * (delta ** 2).sum()
     count = ((ma.sum() + mb.sum()) * texture.shape[1]).clamp_min(1)
     return (delta ** 2).sum() / count
 

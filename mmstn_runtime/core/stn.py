@@ -151,14 +151,22 @@ class MorphableSTN(nn.Module):
 
     @torch.no_grad()
     def _mask(self, theta: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
-        """``(B, 1, H', W')``: visibility x valid, no gradient."""
+        """``(B, 1, H', W')``: visible x valid x inside the image, no gradient.
+
+        Inside the image: the sample point lies within the pixel centres of the image
+        (``|x_n| <= 1`` and ``|y_n| <= 1`` in grid_sample's coordinates), so no texel blends
+        with the zero padding. The original skips texels whose value is 0, which includes those
+        sampled outside the image."""
         m = self.model
         if self.visibility == "normals":
             # the normalised grid is s (x, -y) of the rotated points, scaled by positive
             # factors and shifted: its normals' z has the opposite sign of the rotated one's
-            return normals_mask(grid, m.faces, m.valid, image_frame=True)
-        if self.visibility == "none":
+            seen = normals_mask(grid, m.faces, m.valid, image_frame=True)
+        elif self.visibility == "none":
             keep = (m.valid > 0).to(grid.dtype)
-            return keep[None, None].expand(grid.shape[0], 1, *keep.shape).contiguous()
-        _, rotated = theta_to_points(theta, m.mean, m.basis)
-        return visibility_mask(rotated, m.faces, m.valid, self.visibility)
+            seen = keep[None, None].expand(grid.shape[0], 1, *keep.shape)
+        else:
+            _, rotated = theta_to_points(theta, m.mean, m.basis)
+            seen = visibility_mask(rotated, m.faces, m.valid, self.visibility)
+        inside = (grid.abs() <= 1.0).all(-1)[:, None]  # (B, 1, H', W')
+        return seen * inside.to(seen.dtype)

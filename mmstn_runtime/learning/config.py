@@ -10,6 +10,7 @@ import copy
 import os
 from typing import Dict
 
+from mmstn_runtime.core.losses import NORMALISATIONS
 from mmstn_runtime.learning.localiser import BACKBONES, COMPACT_POOLS
 
 __all__ = ["ConfigError", "DEFAULT_CONFIG", "merge_config", "load_config"]
@@ -23,7 +24,8 @@ DEFAULT_CONFIG: Dict[str, dict] = {
              "image_root": ""},
     "localiser": {"backbone": "compact", "weights": "", "fill": 0.6, "init_std": 1e-3,
                   "pool": "spatial"},
-    "loss": {"landmark": 0.8998, "prior": 0.1, "siamese": 1e-4, "symmetry": 1e-4,
+    "loss": {"normalisation": "original", "landmark": 0.8998, "prior": 0.1, "siamese": 1e-4,
+             "symmetry": 1e-4,
              "equivariant_siamese": False},
     "optim": {"name": "adam", "lr": 1e-4, "momentum": 0.9, "weight_decay": 0.0,
               "head_lr_mult": 4.0, "head_bias_lr_mult": 8.0, "batch_size": 32, "epochs": 30,
@@ -35,6 +37,7 @@ DEFAULT_CONFIG: Dict[str, dict] = {
 
 _CHOICES = {
     ("model", "visibility"): ("normals", "zbuffer", "none"),
+    ("loss", "normalisation"): NORMALISATIONS,
     ("data", "kind"): ("auto", "ibug", "aflw", "unlabelled", "synthetic"),
     ("data", "crop"): ("auto", "rect", "landmarks", "none"),
     ("localiser", "backbone"): BACKBONES,

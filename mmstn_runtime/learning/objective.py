@@ -2,51 +2,81 @@
 batch of B images followed by their B flips.
 
 ``w_l landmark + w_p prior + w_si siamese + w_sy symmetry`` with the functions of
-:mod:`mmstn_runtime.core.losses`. Under DDP each rank's loss is rescaled so that the averaged
-gradient equals the gradient of the one-process loss over the global batch: sums (landmark,
-prior) are multiplied by W, normalised losses (symmetry, Siamese) use the all-reduced mask
-count of the global batch.
+:mod:`mmstn_runtime.core.losses` and ``loss.normalisation`` ("original": sums in 0-255 units,
+gradient-equal to the original MatConvNet code; "mean": per-texel means). Under DDP each rank's
+loss is rescaled so that the averaged gradient equals the gradient of the one-process loss over
+the global batch: sums (landmark, prior, and the image losses under "original") are multiplied
+by W; per-texel means use the all-reduced mask count of the global batch.
 """
 from __future__ import annotations
 
+from typing import Dict, Tuple
+
 import torch
 
-from mmstn_runtime.learning.distributed import all_reduce
 from mmstn_runtime.core.losses import landmark_loss, prior_loss, siamese_loss, symmetry_loss
+from mmstn_runtime.learning.distributed import all_reduce
 
-__all__ = ["step_losses"]
+__all__ = ["step_losses", "TERM_NAMES", "loss_terms"]
+
+#: the order of the per-term values that :func:`step_losses` returns
+TERM_NAMES = ("landmark", "prior", "symmetry", "siamese")
 
 
-def step_losses(stn, localiser, batch, cfg, world: int):
-    """Forward one batch; returns (loss for backward, per-term global values (4,) no grad).
+def loss_terms(out, batch, landmark_available: torch.Tensor, loss_cfg: dict) -> Tuple[torch.Tensor, Dict]:
+    """This process's four terms ``(4,)`` (order :data:`TERM_NAMES`, with gradient) and the
+    masked texel counts ``{"symmetry", "siamese"}`` (no gradient) they were divided by
+    ("mean") or 1 ("original").
 
-    The global values are what one process would compute on the global batch.
+    Args:
+        out: the STN output of ``batch["images"]`` (B images, then their B flips when the
+            batch has them: ``(2B, C, H, W)``).
+        batch: ``n`` (B), ``landmarks (2B, L, 2)`` px, ``confidence (2B, L)``.
+        landmark_available: ``(L,)`` bool, the points the model defines.
+        loss_cfg: the config's ``[loss]`` table.
     """
-    lc = cfg["loss"]
+    norm = loss_cfg["normalisation"]
     B = batch["n"]
-    images = batch["images"]
-    theta = localiser(images)
-    out = stn(images, theta)
-    avail = stn.landmark_available.to(images.dtype)
-    conf = batch["confidence"] * avail[None]
+    conf = batch["confidence"] * landmark_available.to(out.landmarks.dtype)[None]
     target = torch.where(conf[..., None] > 0, batch["landmarks"], torch.zeros_like(batch["landmarks"]))
     lm = landmark_loss(out.landmarks, target, conf)
     pr = prior_loss(out.theta[:, 6:])
     C = out.texture.shape[1]
     m = out.mask
-    sym = symmetry_loss(out.texture, m)
+    sym = symmetry_loss(out.texture, m, norm)
     n_sym = (m.sum() * C).clamp_min(1).detach()
-    if images.shape[0] == 2 * B:
-        si = siamese_loss(out.texture[:B], out.texture[B:], m[:B], m[B:], lc["equivariant_siamese"])
+    if out.texture.shape[0] == 2 * B:
+        si = siamese_loss(out.texture[:B], out.texture[B:], m[:B], m[B:],
+                          loss_cfg["equivariant_siamese"], norm)
         n_si = ((m[:B].sum() + m[B:].sum()) * C).clamp_min(1).detach()
     else:
         si, n_si = out.texture.new_zeros(()), out.texture.new_ones(())
-    counts = all_reduce(torch.stack([n_sym, n_si]).double())
-    # this rank's share of each global loss term
-    share = torch.stack([lm, pr, sym * (n_sym / counts[0].to(sym.dtype)),
-                         si * (n_si / counts[1].to(si.dtype))])
-    weights = torch.tensor([lc["landmark"], lc["prior"], lc["symmetry"], lc["siamese"]],
-                           dtype=share.dtype, device=share.device)
+    if norm == "original":  # sums: no count to share across processes
+        n_sym, n_si = torch.ones_like(n_sym), torch.ones_like(n_si)
+    return torch.stack([lm, pr, sym, si]), {"symmetry": n_sym, "siamese": n_si}
+
+
+def step_losses(stn, localiser, batch, cfg, world: int):
+    """Forward one batch; returns ``(loss for backward, per-term global values (4,) float64 no
+    grad, weights (4,) float64)``, terms in the order of :data:`TERM_NAMES`.
+
+    The global values are what one process would compute on the global batch; ``loss`` is this
+    rank's share times ``world``, so that DDP's gradient average equals the gradient of the
+    one-process loss.
+    """
+    lc = cfg["loss"]
+    images = batch["images"]
+    theta = localiser(images)
+    out = stn(images, theta)
+    terms, counts = loss_terms(out, batch, stn.landmark_available, lc)
+    if lc["normalisation"] == "mean":
+        total = all_reduce(torch.stack([counts["symmetry"], counts["siamese"]]).double())
+        local = torch.stack([counts["symmetry"], counts["siamese"]]).to(terms.dtype)
+        scale = torch.cat([terms.new_ones(2), local / total.to(terms.dtype)])
+        share = terms * scale  # this rank's share of each global term
+    else:
+        share = terms
+    weights = torch.tensor([lc[k] for k in TERM_NAMES], dtype=share.dtype, device=share.device)
     loss = world * (weights * share).sum()
-    terms = all_reduce(share.detach().double())  # landmark, prior, symmetry, siamese
-    return loss, terms, weights.double()
+    global_terms = all_reduce(share.detach().double())
+    return loss, global_terms, weights.double()

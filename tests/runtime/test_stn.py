@@ -184,7 +184,7 @@ class TestMorphableSTN:
 
     def test_matches_composition(self, model64):
         """Texture, mask, landmarks and their gradients equal the plain composition
-        theta_to_points -> bilinear_sample -> visibility_mask -> multiply."""
+        theta_to_points -> bilinear_sample -> visibility_mask x inside the image -> multiply."""
         from mmstn_runtime.core.visibility import visibility_mask
         stn = MorphableSTN(model64)
         th = make_theta(model64, 4, seed=5)
@@ -203,6 +203,8 @@ class TestMorphableSTN:
             else:
                 p, rot = theta_to_points(t, model64.mean, model64.basis)
                 mask = visibility_mask(rot.detach(), model64.faces, model64.valid, "normals")
+                inside = (p[..., 0] >= 0) & (p[..., 0] <= 59) & (p[..., 1] >= 0) & (p[..., 1] <= 63)
+                mask = mask * inside.detach()[:, None].to(mask.dtype)
                 tex = bilinear_sample(i, p) * mask
                 lms = landmarks_2d(p, model64.landmarks("ibug68")[0])
             ((tex * w).sum() + (lms * wl).sum()).backward()
@@ -243,14 +245,15 @@ class TestMorphableSTN:
 
     @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
     def test_mask_matches_visibility(self, model_path, dtype):
-        """The STN's mask (from the projected grid) is visibility_mask(rotated, "normals")."""
+        """The STN's mask (from the projected grid) is visibility_mask(rotated, "normals")
+        for a face inside the image."""
         from mmstn_runtime.core.grid import theta_to_points
         from mmstn_runtime.core.model import GeometryImageModel
         from mmstn_runtime.core.visibility import visibility_mask
         m = GeometryImageModel.from_file(model_path, dtype=dtype)
         th = make_theta(m, 16, seed=3, dtype=dtype)
         th[:, 1] *= 2.5  # yaw up to +-72 degrees: a good part of the face turns away
-        out = MorphableSTN(m)(torch.rand(16, 3, 64, 48, dtype=dtype), th)
+        out = MorphableSTN(m)(torch.rand(16, 3, 64, 64, dtype=dtype), th)
         ref = visibility_mask(theta_to_points(th, m.mean, m.basis)[1], m.faces, m.valid, "normals")
         assert 0.02 < float(1 - ref.mean()) < 0.5
         # float32: the sign of a z within rounding of 0 may differ
@@ -295,3 +298,41 @@ def test_inference_mode_first_call_does_not_break_training(model_path):
     theta.requires_grad_(True)
     stn(images, theta).texture.sum().backward()
     assert theta.grad is not None and torch.isfinite(theta.grad).all()
+
+
+class TestInImageMask:
+    """Texels whose sample point lies outside the image are masked out (texture, losses,
+    counts), as the original's losses skip texels whose value is 0."""
+
+    def _half_out(self, model64):
+        th = torch.zeros(1, model64.n_params, dtype=D64)
+        th[0, 1] = 0.3  # some yaw, so visibility alone would keep most of the face
+        th[0, 3:5] = torch.tensor([2.0, 31.0])  # centred on the left border: half outside
+        th[0, 5] = math.log(0.3)
+        return th
+
+    @pytest.mark.parametrize("visibility", ["normals", "none", "zbuffer"])
+    def test_half_outside(self, model64, visibility):
+        from mmstn_runtime.core.losses import siamese_loss, symmetry_loss
+
+        H = W = 64
+        th = self._half_out(model64)
+        img = 0.2 + position_image(H, W).repeat(1, 2, 1, 1)[:, :3] / 64.0
+        out = MorphableSTN(model64, None, "ibug68", visibility)(img, th)
+        p = out.points[0]
+        inside = (p[..., 0] >= 0) & (p[..., 0] <= W - 1) & (p[..., 1] >= 0) & (p[..., 1] <= H - 1)
+        assert 0.3 < float(inside.double().mean()) < 0.7
+        m = out.mask[0, 0]
+        assert not bool(m[~inside].any())  # outside: masked out
+        # inside, the mask is the visibility mask: compare with the face moved fully inside
+        th_in = th.clone()
+        th_in[0, 3] += 30.0
+        seen = MorphableSTN(model64, None, "ibug68", visibility)(img.new_zeros(1, 3, H, W + 80), th_in).mask[0, 0]
+        assert torch.equal(m[inside], seen[inside])
+        assert bool((out.texture[0][:, ~inside] == 0).all())
+        assert bool((out.texture[0][:, inside & (m > 0)] > 0).all())
+        # the losses see only the inside texels: equal to the losses of the masked texture
+        t, mm = out.texture, out.mask
+        assert float(symmetry_loss(t, mm, "mean")) == pytest.approx(
+            float((((t - t.flip(-1)) * mm * mm.flip(-1)) ** 2).sum() / (3 * (mm * inside).sum())))
+        assert float(siamese_loss(t, t.flip(-1), mm, mm.flip(-1))) > 0

@@ -17,6 +17,11 @@ landmark_set = "ibug68"
 input_size = 32
 crop = "none"
 
+[loss]
+# per-texel means: the loop tests need a loss that falls in 30 steps on 16 x 16 fixture renders;
+# the default ("original") objective is tested term by term in test_objective.py
+normalisation = "mean"
+
 [optim]
 name = "adam"
 lr = 3e-3

@@ -19,9 +19,10 @@ def test_shipped_configs_load(name):
 
 
 def test_paper_defaults():
-    """The defaults are the paper's recipe."""
-    assert DEFAULT_CONFIG["loss"] == {"landmark": 0.8998, "prior": 0.1, "siamese": 1e-4,
-                                      "symmetry": 1e-4, "equivariant_siamese": False}
+    """The defaults are the paper's recipe, in the original's normalisation."""
+    assert DEFAULT_CONFIG["loss"] == {"normalisation": "original", "landmark": 0.8998,
+                                      "prior": 0.1, "siamese": 1e-4, "symmetry": 1e-4,
+                                      "equivariant_siamese": False}
     assert DEFAULT_CONFIG["optim"]["head_lr_mult"] == 4.0
     assert DEFAULT_CONFIG["optim"]["batch_size"] == 32
 
