@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from mmstn_runtime.learning.data import FaceDataset, open_records
+from mmstn_runtime.learning.data.augment import AugmentSettings
 from mmstn_runtime.learning.data.readers import DatasetError
 from mmstn_runtime.learning.data.resample import resample_model
 from mmstn_runtime.learning.localiser import Localiser
@@ -60,7 +61,9 @@ def make_datasets(cfg, data, val=None, n_params: int = 16):
         raise DatasetError(f"{data}: no training images")
     kw = dict(size=dc["input_size"], crop=dc["crop"], margin=dc["margin"], n_params=n_params,
               cache=dc["cache"], strict=dc["strict"])
-    return FaceDataset(train_recs, **kw), (FaceDataset(val_recs, **kw) if val_recs else None)
+    augment = AugmentSettings.from_config(cfg["augment"])  # the training set only
+    return FaceDataset(train_recs, augment=augment, **kw), \
+        (FaceDataset(val_recs, **kw) if val_recs else None)
 
 
 def make_optimizer(cfg, localiser):

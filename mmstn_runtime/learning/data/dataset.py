@@ -22,6 +22,9 @@ from PIL import Image
 from torch.utils.data import Dataset, Sampler
 from torch.utils.data.distributed import DistributedSampler
 
+from mmstn_runtime.learning.data.augment import (AugmentSettings, colour_and_occlusion, crop_similarity,
+                                                 draw, rng_from_torch, warp_image, warp_points,
+                                                 warp_theta)
 from mmstn_runtime.learning.data.readers import Record
 from mmstn_runtime.learning.data.schemes import flip_permutation
 
@@ -115,13 +118,17 @@ class FaceDataset(Dataset):
         margin: box side / face extent.
         n_landmarks: L for records without landmarks.
         n_params: 6 + D for the NaN theta of non-synthetic records.
-        cache: keep the cropped 8-bit images in memory after the first read.
+        cache: keep the cropped 8-bit images in memory after the first read (with
+            ``augment``: the decoded images, cropped afresh each time).
         strict: raise on an unreadable image instead of marking it.
+        augment: random similarity, colour jitter and occlusion of each read
+            (:mod:`mmstn_runtime.learning.data.augment`); None or disabled = plain crops.
     """
 
     def __init__(self, records: Sequence[Record], size: int = 224, crop: str = "auto",
                  margin: float = 1.3, n_landmarks: Optional[int] = None, n_params: int = 16,
-                 cache: bool = False, strict: bool = False):
+                 cache: bool = False, strict: bool = False,
+                 augment: Optional[AugmentSettings] = None):
         if crop not in CROP_MODES:
             raise ValueError(f"crop must be one of {', '.join(CROP_MODES)}, got {crop!r}")
         self.records = list(records)
@@ -138,6 +145,7 @@ class FaceDataset(Dataset):
         self.n_params = int(n_params)
         self.strict = strict
         self._cache = {} if cache else None
+        self.augment = augment if augment is not None and augment.enabled else None
 
     def __len__(self) -> int:
         return len(self.records)
@@ -153,7 +161,38 @@ class FaceDataset(Dataset):
             return None
         return im
 
+    def _augmented(self, i: int) -> dict:
+        rec = self.records[i]
+        S, L = self.size, self.n_landmarks
+        im = self._cache.get(i) if self._cache is not None else None
+        if im is None:
+            im = self._load(rec)
+            if im is None:
+                return {"ok": False, "index": i, "path": rec.path}
+            if self._cache is not None:
+                self._cache[i] = im
+        box = crop_box(rec, im.size, self.crop, self.margin)
+        d = draw(self.augment, rng_from_torch())
+        M = crop_similarity(box, S, d)
+        pix = np.asarray(warp_image(im, M, S), dtype=np.uint8)
+        image = torch.from_numpy(np.ascontiguousarray(pix.transpose(2, 0, 1))).float() / 255.0
+        image = colour_and_occlusion(image, d)
+        if rec.landmarks is not None:
+            lms = warp_points(rec.landmarks, M)
+            conf = np.asarray(rec.confidence, np.float32)
+        else:
+            lms = np.full((L, 2), np.nan)
+            conf = np.zeros(L, np.float32)
+        theta = (warp_theta(rec.extra["theta"], M) if "theta" in rec.extra
+                 else np.full(self.n_params, np.nan))
+        return {"ok": True, "index": i, "image": image,
+                "landmarks": torch.from_numpy(lms.astype(np.float32)),
+                "confidence": torch.from_numpy(conf), "theta": torch.from_numpy(theta),
+                "box": torch.tensor(box, dtype=torch.float64)}
+
     def __getitem__(self, i: int) -> dict:
+        if self.augment is not None:
+            return self._augmented(i)
         rec = self.records[i]
         S, L = self.size, self.n_landmarks
         cached = self._cache.get(i) if self._cache is not None else None
