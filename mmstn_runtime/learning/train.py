@@ -11,6 +11,7 @@ curve PNG and the TensorBoard log (when ``tensorboard`` is installed).
 from __future__ import annotations
 
 import functools
+import json
 import logging
 import math
 import os
@@ -30,6 +31,8 @@ from mmstn_runtime.learning.data import ResumableSampler, collate_with_flips
 from mmstn_runtime.learning.data.readers import DatasetError
 from mmstn_runtime.learning.distributed import all_reduce, dist_info, pick_device, sync_batchnorm
 from mmstn_runtime.learning.objective import step_losses
+from mmstn_runtime.atomic import write_text
+from mmstn_runtime.learning.report import write_report
 from mmstn_runtime.learning.run_log import append_metrics, truncate_metrics, write_curves
 from mmstn_runtime.core.stn import MorphableSTN
 
@@ -107,6 +110,8 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
         os.makedirs(out_dir, exist_ok=True)
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")
     metrics_path = os.path.join(out_dir, "metrics.csv")
+    if rank == 0:
+        write_text(os.path.join(out_dir, "config.json"), json.dumps(cfg, indent=1) + "\n")
 
     model = load_model(cfg, device)
     train_ds, val_ds = make_datasets(cfg, os.fspath(data), val, model.n_params)
@@ -288,6 +293,10 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
             write_curves(metrics_path, os.path.join(out_dir, "curves.png"))
         except Exception as e:  # a plotting failure must not lose the run
             log.warning("could not write curves.png: %s", e)
+        try:
+            write_report(out_dir)
+        except Exception as e:
+            log.warning("could not write report.html: %s", e)
         if state["skipped"]:
             log.warning("%d unreadable image(s) were skipped", state["skipped"])
     if distributed:
