@@ -22,6 +22,7 @@ from PIL import Image
 from torch.utils.data import Dataset, Sampler
 from torch.utils.data.distributed import DistributedSampler
 
+from mmstn_runtime.io import ImageReadError, read_image
 from mmstn_runtime.learning.data.readers import Record
 from mmstn_runtime.learning.data.schemes import flip_permutation
 
@@ -144,14 +145,11 @@ class FaceDataset(Dataset):
 
     def _load(self, rec: Record):
         try:
-            with Image.open(rec.path) as im:
-                im = im.convert("RGB")
-                im.load()
-        except (OSError, SyntaxError, ValueError) as e:
+            return read_image(rec.path).image  # upright, 8-bit RGB; too large = unreadable
+        except ImageReadError:
             if self.strict:
-                raise ValueError(f"{rec.path}: not a readable image ({type(e).__name__})") from None
+                raise
             return None
-        return im
 
     def __getitem__(self, i: int) -> dict:
         rec = self.records[i]

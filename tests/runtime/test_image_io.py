@@ -1,0 +1,111 @@
+"""The one image decoder (mmstn_runtime.io.read_image): bit depth, EXIF orientation, size limits."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from mmstn_runtime import io as mio
+from mmstn_runtime.io import ImageReadError, load_image, read_image, to_full_resolution
+
+
+def _asymmetric(h=30, w=40, seed=0):
+    return np.random.default_rng(seed).integers(0, 255, (h, w, 3), dtype=np.uint8)
+
+
+def _save_with_orientation(path, a, orientation, **kw):
+    im = Image.fromarray(a)
+    exif = im.getexif()
+    exif[0x0112] = orientation
+    im.save(path, exif=exif, **kw)
+    return str(path)
+
+
+def test_16bit_grey_is_scaled_not_clipped(tmp_path):
+    ramp = np.tile(np.linspace(0, 65535, 64).astype(np.uint16), (8, 1))
+    Image.fromarray(ramp).save(tmp_path / "g16.png")
+    assert Image.open(tmp_path / "g16.png").mode.startswith("I")
+    got = np.asarray(read_image(tmp_path / "g16.png").image)[..., 0].astype(float)
+    np.testing.assert_allclose(got, ramp / 257.0, atol=0.51)
+    t = load_image(tmp_path / "g16.png")
+    assert t.shape == (1, 3, 8, 64) and abs(float(t.mean()) - 0.5) < 0.01
+
+
+@pytest.mark.parametrize("orientation, upright", [
+    (3, lambda a: a[::-1, ::-1]), (6, lambda a: np.rot90(a, -1)), (8, lambda a: np.rot90(a, 1)),
+    (2, lambda a: a[:, ::-1]), (5, lambda a: a.transpose(1, 0, 2))])
+def test_exif_orientation_is_applied(tmp_path, orientation, upright):
+    a = _asymmetric()
+    path = _save_with_orientation(tmp_path / "r.png", a, orientation)
+    d = read_image(path)
+    np.testing.assert_array_equal(np.asarray(d.image), upright(a))
+    assert d.full_size == d.image.size and d.scale == 1
+    assert load_image(path).shape[2:] == upright(a).shape[:2]
+
+
+@pytest.mark.parametrize("mode", ["P", "RGBA", "LA", "1", "L", "CMYK"])
+def test_modes_become_rgb(tmp_path, mode):
+    im = Image.fromarray(_asymmetric()).convert(mode)
+    path = tmp_path / ("x.tif" if mode == "CMYK" else "x.png")
+    im.save(path)
+    d = read_image(path)
+    assert d.image.mode == "RGB" and d.image.size == (40, 30)
+    assert read_image(path, "L").image.mode == "L"
+
+
+def test_decompression_bomb_is_unreadable(tmp_path, monkeypatch):
+    Image.fromarray(_asymmetric()).save(tmp_path / "bomb.png")
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 100)  # 1200 px > 2 x 100: Pillow raises
+    with pytest.raises(ImageReadError, match="bomb.png: not a readable image .*decompression bomb"):
+        read_image(tmp_path / "bomb.png")
+
+
+def test_too_large_png_is_unreadable_and_jpeg_is_reduced(tmp_path, monkeypatch):
+    monkeypatch.setattr(mio, "MAX_DECODE_PIXELS", 5000)
+    a = np.zeros((120, 160, 3), np.uint8)
+    a[40:56, 96:112] = 255  # a bright square centred at (103.5, 47.5)
+    Image.fromarray(a).save(tmp_path / "big.png")
+    Image.fromarray(a).save(tmp_path / "big.jpg", quality=95)
+    with pytest.raises(ImageReadError, match="big.png: too large to decode"):
+        read_image(tmp_path / "big.png")
+    with pytest.raises(ImageReadError, match="too large"):
+        read_image(tmp_path / "big.png", work_pixels=2000)  # 19200 px > MAX_DECODE_PIXELS
+    with pytest.raises(ImageReadError):
+        read_image(tmp_path / "big.jpg")  # full resolution asked: over the limit
+    d = read_image(tmp_path / "big.jpg", work_pixels=2000)
+    assert d.scale == 4 and d.image.size == (40, 30) and d.full_size == (160, 120)
+    g = np.asarray(d.image, float).mean(-1)
+    ys, xs = np.nonzero(g > 128)
+    centre = to_full_resolution([xs.mean(), ys.mean()], d.scale)
+    np.testing.assert_allclose(centre, [103.5, 47.5], atol=1.0)
+
+
+def test_reduced_png_within_the_limit(tmp_path):
+    a = np.zeros((64, 96, 3), np.uint8)
+    a[8:16, 40:48] = 200
+    Image.fromarray(a).save(tmp_path / "m.png")
+    d = read_image(tmp_path / "m.png", work_pixels=96 * 64 // 4)
+    assert d.scale == 2 and d.image.size == (48, 32)
+    ys, xs = np.nonzero(np.asarray(d.image)[..., 0] > 100)
+    np.testing.assert_allclose(to_full_resolution([xs.mean(), ys.mean()], 2), [43.5, 11.5])
+
+
+def test_dataset_skips_a_bomb_and_reads_16bit_and_rotated(tmp_path, monkeypatch):
+    """FaceDataset (train, eval) reads through the same decoder."""
+    from mmstn_runtime.learning.data import FaceDataset, Record
+
+    ramp = np.full((20, 20), 30000, np.uint16)
+    Image.fromarray(ramp).save(tmp_path / "g16.png")
+    a = _asymmetric(20, 30)
+    _save_with_orientation(tmp_path / "rot.png", a, 6)
+    Image.fromarray(_asymmetric(60, 60)).save(tmp_path / "bomb.png")
+    recs = [Record(str(tmp_path / n), None) for n in ("g16.png", "rot.png", "bomb.png")]
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 1000)  # bomb.png: 3600 > 2 x 1000
+    ds = FaceDataset(recs, size=20, crop="none")
+    g = ds[0]
+    assert g["ok"] and abs(float(g["image"].mean()) - 30000 / 65535) < 0.01
+    r = ds[1]  # upright: 20 wide, 30 high, letterboxed into a 30 x 30 box
+    assert r["ok"] and r["box"].tolist() == [-5.0, 0.0, 30.0]  # unrotated: [0, -5, 30]
+    assert ds[2]["ok"] is False
+    with pytest.raises(ValueError, match="bomb.png: not a readable image"):
+        FaceDataset(recs, size=20, crop="none", strict=True)[2]
