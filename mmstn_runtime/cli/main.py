@@ -1,4 +1,4 @@
-"""Command line: ``mmstn fit MODEL --image IMG --landmarks PTS ... --out DIR``.
+"""Command line: ``mmstn fit MODEL --image IMG [--landmarks PTS] ... --out DIR`` and the group.
 
 A thin layer: parse, call the library, turn library errors into one-line
 ``click.ClickException`` messages ("Error: ...", exit 1).
@@ -34,92 +34,174 @@ def _load_model(path):
         raise click.ClickException(str(e)) from None
 
 
+def _detector_factory(upsample=0, threshold=-0.3):
+    """A ``() -> FaceDetector`` that turns a missing extra into a one-line error."""
+    def make():
+        from mmstn_runtime.fitting.detect import DetectionUnavailable, FaceDetector
+        try:
+            return FaceDetector(upsample, threshold)
+        except DetectionUnavailable as e:
+            raise click.ClickException(str(e)) from None
+    return make
+
+
 @main.command("fit")
 @click.argument("model_path", metavar="MODEL", type=click.Path(exists=True, dir_okay=False))
-@click.option("--image", "images", multiple=True, required=True,
-              type=click.Path(exists=True, dir_okay=False), help="Photo (repeatable).")
-@click.option("--landmarks", "landmark_files", multiple=True, required=True,
+@click.option("--image", "images", multiple=True, required=True, type=click.Path(exists=True),
+              help="Photo or folder of photos (repeatable; folders are searched recursively).")
+@click.option("--landmarks", "landmark_files", multiple=True,
               type=click.Path(exists=True, dir_okay=False),
-              help="iBUG .pts file for the --image at the same position (repeatable).")
+              help="iBUG .pts file for the --image at the same position (repeatable). Without "
+                   "it each image uses STEM.pts beside it, else detected landmarks.")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Output folder (created).")
 @click.option("--landmark-set", default="ibug68", show_default=True,
               type=click.Choice(["ibug68", "aflw21"]), help="Landmark set of the .pts files.")
 @click.option("--visibility", default="normals", show_default=True,
               type=click.Choice(["normals", "zbuffer", "none"]), help="Mask of the texture.")
-def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibility):
+@click.option("--detect", "always_detect", is_flag=True,
+              help="Detect landmarks even where a STEM.pts lies beside the image.")
+@click.option("--all-faces", is_flag=True,
+              help="Fit every detected face (outputs STEM_0, STEM_1, ... by decreasing size), "
+                   "not only the largest.")
+@click.option("--strict", is_flag=True,
+              help="Fail on a photo that is unreadable or has no face (default: skip and count).")
+def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibility,
+            always_detect, all_faces, strict):
     """Fit pose and shape to landmarks; write theta, errors, texture, mask and overlay.
 
-    All images are fitted as one batch. Per image STEM: STEM.json, STEM_texture.png,
-    STEM_mask.png, STEM_overlay.png.
+    All faces are fitted as one batch. Per face STEM: STEM.json, STEM_texture.png,
+    STEM_mask.png, STEM_overlay.png; for the whole run summary.csv (one row per face) and a
+    summary line (count, mean, median and the five worst landmark errors).
+
+    Landmarks: --landmarks pairs, else STEM.pts beside the image, else detection (the
+    optional extra mmstn[detect]: dlib's face detector and 68-point model; the 68-point
+    model is not for commercial use, see docs/runtime.md).
 
     Example: mmstn fit build/model.h5 --image a.png --landmarks a.pts --out fits/
+
+    Example: mmstn fit build/model.h5 --image photos/ --all-faces --out fits/
     """
     from mmstn_runtime.fitting.fit import fit_landmarks
-    from mmstn_runtime.io import load_image, read_pts
+    from mmstn_runtime.fitting.photos import gather_faces
 
-    if len(images) != len(landmark_files):
-        raise click.ClickException(f"got {len(images)} --image but {len(landmark_files)} "
-                                   f"--landmarks; give one .pts file per image")
-    stems = [os.path.splitext(os.path.basename(p))[0] for p in images]
-    if len(set(stems)) != len(stems):
-        raise click.ClickException("two images share the file stem "
-                                   f"{next(s for s in stems if stems.count(s) > 1)!r}")
     model = _load_model(model_path)
     if landmark_set not in model.landmark_sets:
         raise click.ClickException(f"{model_path}: has no landmark set {landmark_set!r} "
                                    f"(it has: {', '.join(model.landmark_sets) or 'none'})")
     uv, available = model.landmarks(landmark_set)
-    L = uv.shape[0]
-    pts, photos = [], []
-    for img_path, pts_path in zip(images, landmark_files):
-        try:
-            p = read_pts(pts_path)
-        except (ValueError, OSError) as e:
-            raise click.ClickException(str(e)) from None
-        if p.shape[0] != L:
-            raise click.ClickException(f"{pts_path}: has {p.shape[0]} points, landmark set "
-                                       f"{landmark_set!r} has {L}")
-        if not np.isfinite(p).all():
-            raise click.ClickException(f"{pts_path}: contains NaN or inf coordinates")
-        try:
-            photos.append(load_image(img_path))
-        except ValueError as e:
-            raise click.ClickException(str(e)) from None
-        pts.append(p)
-    lms = torch.tensor(np.stack(pts), dtype=torch.float64)
+    try:
+        faces, problems = gather_faces(images, landmark_files, n_landmarks=uv.shape[0],
+                                       landmark_set=landmark_set,
+                                       detect="always" if always_detect else "auto",
+                                       all_faces=all_faces, strict=strict,
+                                       make_detector=_detector_factory(), progress=True)
+    except (ValueError, OSError) as e:
+        raise click.ClickException(str(e).splitlines()[0]) from None
+    for _, problem in problems:
+        click.echo(f"skipped {problem}", err=True)
+    if not faces:
+        raise click.ClickException(f"no face to fit ({len(problems)} photo(s) skipped)")
+    if strict or landmark_files:  # named pairs (or --strict): an unreadable image fails before any output
+        from mmstn_runtime.io import ImageReadError, WORK_PIXELS, read_image
+        for path in dict.fromkeys(f.image for f in faces if f.source != "detected"):
+            try:
+                read_image(path, "RGB", WORK_PIXELS)
+            except ImageReadError as e:
+                raise click.ClickException(str(e)) from None
+    lms = torch.tensor(np.stack([f.landmarks for f in faces]), dtype=torch.float64)
     try:
         result = fit_landmarks(model, lms, landmark_set=landmark_set)
     except ValueError as e:
         raise click.ClickException(f"fit: {e}") from None
     try:
-        _write_fits(out_dir, stems, images, landmark_files, model_path, model, landmark_set,
-                    visibility, photos, pts, result)
+        written = _write_fits(out_dir, faces, model_path, model, landmark_set, visibility,
+                              result, strict)
     except OSError as e:
         raise click.ClickException(f"{e.filename or out_dir}: {e.strerror or e}") from None
-    click.echo(f"fitted {len(stems)} image(s) to {out_dir}: mean landmark error "
-               + ", ".join(f"{s} {float(e):.2f} px" for s, e in zip(stems, result.mean_error)))
+    except ValueError as e:  # an image unreadable at output time, with --strict
+        raise click.ClickException(str(e)) from None
+    problems += [(f.image, msg) for f, msg in written if msg]
+    for _, msg in written:
+        if msg:
+            click.echo(f"skipped {msg}", err=True)
+    if all(msg for _, msg in written):
+        raise click.ClickException(f"no face fitted ({len(problems)} photo(s) skipped)")
+    click.echo(_summary([(f, float(result.mean_error[i])) for i, (f, msg) in enumerate(written)
+                         if not msg], out_dir, problems))
 
 
-def _write_fits(out_dir, stems, images, landmark_files, model_path, model, landmark_set,
-                visibility, photos, pts, result) -> None:
-    """Per image: <stem>.json, _texture.png, _mask.png, _overlay.png (each written atomically)."""
-    from mmstn_runtime.io import save_image
+def _summary(done, out_dir, problems) -> str:
+    """summary.csv (one row per face) and the summary line of ``mmstn fit``."""
+    import csv
+    import io as text_io
+
+    buf = text_io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["stem", "image", "landmarks", "mean_error_px", "detector_score"])
+    for f, e in done:
+        w.writerow([f.stem, os.path.abspath(f.image), f.source, f"{e:.4f}",
+                    "" if f.score is None else f"{f.score:.4f}"])
+    os.makedirs(out_dir, exist_ok=True)
+    with atomic_path(os.path.join(out_dir, "summary.csv")) as temporary:
+        temporary.write_text(buf.getvalue(), encoding="utf-8")
+    errors = np.array([e for _, e in done])
+    worst = sorted(done, key=lambda d: -d[1])[:5]
+    line = (f"fitted {len(done)} face(s) to {out_dir}: mean landmark error "
+            f"{errors.mean():.2f} px, median {np.median(errors):.2f} px; worst "
+            + ", ".join(f"{f.stem} {e:.2f}" for f, e in worst) + " px")
+    if problems:
+        line += f"; skipped {len(problems)} photo(s)"
+    return line + " (summary.csv)"
+
+
+def _photo_for(path, cache):
+    """The photo as ``(1, 3, H, W)`` float64 and its reduction factor (one photo cached)."""
+    from mmstn_runtime.io import WORK_PIXELS, image_to_tensor, read_image
+
+    if cache.get("path") != path:
+        decoded = read_image(path, "RGB", WORK_PIXELS)
+        cache.update(path=path, photo=image_to_tensor(decoded.image).double(), scale=decoded.scale)
+    return cache["photo"], cache["scale"]
+
+
+def _write_fits(out_dir, faces, model_path, model, landmark_set, visibility, result, strict):
+    """Per face: <stem>.json, _texture.png, _mask.png, _overlay.png (each written atomically).
+
+    A photo decoded reduced by k (more than WORK_PIXELS pixels) is sampled with theta in its
+    pixels (t' = (t + 0.5) / k - 0.5, log s' = log s - log k); the outputs keep the theta of the
+    full-resolution photo. Returns ``[(face, problem or None), ...]``.
+    """
+    from mmstn_runtime.io import ImageReadError, save_image
     from mmstn_runtime.core.stn import MorphableSTN
+    from tqdm import tqdm
 
     os.makedirs(out_dir, exist_ok=True)
     stn = MorphableSTN(model, landmark_set=landmark_set, visibility=visibility)
     D = model.n_basis
-    for i, stem in enumerate(stems):
+    cache, written = {}, []
+    for i, face in enumerate(tqdm(faces, desc="writing", unit="face", disable=None)):
+        try:
+            photo, k = _photo_for(face.image, cache)
+        except ImageReadError as e:
+            if strict:
+                raise
+            written.append((face, str(e)))
+            continue
         th = result.theta[i:i + 1]
+        th_photo = th.clone()
+        if k != 1:
+            th_photo[:, 3:5] = (th[:, 3:5] + 0.5) / k - 0.5
+            th_photo[:, 5] = th[:, 5] - math.log(k)
         with torch.no_grad():
-            out = stn(photos[i].double(), th)
+            out = stn(photo, th_photo)
+        stem = face.stem
         save_image(os.path.join(out_dir, f"{stem}_texture.png"), out.texture[0])
         save_image(os.path.join(out_dir, f"{stem}_mask.png"), out.mask[0])
         t = th[0].tolist()
         per_point = [None if math.isnan(e) else e for e in result.per_point[i].tolist()]
         doc = {
-            "image": os.path.abspath(images[i]), "landmarks": os.path.abspath(landmark_files[i]),
+            "image": os.path.abspath(face.image), "landmarks": face.source,
             "model": os.path.abspath(model_path), "landmark_set": landmark_set,
             "theta": {"r": t[0:3], "t": t[3:5], "log_s": t[5], "alpha": t[6:6 + D]},
             "landmark_error_px": {"mean": float(result.mean_error[i]),
@@ -127,10 +209,16 @@ def _write_fits(out_dir, stems, images, landmark_files, model_path, model, landm
             "n_landmarks_used": int(result.usable[i].sum()),
             "objective": float(result.cost[i]),
         }
+        if face.source == "detected":
+            doc["detection"] = {"score": face.score, "box": [float(v) for v in face.box],
+                                "points": face.landmarks.tolist()}
         with atomic_path(os.path.join(out_dir, f"{stem}.json")) as temporary:
             temporary.write_text(json.dumps(doc, indent=2), encoding="utf-8")
-        _overlay(os.path.join(out_dir, f"{stem}_overlay.png"), photos[i][0], out.points[0],
-                 model.valid, pts[i], out.landmarks[0].numpy(), result.usable[i].numpy())
+        given = (face.landmarks + 0.5) / k - 0.5
+        _overlay(os.path.join(out_dir, f"{stem}_overlay.png"), photo[0], out.points[0],
+                 model.valid, given, out.landmarks[0].numpy(), result.usable[i].numpy())
+        written.append((face, None))
+    return written
 
 
 def _overlay(path, photo, points, valid, given, fitted, usable, max_lines: int = 24):
