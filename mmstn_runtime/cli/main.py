@@ -62,8 +62,8 @@ def _detector_factory(upsample=0, threshold=-0.3):
 @click.option("--detect", "always_detect", is_flag=True,
               help="Detect landmarks even where a STEM.pts lies beside the image.")
 @click.option("--all-faces", is_flag=True,
-              help="Fit every detected face (outputs STEM_0, STEM_1, ... by decreasing size), "
-                   "not only the largest.")
+              help="Detect and fit every face (outputs STEM_0, STEM_1, ... by decreasing size; "
+                   "implies --detect), not only the largest.")
 @click.option("--strict", is_flag=True,
               help="Fail on a photo that is unreadable or has no face (default: skip and count).")
 def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibility,
@@ -93,7 +93,7 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
     try:
         faces, problems = gather_faces(images, landmark_files, n_landmarks=uv.shape[0],
                                        landmark_set=landmark_set,
-                                       detect="always" if always_detect else "auto",
+                                       detect="always" if always_detect or all_faces else "auto",
                                        all_faces=all_faces, strict=strict,
                                        make_detector=_detector_factory(), progress=True)
     except (ValueError, OSError) as e:
@@ -129,6 +129,55 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
         raise click.ClickException(f"no face fitted ({len(problems)} photo(s) skipped)")
     click.echo(_summary([(f, float(result.mean_error[i])) for i, (f, msg) in enumerate(written)
                          if not msg], out_dir, problems))
+
+
+@main.command("detect")
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True),
+                metavar="IMAGES_OR_FOLDERS...")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Output folder (created): an iBUG folder of face crops + .pts, detections.json.")
+@click.option("--upsample", default=0, show_default=True,
+              help="Upsample the photo before detection (finds smaller faces, slower).")
+@click.option("--threshold", default=-0.3, show_default=True,
+              help="Detector score threshold (lower finds more faces, and more false ones).")
+@click.option("--strict", is_flag=True, help="Fail on a photo that is unreadable or has no face.")
+def detect_cmd(inputs, out_dir, upsample, threshold, strict):
+    """Detect every face and its 68 iBUG landmarks (dlib; the optional extra mmstn[detect]).
+
+    Per face k of photo STEM: STEM_k.png (the face cut as the 300-W crops are) and STEM_k.pts
+    (1-based, like the 300-W files), so `mmstn train --data OUT` and `mmstn eval OUT` read OUT
+    as an iBUG folder; detections.json has every box, score and the points in photo pixels.
+    Photos with no face are listed and counted (--strict: an error).
+
+    The 68-point model (face-recognition-models, trained on 300-W) is not for commercial use
+    (davisking/dlib-models terms).
+
+    Example: mmstn detect photos/ --out labels/
+    """
+    from mmstn_runtime.fitting.photos import expand_inputs
+    from mmstn_runtime.fitting.pseudo_labels import write_pseudo_labels
+
+    paths = expand_inputs(inputs)
+    if not paths:
+        raise click.ClickException("no images found in " + ", ".join(inputs))
+    detector = _detector_factory(upsample, threshold)()
+    try:
+        doc = write_pseudo_labels(detector, paths, out_dir, strict=strict, progress=True)
+    except ValueError as e:
+        raise click.ClickException(str(e)) from None
+    except OSError as e:
+        raise click.ClickException(f"{e.filename or out_dir}: {e.strerror or e}") from None
+    for path in doc["no_face"]:
+        click.echo(f"no face: {path}", err=True)
+    for u in doc["unreadable"]:
+        click.echo(f"skipped {u['problem']}", err=True)
+    n = sum(len(e["faces"]) for e in doc["images"])
+    line = f"detected {n} face(s) in {len(doc['images'])} of {len(paths)} image(s) to {out_dir}"
+    if doc["no_face"]:
+        line += f"; no face in {len(doc['no_face'])}"
+    if doc["unreadable"]:
+        line += f"; {len(doc['unreadable'])} unreadable"
+    click.echo(line)
 
 
 def _summary(done, out_dir, problems) -> str:

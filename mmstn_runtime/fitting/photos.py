@@ -84,6 +84,8 @@ def gather_faces(images: Sequence[str], landmark_files: Sequence[str] = (), *,
         DetectionUnavailable: detection needed but the extra is not installed.
     """
     if landmark_files:
+        if all_faces or detect == "always":
+            raise ValueError("--landmarks and detection (--detect, --all-faces) exclude each other")
         if len(images) != len(landmark_files):
             raise ValueError(f"got {len(images)} --image but {len(landmark_files)} "
                              f"--landmarks; give one .pts file per image")
