@@ -1,4 +1,5 @@
-# mmstn: `make model` builds build/model.h5; `make test` runs the suite. Both create .venv first.
+# mmstn: `make model` builds build/model.h5; `make test` runs the suite. Both create .venv first
+# (with the extras test and detect).
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
@@ -37,7 +38,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q -e '.[test,detect]'
 	touch $@
 
 # Stage 1: source -> merged, hole-closed, centred model with its symmetric embedding.
@@ -63,10 +64,12 @@ test: $(STAMP)
 FACES ?= ../shared/data/faces
 DEMO_PHOTOS := image_0010.png einstein.jpg breakingbad.jpg takeo.ppm
 
-# preview PNGs of the model, then `mmstn fit` on the four photos as one batch
+# preview PNGs of the model, `mmstn fit` on the four photos as one batch (manual landmarks),
+# then the same from detected landmarks (the extra `detect`, installed by the venv stamp)
 demo: $(MODEL)
 	$(VENV)/bin/mmstn-assets preview $(MODEL) -o $(BUILD)/preview
 	$(VENV)/bin/mmstn fit $(MODEL) $(foreach p,$(DEMO_PHOTOS),--image $(FACES)/$(p) --landmarks $(FACES)/$(basename $(p)).pts) --out $(BUILD)/demo
+	$(VENV)/bin/mmstn fit $(MODEL) $(foreach p,$(DEMO_PHOTOS),--image $(FACES)/$(p)) --detect --out $(BUILD)/demo-detected
 
 bench: $(STAMP)
 	$(PY) bench/bench_assets.py
