@@ -232,25 +232,44 @@ def eval_cmd(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, model
     click.echo(f"wrote {out_dir}/metrics.json, per_landmark.csv, ced.png")
 
 
+def _detector_or_fail():
+    """A ``() -> FaceDetector`` whose missing extra becomes a one-line error."""
+    def make():
+        from mmstn_runtime.fitting.detect import DetectionUnavailable, FaceDetector
+        try:
+            return FaceDetector()
+        except DetectionUnavailable as e:
+            raise click.ClickException(str(e)) from None
+    return make
+
+
+crop_option = click.option(
+    "--crop", default="auto", show_default=True, type=click.Choice(["auto", "detect", "landmarks", "none"]),
+    help="auto: from STEM.pts beside the photo when present, else every detected face (the "
+         "extra mmstn[detect]); detect: always detect; none: the whole photo.")
+
+
 @click.command("normalize")
 @checkpoint_option
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True))
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))
 @click.option("--batch-size", default=16, show_default=True)
-@click.option("--crop", default="auto", show_default=True,
-              type=click.Choice(["auto", "landmarks", "none"]),
-              help="auto: from STEM.pts beside the photo when present, else the whole photo.")
+@crop_option
 @click.option("--margin", default=None, type=float, help="Crop side / landmark extent.")
-@click.option("--strict", is_flag=True, help="Fail on an unreadable image.")
+@click.option("--strict", is_flag=True, help="Fail on a photo that is unreadable or has no face.")
 @model_option
 @threads_option
 def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, strict, model_path, threads):
-    """Pose-normalised textures of photos: per image STEM_texture.png, STEM_mask.png,
-    STEM.json (theta, landmarks) and a contact_sheet.png.
+    """Pose-normalised textures of photos: per face STEM_texture.png, STEM_mask.png,
+    STEM.json (theta, landmarks) and a contact_sheet.png. Detected faces are STEM_0,
+    STEM_1, ... (largest first), cropped from their 68 points as the localiser was trained.
+
+    Detection uses dlib and its 68-point model (face-recognition-models, trained on 300-W),
+    which is not for commercial use (davisking/dlib-models terms).
 
     Example: mmstn normalize --checkpoint runs/synthetic/checkpoint.pt photos/ --out norm/
     """
-    from mmstn_runtime.learning.normalize import collect_images, normalize_images
+    from mmstn_runtime.learning.normalize import collect_images, normalize_photos
 
     _threads(threads)
     stn, localiser, cfg = _load_checkpoint(checkpoint, model_path)
@@ -258,12 +277,15 @@ def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, strict,
     if not paths:
         raise click.ClickException("no images found in " + ", ".join(inputs))
     try:
-        res = normalize_images(stn, localiser, cfg, paths, out_dir, batch_size, crop, margin, strict)
+        res, problems = normalize_photos(stn, localiser, cfg, paths, out_dir, batch_size, crop,
+                                         margin, strict, detector=_detector_or_fail(), progress=True)
     except ValueError as e:
         raise _fail(e) from None
-    skipped = len(paths) - len(res)
-    click.echo(f"normalised {len(res)} image(s) to {out_dir}"
-               + (f"; skipped {skipped} unreadable" if skipped else ""))
+    for _, problem in problems:
+        click.echo(f"skipped {problem}", err=True)
+    n_photos = len({r["path"] for r in res})
+    click.echo(f"normalised {len(res)} face(s) of {n_photos} image(s) to {out_dir}"
+               + (f"; skipped {len(problems)} (unreadable or no face)" if problems else ""))
 
 
 @click.command("average")
@@ -274,9 +296,10 @@ def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, strict,
 @click.option("--out", "out_path", required=True, type=click.Path(dir_okay=False),
               help="Average texture PNG (a STEM_coverage.png is written beside it).")
 @click.option("--batch-size", default=16, show_default=True)
+@crop_option
 @model_option
 @threads_option
-def average_cmd(inputs, checkpoint, out_path, batch_size, model_path, threads):
+def average_cmd(inputs, checkpoint, out_path, batch_size, crop, model_path, threads):
     """Mask-weighted mean of the normalised textures of many photos of one person
     (the paper's Figure 4).
 
@@ -289,7 +312,11 @@ def average_cmd(inputs, checkpoint, out_path, batch_size, model_path, threads):
     if checkpoint is not None:
         stn, localiser, cfg = _load_checkpoint(checkpoint, model_path)
         paths = collect_images(inputs)
-        res = normalize_images(stn, localiser, cfg, paths, None, batch_size)
+        try:
+            res = normalize_images(stn, localiser, cfg, paths, None, batch_size, crop,
+                                   detector=_detector_or_fail())
+        except ValueError as e:
+            raise _fail(e) from None
         textures, masks = [r["texture"] for r in res], [r["mask"] for r in res]
     else:
         textures, masks = [], []

@@ -1,9 +1,11 @@
 """Inference with a trained localiser: pose-normalised textures of photos, and their average.
 
-``normalize_images`` crops every photo as in training (from ``STEM.pts`` beside it when there
-is one, else the whole image), predicts theta on the crop in batches, maps theta back to the
+``normalize_photos`` crops every face of every photo as in training (from ``STEM.pts`` beside
+it when there is one, else from detected landmarks, or the whole image with ``crop="none"``),
+predicts theta on the crops in batches, maps theta back to the
 photo's pixels (``t = (t_crop + 0.5) side / S + L - 0.5``, ``log s = log s_crop + log(side / S)``)
-and samples the texture from the full-resolution photo. ``average_textures`` is the paper's
+and samples the texture from the photo (decoded reduced above ``io.WORK_PIXELS``, theta and
+landmarks returned in full-resolution pixels). ``average_textures`` is the paper's
 Figure 4: the mask-weighted mean ``sum_i m_i x_i / sum_i m_i`` of the normalised textures of
 many photos of one person.
 """
@@ -19,11 +21,11 @@ import torch
 from PIL import Image, ImageDraw
 
 from mmstn_runtime.atomic import save_pil, write_text
-from mmstn_runtime.learning.data import FaceDataset, Record, collate_with_flips, list_images
+from mmstn_runtime.learning.data import Record, crop_box, crop_image, list_images
 from mmstn_runtime.learning.data.readers import IMAGE_EXTENSIONS
 from mmstn_runtime.io import read_pts
 
-__all__ = ["collect_images", "normalize_images", "average_textures", "contact_sheet",
+__all__ = ["collect_images", "normalize_images", "normalize_photos", "NORMALIZE_CROPS", "average_textures", "contact_sheet",
            "theta_to_image"]
 
 
@@ -49,14 +51,14 @@ def theta_to_image(theta: torch.Tensor, box, size: int) -> torch.Tensor:
     return th
 
 
-def _record(path: str, n_landmarks: int, scheme: str) -> Record:
+def _pts_beside(path: str, n_landmarks: int):
+    """``STEM.pts`` beside the photo when it has ``n_landmarks`` points, else None."""
     pts = os.path.splitext(path)[0] + ".pts"
     if os.path.isfile(pts):
         p = read_pts(pts)
         if p.shape[0] == n_landmarks:
-            return Record(path, scheme, p, np.isfinite(p).all(1).astype(np.float32))
-    return Record(path, scheme, np.full((n_landmarks, 2), np.nan),
-                  np.zeros(n_landmarks, np.float32))
+            return p
+    return None
 
 
 def _to_pil(x: torch.Tensor) -> Image.Image:
@@ -64,73 +66,179 @@ def _to_pil(x: torch.Tensor) -> Image.Image:
     return Image.fromarray(a[..., 0] if a.shape[-1] == 1 else a)
 
 
+NORMALIZE_CROPS = ("auto", "detect", "landmarks", "none")
+
+
+def _faces_of(path, decoded, crop, L, scheme, get_detector):
+    """``[(suffix, landmarks (L, 2) px of the decoded image or None, detection or None)]``."""
+    k = decoded.scale
+    if crop in ("auto", "landmarks"):
+        p = _pts_beside(path, L)
+        if p is not None:
+            return [("", (p + 0.5) / k - 0.5, None)]
+        if crop == "landmarks":
+            raise ValueError(f"{path}: crop 'landmarks' needs {os.path.splitext(path)[0]}.pts "
+                             f"with {L} points")
+    if crop == "none":
+        return [("", None, None)]
+    if scheme != "ibug68":
+        raise ValueError(f"{path}: detection gives iBUG-68 points; this localiser uses {scheme}")
+    faces = get_detector().detect(np.asarray(decoded.image))
+    return [(f"_{i}", f.landmarks, {"score": f.score, "box": ((f.box + 0.5) * k - 0.5).tolist(),
+                                    "points": ((f.landmarks + 0.5) * k - 0.5).tolist()})
+            for i, f in enumerate(faces)]
+
+
 @torch.no_grad()  # not inference_mode: the model caches tensors (stacked_basis) reused by training
-def normalize_images(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
+def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
                      batch_size: int = 16, crop: str = "auto", margin: Optional[float] = None,
-                     strict: bool = False, sheet: bool = True) -> List[dict]:
-    """Textures, masks, landmarks and theta of every photo; written to ``out_dir`` when given
-    (``STEM_texture.png``, ``STEM_mask.png``, ``STEM.json``, ``contact_sheet.png``).
+                     strict: bool = False, sheet: bool = True, detector=None,
+                     progress: bool = False):
+    """Textures, masks, landmarks and theta of every face of every photo; written to
+    ``out_dir`` when given (``STEM_texture.png``, ``STEM_mask.png``, ``STEM.json``,
+    ``contact_sheet.png``; ``STEM_k`` for the k-th detected face, largest first).
+
+    ``crop``: ``auto`` = the landmarks of ``STEM.pts`` beside the photo, else detection;
+    ``detect``: detection always; ``landmarks``: ``STEM.pts`` required; ``none``: the whole
+    photo. A face is cropped as the localiser was trained: the landmarks' box x ``margin``
+    (default: the checkpoint's ``data.margin``), resized to ``data.input_size``. Photos are
+    decoded through :func:`mmstn_runtime.io.read_image` (upright; over ``WORK_PIXELS`` reduced,
+    theta and landmarks are returned in full-resolution pixels).
+
+    Args:
+        detector: a :class:`~mmstn_runtime.fitting.detect.FaceDetector` or a ``() -> detector``
+            called when first needed (default: ``FaceDetector()``; raises
+            ``DetectionUnavailable`` without the extra).
 
     Returns:
-        one dict per readable photo: ``path``, ``theta`` (photo pixels), ``landmarks (L, 2)``
-        photo pixels, ``texture (C, H', W')``, ``mask (1, H', W')``, ``crop`` (PIL image).
+        ``(results, problems)``: one dict per face: ``path``, ``stem``, ``theta`` (photo
+        pixels), ``landmarks (L, 2)`` photo pixels, ``texture (C, H', W')``, ``mask (1, H', W')``,
+        ``crop`` (PIL image), ``crop_landmarks``, ``box`` (crop box, photo pixels); problems:
+        ``[(path, message)]`` of photos unreadable or with no face (skipped, unless ``strict``:
+        then ``ValueError``).
     """
-    from mmstn_runtime.io import load_image
+    from mmstn_runtime.io import ImageReadError, WORK_PIXELS, image_to_tensor, read_image
 
+    if crop not in NORMALIZE_CROPS:
+        raise ValueError(f"crop must be one of {', '.join(NORMALIZE_CROPS)}, got {crop!r}")
     S = cfg["data"]["input_size"]
+    margin = cfg["data"]["margin"] if margin is None else margin
     L = len(stn.model.landmarks(stn.landmark_set)[0])
-    records = [_record(p, L, stn.landmark_set) for p in paths]
-    ds = FaceDataset(records, S, crop, cfg["data"]["margin"] if margin is None else margin,
-                     n_landmarks=L, n_params=stn.model.n_params, strict=strict)
+    made = {}
+
+    def get_detector():
+        if "d" not in made:
+            from mmstn_runtime.fitting.detect import FaceDetector
+            made["d"] = (detector() if callable(detector) and not hasattr(detector, "detect")
+                         else detector) if detector is not None else FaceDetector()
+        return made["d"]
+
     device = next(localiser.parameters()).device
+    dtype = stn.model.mean.dtype
+    available = stn.landmark_available.cpu().numpy()
+    D = stn.model.n_basis
     localiser.eval()
-    results = []
     if out_dir is not None:
         os.makedirs(out_dir, exist_ok=True)
-    stems = {}
-    for start in range(0, len(ds), batch_size):
-        batch = collate_with_flips([ds[i] for i in range(start, min(len(ds), start + batch_size))],
-                                   ds.scheme, flips=False)
-        if batch["n"] == 0:
-            continue
-        theta_crop = localiser(batch["images"].to(device))
-        for b in range(batch["n"]):
-            idx = int(batch["index"][b])
-            path = records[idx].path
-            box = batch["box"][b].tolist()
-            th = theta_to_image(theta_crop[b:b + 1].double(), box, S)
-            photo = load_image(path).to(device)
-            out = stn(photo.to(stn.model.mean.dtype), th.to(stn.model.mean.dtype))
-            available = stn.landmark_available.cpu().numpy()
-            res = {"path": path, "theta": th[0].cpu().numpy(), "box": box,
-                   "landmarks": out.landmarks[0].cpu().numpy(), "available": available,
+    results, problems, pending, stems = [], [], [], {}
+    photo_cache = {}
+
+    def photo(path):
+        if photo_cache.get("path") != path:
+            d = read_image(path, "RGB", WORK_PIXELS)
+            photo_cache.update(path=path, tensor=image_to_tensor(d.image).to(device, dtype), scale=d.scale)
+        return photo_cache["tensor"], photo_cache["scale"]
+
+    def flush():
+        if not pending:
+            return
+        theta_crop = localiser(torch.stack([f["image"] for f in pending]).to(device))
+        for b, f in enumerate(pending):
+            img, k = photo(f["path"])
+            th = theta_to_image(theta_crop[b:b + 1].double(), f["box"], S)  # decoded pixels
+            out = stn(img, th.to(dtype))
+            full = th.clone()  # decoded (reduced by k) -> full-resolution pixels
+            full[:, 3:5] = (th[:, 3:5] + 0.5) * k - 0.5
+            full[:, 5] = th[:, 5] + math.log(k)
+            lms = out.landmarks[0].cpu().numpy().astype(np.float64)
+            box = f["box"]
+            res = {"path": f["path"], "stem": f["stem"], "theta": full[0].cpu().numpy(),
+                   "box": [(box[0]) * k, (box[1]) * k, box[2] * k],
+                   "landmarks": (lms + 0.5) * k - 0.5, "available": available,
                    "texture": out.texture[0].cpu(), "mask": out.mask[0].cpu(),
-                   "crop": _to_pil(batch["images"][b]),
-                   "crop_landmarks": out.landmarks[0].cpu().numpy()}
-            k = box[2] / S
-            res["crop_landmarks"] = (res["landmarks"] + 0.5 - np.array(box[:2])) / k - 0.5
+                   "crop": _to_pil(f["image"]),
+                   "crop_landmarks": (lms + 0.5 - np.array(box[:2])) * S / box[2] - 0.5,
+                   "detection": f["detection"]}
             results.append(res)
             if out_dir is not None:
-                stem = os.path.splitext(os.path.basename(path))[0]
-                if stem in stems:  # two photos with one stem: keep both
-                    stems[stem] += 1
-                    stem = f"{stem}-{stems[stem]}"
-                else:
-                    stems[stem] = 0
-                res["stem"] = stem
-                save_pil(_to_pil(res["texture"]), os.path.join(out_dir, f"{stem}_texture.png"))
-                save_pil(_to_pil(res["mask"]), os.path.join(out_dir, f"{stem}_mask.png"))
-                t = res["theta"].tolist()
-                D = stn.model.n_basis
-                doc = {"image": os.path.abspath(path), "landmark_set": stn.landmark_set,
-                       "theta": {"r": t[0:3], "t": t[3:5], "log_s": t[5], "alpha": t[6:6 + D]},
-                       "crop_box": {"left": box[0], "top": box[1], "side": box[2]},
-                       "landmarks": [None if not a else [float(x), float(y)]
-                                     for (x, y), a in zip(res["landmarks"], available)]}
-                write_text(os.path.join(out_dir, f"{stem}.json"), json.dumps(doc, indent=2))
+                _write_result(out_dir, res, stn.landmark_set, D)
+        pending.clear()
+
+    it = paths
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(paths, desc="normalize", unit="image", disable=None)
+    for path in it:
+        try:
+            decoded = read_image(path, "RGB", WORK_PIXELS)
+        except ImageReadError as e:
+            if strict:
+                raise
+            problems.append((path, str(e)))
+            continue
+        faces = _faces_of(path, decoded, crop, L, stn.landmark_set, get_detector)
+        if not faces:
+            if strict:
+                raise ValueError(f"{path}: no face found")
+            problems.append((path, f"{path}: no face found"))
+            continue
+        base = os.path.splitext(os.path.basename(path))[0]
+        if base in stems:  # two photos with one stem: keep both
+            stems[base] += 1
+            base = f"{base}-{stems[base]}"
+        else:
+            stems[base] = 0
+        for suffix, lms, detection in faces:
+            if lms is None:
+                rec = Record(path, stn.landmark_set, np.full((L, 2), np.nan), np.zeros(L, np.float32))
+                box = crop_box(rec, decoded.image.size, "none", margin)
+            else:
+                rec = Record(path, stn.landmark_set, lms, np.isfinite(lms).all(1).astype(np.float32))
+                box = crop_box(rec, decoded.image.size, "landmarks", margin)
+            pix = np.asarray(crop_image(decoded.image, box, S), dtype=np.uint8)
+            image = torch.from_numpy(np.ascontiguousarray(pix.transpose(2, 0, 1))).float() / 255.0
+            pending.append({"path": path, "stem": base + suffix, "image": image, "box": box,
+                            "detection": detection})
+            if len(pending) >= batch_size:
+                flush()
+    flush()
     if out_dir is not None and sheet and results:
         save_pil(contact_sheet(results), os.path.join(out_dir, "contact_sheet.png"))
-    return results
+    return results, problems
+
+
+def _write_result(out_dir, res, landmark_set, D):
+    stem = res["stem"]
+    save_pil(_to_pil(res["texture"]), os.path.join(out_dir, f"{stem}_texture.png"))
+    save_pil(_to_pil(res["mask"]), os.path.join(out_dir, f"{stem}_mask.png"))
+    t = res["theta"].tolist()
+    box = res["box"]
+    doc = {"image": os.path.abspath(res["path"]), "landmark_set": landmark_set,
+           "theta": {"r": t[0:3], "t": t[3:5], "log_s": t[5], "alpha": t[6:6 + D]},
+           "crop_box": {"left": box[0], "top": box[1], "side": box[2]},
+           "landmarks": [None if not a else [float(x), float(y)]
+                         for (x, y), a in zip(res["landmarks"], res["available"])]}
+    if res["detection"] is not None:
+        doc["detection"] = res["detection"]
+    write_text(os.path.join(out_dir, f"{stem}.json"), json.dumps(doc, indent=2))
+
+
+def normalize_images(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
+                     batch_size: int = 16, crop: str = "auto", margin: Optional[float] = None,
+                     strict: bool = False, sheet: bool = True, detector=None) -> List[dict]:
+    """The results of :func:`normalize_photos` (problems dropped)."""
+    return normalize_photos(stn, localiser, cfg, paths, out_dir, batch_size, crop, margin,
+                            strict, sheet, detector)[0]
 
 
 def contact_sheet(results: List[dict], cell: int = 160, columns: int = 4) -> Image.Image:

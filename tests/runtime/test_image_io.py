@@ -1,6 +1,8 @@
 """The one image decoder (mmstn_runtime.io.read_image): bit depth, EXIF orientation, size limits."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from PIL import Image
@@ -109,3 +111,32 @@ def test_dataset_skips_a_bomb_and_reads_16bit_and_rotated(tmp_path, monkeypatch)
     assert ds[2]["ok"] is False
     with pytest.raises(ValueError, match="bomb.png: not a readable image"):
         FaceDataset(recs, size=20, crop="none", strict=True)[2]
+
+
+FACES = Path(__file__).resolve().parents[3] / "shared" / "data" / "faces"
+
+
+@pytest.mark.skipif(not (FACES / "takeo.pts").is_file(), reason="../shared/data/faces is not present")
+def test_fit_folder_skips_a_bomb_and_reads_16bit(model_path, tmp_path, monkeypatch):
+    """`mmstn fit` on a folder: an oversized image is skipped and counted, not a traceback; a
+    16-bit copy of a photo gives the texture of the 8-bit one (not a white one)."""
+    from click.testing import CliRunner
+
+    from mmstn_runtime.cli.main import main
+
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    takeo = np.asarray(Image.open(FACES / "takeo.ppm").convert("L"))
+    Image.fromarray(takeo).save(folder / "t8.png")
+    Image.fromarray(takeo.astype(np.uint16) * 257).save(folder / "t16.png")
+    Image.fromarray(_asymmetric(600, 600)).save(folder / "bomb.png")
+    for stem in ("t8", "t16", "bomb"):
+        (folder / f"{stem}.pts").write_text((FACES / "takeo.pts").read_text())
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 100_000)  # bomb: 360 000 > 2 x 100 000
+    r = CliRunner().invoke(main, ["fit", model_path, "--image", str(folder), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 0, r.output
+    assert f"skipped {folder / 'bomb.png'}: not a readable image (too large" in r.output
+    assert "fitted 2 face(s)" in r.output and "skipped 1 photo(s)" in r.output
+    a = np.asarray(Image.open(tmp_path / "o" / "t8_texture.png"), float)
+    b = np.asarray(Image.open(tmp_path / "o" / "t16_texture.png"), float)
+    assert np.abs(a - b).max() <= 1.0

@@ -92,9 +92,9 @@ def test_normalize_and_average(tiny_run, tmp_path):
     (photos / "broken.jpg").write_bytes(b"xx")
     out = tmp_path / "norm"
     r = CliRunner().invoke(cli, ["normalize", "--checkpoint", str(tiny_run / "checkpoint.pt"),
-                                 str(photos), "--out", str(out), "--batch-size", "2"])
+                                 str(photos), "--out", str(out), "--batch-size", "2", "--crop", "none"])
     assert r.exit_code == 0, r.output
-    assert "normalised 3 image(s)" in r.output and "skipped 1 unreadable" in r.output
+    assert "normalised 3 face(s) of 3 image(s)" in r.output and "skipped 1 (unreadable or no face)" in r.output
     for i in range(3):
         for suffix in ("_texture.png", "_mask.png", ".json"):
             assert (out / f"p{i}{suffix}").is_file()
@@ -105,7 +105,8 @@ def test_normalize_and_average(tiny_run, tmp_path):
     assert r.exit_code == 0, r.output
     assert "averaged 3 texture(s)" in r.output and (tmp_path / "mean.png").is_file()
     r = CliRunner().invoke(cli, ["average", str(photos), "--checkpoint",
-                                 str(tiny_run / "checkpoint.pt"), "--out", str(tmp_path / "m2.png")])
+                                 str(tiny_run / "checkpoint.pt"), "--out", str(tmp_path / "m2.png"),
+                                 "--crop", "none"])
     assert r.exit_code == 0, r.output
 
 
