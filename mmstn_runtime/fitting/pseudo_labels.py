@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from typing import List, Sequence
+from typing import Sequence
 
 import numpy as np
 

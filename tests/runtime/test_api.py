@@ -19,8 +19,12 @@ def test_every_name_resolves_to_its_module_object(name):
 
 
 def test_documented_names():
-    from mmstn_runtime import GeometryImageModel, Localiser, MorphableSTN, fit_landmarks  # noqa: F401
-    from mmstn_runtime import landmark_loss, prior_loss, siamese_loss, symmetry_loss  # noqa: F401
+    from mmstn_runtime import GeometryImageModel, Localiser, MorphableSTN, fit_landmarks
+    from mmstn_runtime import landmark_loss, prior_loss, siamese_loss, symmetry_loss
+    from mmstn_runtime.core.losses import symmetry_loss as direct
+    assert symmetry_loss is direct and callable(landmark_loss) and callable(prior_loss)
+    assert callable(siamese_loss) and callable(fit_landmarks)
+    assert all(isinstance(c, type) for c in (GeometryImageModel, Localiser, MorphableSTN))
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         mmstn_runtime.nope  # noqa: B018
 
