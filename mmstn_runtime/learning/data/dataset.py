@@ -25,6 +25,7 @@ from torch.utils.data.distributed import DistributedSampler
 from mmstn_runtime.learning.data.augment import (AugmentSettings, colour_and_occlusion, crop_similarity,
                                                  draw, rng_from_torch, warp_image, warp_points,
                                                  warp_theta)
+from mmstn_runtime.io import ImageReadError, read_image
 from mmstn_runtime.learning.data.readers import Record
 from mmstn_runtime.learning.data.schemes import flip_permutation
 
@@ -152,14 +153,11 @@ class FaceDataset(Dataset):
 
     def _load(self, rec: Record):
         try:
-            with Image.open(rec.path) as im:
-                im = im.convert("RGB")
-                im.load()
-        except (OSError, SyntaxError, ValueError) as e:
+            return read_image(rec.path).image  # upright, 8-bit RGB; too large = unreadable
+        except ImageReadError:
             if self.strict:
-                raise ValueError(f"{rec.path}: not a readable image ({type(e).__name__})") from None
+                raise
             return None
-        return im
 
     def _augmented(self, i: int) -> dict:
         rec = self.records[i]
