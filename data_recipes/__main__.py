@@ -1,7 +1,8 @@
 """``python -m data_recipes {list,show,fetch}``: the recipes from the command line.
 
 ``fetch NAME`` prints one ``filename<TAB>path`` line per resolved file on stdout; errors are a
-single line on stderr and exit status 1.
+single line on stderr and exit status 1. ``fetch 300w [--from DIR]`` (a folder recipe, see
+:mod:`data_recipes.ibug300w`) verifies every file and prints ``300w<TAB>folder``.
 """
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from . import ibug300w
 from .recipe import (RecipeError, _cache_dir, _mirror_dir, fetch, list_recipes, load_recipe,
                      resolve)
 
@@ -29,6 +31,9 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--file", action="append", dest="files", metavar="FILENAME",
                    help="only this file of the recipe (repeatable)")
     f.add_argument("--no-progress", action="store_true", help="no download progress bars")
+    f.add_argument("--from", dest="from_dir", metavar="DIR",
+                   help="300w only: prepare the crops from your copy of the official 300-W "
+                        "release in DIR (see docs/data.md)")
     f.add_argument("-v", "--verbose", action="store_true",
                    help="also say where each file came from (mirror, cache, download)")
     return p
@@ -57,7 +62,16 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"      from:   {src}")
             return 0
         mirror = False if args.mirror == "" else args.mirror
+        if args.from_dir is not None and args.name != [ibug300w.NAME]:
+            raise RecipeError(f"--from is for the {ibug300w.NAME} recipe only")
         for name in args.name:
+            if name == ibug300w.NAME:  # a folder recipe: every file verified by its module
+                if args.dest or args.files:
+                    raise RecipeError(f"{name}: --dest and --file do not apply to a folder recipe")
+                path = ibug300w.fetch_300w(mirror=mirror, cache=args.cache,
+                                           from_dir=args.from_dir, progress=not args.no_progress)
+                print(f"{name}\t{path}")
+                continue
             if args.verbose:
                 r = load_recipe(name)
                 selected = r.files if not args.files else [r.file(n) for n in args.files]

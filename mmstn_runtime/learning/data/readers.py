@@ -11,6 +11,7 @@ Data form per record: ``landmarks (L, 2)`` float64 pixels (NaN where missing),
 from __future__ import annotations
 
 import os
+import re
 import sqlite3
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional
@@ -22,7 +23,7 @@ from mmstn_runtime.learning.data.schemes import SCHEME_SIZES
 
 __all__ = ["Record", "DatasetError", "IMAGE_EXTENSIONS", "list_images", "read_ibug_folder",
            "read_aflw_sqlite", "read_unlabelled_folder", "read_synthetic", "open_records",
-           "AFLW_TABLES"]
+           "AFLW_TABLES", "FACE_SUFFIX"]
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
 
@@ -61,30 +62,68 @@ def list_images(root) -> List[str]:
     return sorted(out)
 
 
-def read_ibug_folder(root) -> List[Record]:
-    """iBUG / 300-W: every image under ``root`` with ``STEM.pts`` beside it (68 points).
+#: ``NAME_<k>``: face k (1..999, no leading zero) of the photo NAME, as in 300-W file names
+FACE_SUFFIX = re.compile(r"^(?P<image>.+)_(?P<face>[1-9][0-9]{0,2})$")
 
-    Images without a .pts file are kept with confidence 0 (they still serve the
-    self-supervised losses).
+
+def _read_ibug_pts(pts_path) -> np.ndarray:
+    try:
+        pts = read_pts(pts_path)
+    except ValueError as e:
+        raise DatasetError(str(e)) from None
+    if pts.shape[0] != SCHEME_SIZES["ibug68"]:
+        raise DatasetError(f"{pts_path}: has {pts.shape[0]} points, iBUG needs 68")
+    return pts
+
+
+def read_ibug_folder(root) -> List[Record]:
+    """iBUG / 300-W: every image under ``root`` with its 68-point ``.pts`` annotation(s).
+
+    One record per face. A face's ``.pts`` is ``STEM.pts`` beside ``STEM.jpg`` (one face, as
+    in the cropped mirror), or ``STEM_1.pts``, ``STEM_2.pts``, ... beside ``STEM.jpg`` (the
+    official 300-W layout, several faces per photo) when there is no image ``STEM_<k>.*`` of
+    its own. ``extra["pts"]`` is the annotation's path, ``extra["face"]`` the k of
+    ``STEM_<k>.pts`` (absent for ``STEM.pts``). Images without any .pts file are kept with
+    confidence 0 (they still serve the self-supervised losses). Points are read as written
+    (the 1-based values of the annotators, see docs/conventions.md).
 
     Raises:
         DatasetError: a .pts file that is malformed or has a number of points other than 68.
     """
     records = []
+    L = SCHEME_SIZES["ibug68"]
+    multi: Dict[str, Dict[str, List[int]]] = {}  # folder -> {stem: face numbers}
     for img in list_images(root):
-        pts_path = os.path.splitext(img)[0] + ".pts"
-        if os.path.isfile(pts_path):
-            try:
-                pts = read_pts(pts_path)
-            except ValueError as e:
-                raise DatasetError(str(e)) from None
-            if pts.shape[0] != SCHEME_SIZES["ibug68"]:
-                raise DatasetError(f"{pts_path}: has {pts.shape[0]} points, iBUG needs 68")
+        folder, name = os.path.split(img)
+        stem = os.path.splitext(name)[0]
+        faces = []  # (pts path, k or None)
+        if os.path.isfile(os.path.join(folder, stem + ".pts")):
+            faces.append((os.path.join(folder, stem + ".pts"), None))
+        if folder not in multi:
+            multi[folder] = _faces_by_image(folder)
+        faces += [(os.path.join(folder, f"{stem}_{k}.pts"), k) for k in multi[folder].get(stem, [])]
+        if not faces:
+            records.append(Record(img, "ibug68", np.full((L, 2), np.nan), np.zeros(L, np.float32)))
+        for pts_path, k in faces:
+            pts = _read_ibug_pts(pts_path)
             conf = np.isfinite(pts).all(1).astype(np.float32)
-            records.append(Record(img, "ibug68", pts, conf))
-        else:
-            records.append(Record(img, "ibug68", np.full((68, 2), np.nan), np.zeros(68, np.float32)))
+            extra = {"pts": pts_path} if k is None else {"pts": pts_path, "face": k}
+            records.append(Record(img, "ibug68", pts, conf, extra=extra))
     return records
+
+
+def _faces_by_image(folder: str) -> Dict[str, List[int]]:
+    """``{STEM: sorted k}`` for every ``STEM_<k>.pts`` in ``folder`` that has no image
+    ``STEM_<k>.*`` of its own (then it belongs to that image)."""
+    names = os.listdir(folder)
+    image_stems = {os.path.splitext(f)[0] for f in names if f.lower().endswith(IMAGE_EXTENSIONS)}
+    out: Dict[str, List[int]] = {}
+    for f in names:
+        base, ext = os.path.splitext(f)
+        m = FACE_SUFFIX.match(base) if ext == ".pts" else None
+        if m is not None and base not in image_stems:
+            out.setdefault(m.group("image"), []).append(int(m.group("face")))
+    return {k: sorted(v) for k, v in out.items()}
 
 
 def read_unlabelled_folder(root, scheme: Optional[str] = None) -> List[Record]:
