@@ -5,12 +5,12 @@ from __future__ import annotations
 import math
 import os
 
-import numpy as np
 import torch
 
 from mmstn_runtime.learning.data import FaceDataset, open_records
 from mmstn_runtime.learning.data.readers import DatasetError
 from mmstn_runtime.learning.data.resample import resample_model
+from mmstn_runtime.learning.data.split import split_by_image
 from mmstn_runtime.learning.localiser import Localiser
 from mmstn_runtime.core.model import GeometryImageModel
 
@@ -43,7 +43,8 @@ def _records(path, cfg):
 
 def make_datasets(cfg, data, val=None, n_params: int = 16):
     """(train, val) FaceDatasets: ``data/train`` + ``data/val`` when both exist, else ``data``
-    split by ``data.val_fraction`` (a seeded permutation), or ``val`` when given."""
+    split by ``data.val_fraction`` of its photos (:func:`split_by_image`, seeded by
+    ``run.seed``; all faces of a photo on one side), or ``val`` when given."""
     dc = cfg["data"]
     if val is None and os.path.isdir(os.path.join(data, "train")) \
             and os.path.exists(os.path.join(data, "val")):
@@ -51,11 +52,8 @@ def make_datasets(cfg, data, val=None, n_params: int = 16):
     train_recs = _records(data, cfg)
     if val is not None:
         val_recs = _records(val, cfg)
-    else:
-        perm = np.random.default_rng(cfg["run"]["seed"]).permutation(len(train_recs))
-        n_val = int(round(dc["val_fraction"] * len(train_recs)))
-        val_recs = [train_recs[i] for i in sorted(perm[:n_val])]
-        train_recs = [train_recs[i] for i in sorted(perm[n_val:])]
+    else:  # by photo: faces of one photo stay on one side
+        train_recs, val_recs = split_by_image(train_recs, dc["val_fraction"], cfg["run"]["seed"])
     if not train_recs:
         raise DatasetError(f"{data}: no training images")
     kw = dict(size=dc["input_size"], crop=dc["crop"], margin=dc["margin"], n_params=n_params,
