@@ -14,6 +14,7 @@ import logging
 import os
 
 import click
+import numpy as np
 
 from mmstn_runtime.atomic import write_text
 
@@ -155,39 +156,89 @@ def train_cmd(config, data, val, out_dir, max_steps, resume, strict, progress):
 
 
 @click.command("eval")
-@checkpoint_option
+@click.option("--checkpoint", "checkpoint", default=None,
+              type=click.Path(exists=True, dir_okay=False),
+              help="checkpoint.pt of `mmstn train` (or give --predictions).")
+@click.option("--predictions", "predictions", default=None,
+              type=click.Path(exists=True, file_okay=False),
+              help="Score this folder of .pts predictions (image pixels, iBUG order) instead "
+                   "of running a checkpoint.")
 @click.argument("dataset", type=click.Path(exists=True))
 @click.option("--out", "out_dir", default=None, type=click.Path(file_okay=False),
-              help="Folder for metrics.json, per_landmark.csv and ced.png "
-                   "(default: next to the checkpoint, eval-DATASET).")
+              help="Folder for metrics.json, per_landmark.csv, ced.png and predictions/ "
+                   "(default: next to the checkpoint, or to the predictions, eval-DATASET).")
 @click.option("--kind", default="auto", show_default=True,
               type=click.Choice(["auto", "ibug", "aflw", "unlabelled", "synthetic"]))
 @click.option("--crop", default=None, type=click.Choice(["auto", "rect", "landmarks", "none"]),
               help="Face crop (default: the training config's).")
 @click.option("--margin", default=None, type=float, help="Crop side / face extent.")
 @click.option("--batch-size", default=16, show_default=True)
+@click.option("--label", default=None, help="Name of the curve in ced.png (default: DATASET).")
 @model_option
 @threads_option
-def eval_cmd(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, model_path, threads):
-    """Landmark error (mean, median, per landmark), NME and a CED curve of a checkpoint.
+def eval_cmd(checkpoint, predictions, dataset, out_dir, kind, crop, margin, batch_size, label,
+             model_path, threads):
+    """Landmark error (mean, median, per landmark), NME and a CED curve of a checkpoint, or of
+    a folder of predictions (--predictions).
 
-    On synthetic renders also yaw/pitch/roll, alpha and texture errors.
+    On iBUG-68 data also the 300-W figures: NME over the 68 and the 51 inner points by the
+    outer-eye-corner distance, the inter-pupil distance and sqrt(w h) of the ground-truth box,
+    failure rates at 8 % and 10 %, AUC of the CED up to 8 %, and predictions/<stem>.pts in the
+    original image's pixels. On synthetic renders also yaw/pitch/roll, alpha and texture errors.
 
-    Example: mmstn eval --checkpoint runs/synthetic/checkpoint.pt data/synth/val
+    Example: mmstn eval --checkpoint runs/300w/checkpoint.pt ../shared/data/300w/testset
     """
+    from mmstn_runtime.learning.data.readers import DatasetError
+
+    if (checkpoint is None) == (predictions is None):
+        raise click.UsageError("give exactly one of --checkpoint and --predictions")
+    name = os.path.basename(os.path.normpath(dataset))
+    label = label or name
+    if predictions is not None:
+        from mmstn_runtime.learning.landmark_metrics import score_landmarks, summary_rows, write_landmark_report
+        from mmstn_runtime.learning.predictions import ground_truth_records, read_predictions
+
+        out_dir = out_dir or os.path.join(os.path.dirname(os.path.abspath(predictions)),
+                                          "eval-" + name)
+        try:
+            recs = ground_truth_records(dataset)
+            pred, stems = read_predictions(predictions, recs, dataset)
+        except DatasetError as e:
+            raise _fail(e) from None
+        gt = np.stack([r.landmarks for r in recs])
+        scores = score_landmarks(pred, gt)
+        write_landmark_report(out_dir, scores, stems, label,
+                              extra={"dataset": os.path.abspath(dataset),
+                                     "predictions": os.path.abspath(predictions)})
+        _echo_rows([("faces", str(len(recs)))] + summary_rows(scores))
+        click.echo(f"wrote {out_dir}/metrics.json, per_landmark.csv, ced.png")
+        return
+    _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, label,
+                     model_path, threads)
+
+
+def _echo_rows(rows):
+    width = max(len(r[0]) for r in rows)
+    for a, b in rows:
+        click.echo(f"{a:<{width}}  {b}")
+
+
+def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, label,
+                     model_path, threads):
     import functools
 
-    import numpy as np
     from torch.utils.data import DataLoader
 
     from mmstn_runtime.learning.data import FaceDataset, collate_with_flips, open_records
     from mmstn_runtime.learning.data.readers import DatasetError
     from mmstn_runtime.learning.evaluate import evaluate, write_ced_png
+    from mmstn_runtime.learning.landmark_metrics import score_landmarks, summary_rows, write_landmark_report
+    from mmstn_runtime.learning.predictions import write_predictions
 
     _threads(threads)
     stn, localiser, cfg = _load_checkpoint(checkpoint, model_path)
     try:
-        _, recs = open_records(dataset, kind, None, cfg["model"]["landmark_set"])
+        kind, recs = open_records(dataset, kind, None, cfg["model"]["landmark_set"])
     except DatasetError as e:
         raise _fail(e) from None
     if not recs:
@@ -199,37 +250,56 @@ def eval_cmd(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, model
     loader = DataLoader(ds, batch_size=batch_size, shuffle=False,
                         collate_fn=functools.partial(collate_with_flips, scheme=ds.scheme,
                                                      flips=False))
-    res = evaluate(stn, localiser, loader)
+    try:
+        res = evaluate(stn, localiser, loader)
+    except ValueError as e:
+        raise _fail(e) from None
     s = res["summary"]
     out_dir = out_dir or os.path.join(os.path.dirname(os.path.abspath(checkpoint)),
                                       "eval-" + os.path.basename(os.path.normpath(dataset)))
     os.makedirs(out_dir, exist_ok=True)
     names = stn.model.landmark_names(stn.landmark_set)
-    rows = [f"{i},{n},{'' if not np.isfinite(e) else f'{e:.4f}'}" for i, (n, e) in enumerate(zip(names, res["per_landmark"]))]
-    write_text(os.path.join(out_dir, "per_landmark.csv"), "index,name,mean_error_px\n" + "\n".join(rows) + "\n")
-    write_text(os.path.join(out_dir, "metrics.json"), json.dumps({"summary": s, "per_image": res["per_image"]}, indent=2, default=float))
-    nme = np.array([r["nme"] for r in res["per_image"]], dtype=float)
-    write_ced_png(os.path.join(out_dir, "ced.png"), {os.path.basename(os.path.normpath(dataset)): nme})
+    extra = {"summary": s, "per_image": res["per_image"], "checkpoint": os.path.abspath(checkpoint),
+             "dataset": os.path.abspath(dataset)}
     rows = [("images", f"{s['n_images']}")]
-    for k, label in (("landmark_px", "landmark error (input px)"),
-                     ("landmark_image_px", "landmark error (image px)"), ("nme", "NME (IOD)"),
-                     ("yaw_deg", "yaw error (deg)"), ("pitch_deg", "pitch error (deg)"),
-                     ("roll_deg", "roll error (deg)"), ("alpha", "alpha RMS error"),
-                     ("texture", "texture RMS error")):
+    for k, text in (("landmark_px", "landmark error (input px)"),
+                    ("landmark_image_px", "landmark error (image px)"), ("nme", "NME (IOD)"),
+                    ("yaw_deg", "yaw error (deg)"), ("pitch_deg", "pitch error (deg)"),
+                    ("roll_deg", "roll error (deg)"), ("alpha", "alpha RMS error"),
+                    ("texture", "texture RMS error")):
         if k in s:
             med = s.get(k + "_median")
             scale = 100.0 if k == "nme" else 1.0
             unit = " %" if k == "nme" else ""
-            rows.append((label, f"mean {scale * s[k]:.3f}{unit}"
+            rows.append((text, f"mean {scale * s[k]:.3f}{unit}"
                          + (f", median {scale * med:.3f}{unit}" if med is not None else "")))
-    width = max(len(r[0]) for r in rows)
-    for a, b in rows:
-        click.echo(f"{a:<{width}}  {b}")
+    annotated = [i for i, r in enumerate(res["records"] or [])
+                 if r.scheme == "ibug68" and r.confidence is not None and r.confidence.sum() > 0]
+    if kind == "ibug" and stn.landmark_set == "ibug68" and annotated:
+        recs_a = [res["records"][i] for i in annotated]
+        pred = res["pred_image"][annotated]
+        stems = write_predictions(os.path.join(out_dir, "predictions"), recs_a, pred, dataset)
+        gt = np.stack([np.where(r.confidence[:, None] > 0, r.landmarks, np.nan) for r in recs_a])
+        scores = score_landmarks(pred, gt)
+        write_landmark_report(out_dir, scores, stems, label, names, extra)
+        rows += summary_rows(scores)
+        written = "metrics.json, per_landmark.csv, ced.png, predictions/"
+    else:
+        per = [f"{i},{n},{'' if not np.isfinite(e) else f'{e:.4f}'}"
+               for i, (n, e) in enumerate(zip(names, res["per_landmark"]))]
+        write_text(os.path.join(out_dir, "per_landmark.csv"),
+                   "index,name,mean_error_px\n" + "\n".join(per) + "\n")
+        write_text(os.path.join(out_dir, "metrics.json"),
+                   json.dumps(extra, indent=2, default=float))
+        nme = np.array([r["nme"] for r in res["per_image"]], dtype=float)
+        write_ced_png(os.path.join(out_dir, "ced.png"), {label: nme})
+        written = "metrics.json, per_landmark.csv, ced.png"
+    _echo_rows(rows)
     worst = [(e, n) for n, e in zip(names, res["per_landmark"]) if np.isfinite(e)]
     if worst:
         worst.sort(reverse=True)
         click.echo("worst landmarks (input px): " + ", ".join(f"{n} {e:.2f}" for e, n in worst[:5]))
-    click.echo(f"wrote {out_dir}/metrics.json, per_landmark.csv, ced.png")
+    click.echo(f"wrote {out_dir}/{written}")
 
 
 @click.command("normalize")

@@ -23,6 +23,7 @@ import torch
 
 from mmstn_runtime.atomic import save_figure
 from mmstn_runtime.learning.data.schemes import OUTER_EYE_CORNERS
+from mmstn_runtime.learning.predictions import crop_to_image
 from mmstn_runtime.core.geometry import axis_angle_to_matrix
 
 __all__ = ["evaluate", "ced_curve", "write_ced_png", "pose_errors"]
@@ -69,7 +70,9 @@ def evaluate(stn, localiser, loader, device=None, scheme: Optional[str] = None) 
 
     Returns:
         ``{"summary": {name: value}, "per_image": list of dicts, "per_landmark": (L,) mean
-        error in input px (NaN where never usable)}``.
+        error in input px (NaN where never usable), "pred_image": (N, L, 2) the predicted
+        landmarks in the original image's pixels (mapped back through each crop; NaN where the
+        model does not define the point), "records": the N records (or None)}``.
     """
     device = device or next(localiser.parameters()).device
     was_training = localiser.training
@@ -80,6 +83,7 @@ def evaluate(stn, localiser, loader, device=None, scheme: Optional[str] = None) 
     avail = stn.landmark_available.cpu()
     vis_reader = _VisibilityReader()
     per_image: List[Dict] = []
+    pred_image: List[np.ndarray] = []
     lm_sum, lm_cnt = None, None
     try:
         for batch in loader:
@@ -110,6 +114,10 @@ def evaluate(stn, localiser, loader, device=None, scheme: Optional[str] = None) 
                 idx = int(batch["index"][b])
                 rec = records[idx] if records is not None else None
                 row = {"index": idx, "path": rec.path if rec is not None else None}
+                p_img = crop_to_image(pred[b].double().numpy(), batch["box"][b, :3].tolist(),
+                                      images.shape[-1])
+                p_img[~avail.numpy()] = np.nan
+                pred_image.append(p_img)
                 n_use = int(usable[b].sum())
                 row["n_landmarks"] = n_use
                 row["landmark_px"] = float(np.nanmean(err[b].numpy())) if n_use else math.nan
@@ -148,7 +156,9 @@ def evaluate(stn, localiser, loader, device=None, scheme: Optional[str] = None) 
     per_landmark = (lm_sum / lm_cnt.clamp_min(1)).numpy() if lm_sum is not None else np.zeros(0)
     if lm_cnt is not None:
         per_landmark[lm_cnt.numpy() == 0] = np.nan
-    return {"summary": summary, "per_image": per_image, "per_landmark": per_landmark}
+    return {"summary": summary, "per_image": per_image, "per_landmark": per_landmark,
+            "pred_image": np.stack(pred_image) if pred_image else np.zeros((0, len(avail), 2)),
+            "records": [records[r["index"]] for r in per_image] if records is not None else None}
 
 
 def _euler_of(r: torch.Tensor) -> torch.Tensor:
@@ -167,8 +177,10 @@ def ced_curve(nme: np.ndarray, max_nme: float = 0.2, n: int = 201):
     return x, (nme[None, :] <= x[:, None]).mean(1)
 
 
-def write_ced_png(path, curves: Dict[str, np.ndarray], max_nme: float = 0.2) -> None:
-    """CED plot of one or more sets of per-image NME values."""
+def write_ced_png(path, curves: Dict[str, np.ndarray], max_nme: float = 0.2,
+                  xlabel: str = "NME (% of inter-ocular distance)",
+                  mark: Optional[float] = None) -> None:
+    """CED plot of one or more sets of per-image NME values (a dotted line at ``mark``)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -177,7 +189,9 @@ def write_ced_png(path, curves: Dict[str, np.ndarray], max_nme: float = 0.2) -> 
     for name, nme in curves.items():
         x, y = ced_curve(nme, max_nme)
         ax.plot(100 * x, y, label=f"{name} (n = {int(np.isfinite(nme).sum())})")
-    ax.set_xlabel("NME (% of inter-ocular distance)")
+    if mark is not None:
+        ax.axvline(100 * mark, color="0.5", ls=":", lw=1)
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("fraction of images")
     ax.set_ylim(0, 1)
     ax.grid(alpha=0.3)
