@@ -276,9 +276,11 @@ def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_siz
     annotated = [i for i, r in enumerate(res["records"] or [])
                  if r.scheme == "ibug68" and r.confidence is not None and r.confidence.sum() > 0]
     if kind == "ibug" and stn.landmark_set == "ibug68" and annotated:
+        names_all = write_predictions(os.path.join(out_dir, "predictions"), res["records"],
+                                      res["pred_image"], dataset)  # every face, annotated or not
         recs_a = [res["records"][i] for i in annotated]
         pred = res["pred_image"][annotated]
-        stems = write_predictions(os.path.join(out_dir, "predictions"), recs_a, pred, dataset)
+        stems = [names_all[i] for i in annotated]
         gt = np.stack([np.where(r.confidence[:, None] > 0, r.landmarks, np.nan) for r in recs_a])
         scores = score_landmarks(pred, gt)
         write_landmark_report(out_dir, scores, stems, label, names, extra)

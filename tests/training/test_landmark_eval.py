@@ -175,21 +175,23 @@ def test_eval_checkpoint_writes_predictions_in_the_photos_pixels(tiny_run, tmp_p
     """The NME of the written predictions, scored in photo pixels by --predictions, equals the
     NME evaluate() measured in crop pixels: the crop map is undone exactly."""
     gt = _faces_folder(tmp_path / "data")
+    write_image(tmp_path / "data" / "unlabelled.png", (50, 50), seed=3)  # predicted, not scored
     out = tmp_path / "ev"
     r = _run(["--checkpoint", tiny_run / "checkpoint.pt", tmp_path / "data", "--out", out,
-              "--crop", "landmarks", "--margin", "1.7"])
+              "--crop", "auto", "--margin", "1.7"])  # auto: landmarks where annotated
     assert r.exit_code == 0, r.output
     doc = json.loads((out / "metrics.json").read_text())
     sub = doc["landmarks_300w"]["subsets"]["68"]
     # the fixture model has no contour points but the chin: reported, not hidden
     assert sub["n_points"] == 52 and sub["missing_points"] == [i for i in range(1, 18) if i != 9]
     assert "(52 of 68 points)" in r.output
-    for name in gt:
+    assert doc["landmarks_300w"]["n_faces"] == 3
+    for name in list(gt) + ["unlabelled"]:
         p = read_pts(out / "predictions" / f"{name}.pts")
         assert p.shape == (68, 2) and np.isnan(p[0]).all() and np.isfinite(p[17:]).all()
     r2 = _run(["--predictions", out / "predictions", tmp_path / "data", "--out", tmp_path / "re"])
     assert r2.exit_code == 0, r2.output
     again = json.loads((tmp_path / "re" / "metrics.json").read_text())["landmarks_300w"]
-    crop_nme = [row["nme"] for row in doc["per_image"]]
+    crop_nme = [row["nme"] for row in doc["per_image"] if not row["path"].endswith("unlabelled.png")]
     np.testing.assert_allclose([f["68_outer_eye"] for f in again["per_face"]], crop_nme, rtol=1e-5)
     assert min(crop_nme) > 0.01  # an untrained localiser: the round trip is not trivially 0
