@@ -1,0 +1,53 @@
+"""The localiser shipped with the project (``weights/``): where it lives, and how a training
+checkpoint becomes such a file.
+
+A shipped file holds what inference needs and nothing of the run's state: ``localiser`` (the
+state dict, float32), ``config`` (the training config; ``model.path`` is where the model file is
+expected, relative to the repository), ``n_params``, ``input_size``, ``model_fingerprint``
+(sha256 of the model's mean and basis, so a different model file is refused) and ``trained_on``
+(a line on the training data and its terms). It loads with ``torch.load(weights_only=True)``.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+from typing import Optional
+
+import numpy as np
+import torch
+
+__all__ = ["REPO_ROOT", "DEFAULT_WEIGHTS", "default_weights", "model_fingerprint", "export_weights"]
+
+#: the repository (or source tree) this package sits in
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+#: the localiser trained on 300-W by ``make weights`` (research use only: see weights/README.md)
+DEFAULT_WEIGHTS = os.path.join(REPO_ROOT, "weights", "mmstn-300w-sfm.pt")
+
+
+def default_weights() -> Optional[str]:
+    """The shipped localiser's path, or None where it is absent (an installed wheel)."""
+    return DEFAULT_WEIGHTS if os.path.isfile(DEFAULT_WEIGHTS) else None
+
+
+def model_fingerprint(model) -> str:
+    """sha256 of a GeometryImageModel's mean and basis (float32 bytes, C order)."""
+    h = hashlib.sha256()
+    for t in (model.mean, model.basis):
+        h.update(np.ascontiguousarray(t.detach().cpu().float().numpy()).tobytes())
+    return h.hexdigest()
+
+
+def export_weights(checkpoint, out, trained_on: str) -> str:
+    """Write the shipped form of a training checkpoint to ``out`` (atomically); returns ``out``."""
+    from mmstn_runtime.atomic import atomic_path
+    from mmstn_runtime.learning.checkpoint import load_for_inference
+
+    stn, localiser, cfg = load_for_inference(checkpoint)
+    state = {k: v.detach().float().clone() if v.is_floating_point() else v.clone()
+             for k, v in localiser.state_dict().items()}
+    obj = {"localiser": state, "config": cfg, "n_params": stn.model.n_params,
+           "input_size": cfg["data"]["input_size"], "model_fingerprint": model_fingerprint(stn.model),
+           "trained_on": trained_on, "format": "mmstn-localiser-1"}
+    with atomic_path(out) as tmp:
+        torch.save(obj, tmp)
+    return os.fspath(out)
