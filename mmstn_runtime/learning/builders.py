@@ -33,7 +33,9 @@ def build_localiser(cfg, model) -> Localiser:
                                weights=lc["weights"] or None, fill=lc["fill"],
                                init_std=lc["init_std"],
                                # checkpoints written before the key existed used "avg"
-                               pool=lc.get("pool", "avg"))
+                               pool=lc.get("pool", "avg"),
+                               # ... and before these, no input normalisation (the identity)
+                               **Localiser.normalisation_kwargs(lc))
 
 
 def _records(path, cfg):
@@ -67,8 +69,12 @@ def make_datasets(cfg, data, val=None, n_params: int = 16):
 
 
 def make_optimizer(cfg, localiser):
+    """The optimiser of ``[optim]`` over :meth:`Localiser.parameter_groups`: the head's weight
+    and bias at ``head_lr_mult`` / ``head_bias_lr_mult`` times ``lr``, weight decay
+    ``weight_decay`` everywhere except on the head's bias (0, as the original)."""
     oc = cfg["optim"]
-    groups = localiser.parameter_groups(oc["lr"], oc["head_lr_mult"], oc["head_bias_lr_mult"])
+    groups = localiser.parameter_groups(oc["lr"], oc["head_lr_mult"], oc["head_bias_lr_mult"],
+                                        head_bias_weight_decay=0.0)
     if oc["name"] == "sgd":
         return torch.optim.SGD(groups, lr=oc["lr"], momentum=oc["momentum"],
                                weight_decay=oc["weight_decay"])

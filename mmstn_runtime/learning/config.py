@@ -11,7 +11,7 @@ import os
 from typing import Dict
 
 from mmstn_runtime.core.losses import NORMALISATIONS
-from mmstn_runtime.learning.localiser import BACKBONES, COMPACT_POOLS
+from mmstn_runtime.learning.localiser import BACKBONES, CHANNEL_ORDERS, COMPACT_POOLS, INPUT_RANGES
 
 __all__ = ["ConfigError", "DEFAULT_CONFIG", "merge_config", "load_config"]
 
@@ -26,7 +26,11 @@ DEFAULT_CONFIG: Dict[str, dict] = {
                 "brightness": 0.3, "contrast": 0.3, "saturation": 0.3, "grayscale": 0.05,
                 "occlusion": 0.3, "occlusion_size": 0.4},
     "localiser": {"backbone": "compact", "weights": "", "fill": 0.6, "init_std": 1e-3,
-                  "pool": "spatial"},
+                  "pool": "spatial",
+                  # what the backbone's weights expect (identity: the images as the STN samples
+                  # them, RGB in [0, 1]); mean / std in input_range units, backbone channel order
+                  "channel_order": "rgb", "input_range": 1.0, "input_mean": [0.0, 0.0, 0.0],
+                  "input_std": [1.0, 1.0, 1.0]},
     "loss": {"normalisation": "original", "landmark": 0.8998, "prior": 0.1, "siamese": 1e-4,
              "symmetry": 1e-4,
              "equivariant_siamese": False},
@@ -45,6 +49,8 @@ _CHOICES = {
     ("data", "crop"): ("auto", "rect", "landmarks", "none"),
     ("localiser", "backbone"): BACKBONES,
     ("localiser", "pool"): COMPACT_POOLS,
+    ("localiser", "channel_order"): CHANNEL_ORDERS,
+    ("localiser", "input_range"): INPUT_RANGES,
     ("optim", "name"): ("adam", "sgd", "adamw"),
     ("optim", "schedule"): ("cosine", "constant", "step"),
     ("run", "device"): ("auto", "cpu", "cuda"),
@@ -77,6 +83,13 @@ def merge_config(user: dict, source: str = "<config>") -> dict:
             elif isinstance(default, float):
                 ok = isinstance(value, (int, float)) and not isinstance(value, bool)
                 value = float(value) if ok else value
+            elif isinstance(default, list):  # a list of numbers of the default's length
+                ok = isinstance(value, list) and len(value) == len(default) and all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+                if not ok:
+                    raise ConfigError(f"{source}: {name} must be a list of {len(default)} "
+                                      f"numbers, got {value!r}")
+                value = [float(v) for v in value]
             else:
                 ok = isinstance(value, str)
             if not ok:
@@ -84,7 +97,7 @@ def merge_config(user: dict, source: str = "<config>") -> dict:
                                   f"got {value!r}")
             choices = _CHOICES.get((section, key))
             if choices is not None and value not in choices:
-                raise ConfigError(f"{source}: {name} must be one of {', '.join(choices)}, "
+                raise ConfigError(f"{source}: {name} must be one of {', '.join(map(str, choices))}, "
                                   f"got {value!r}")
             cfg[section][key] = value
     return cfg

@@ -1,21 +1,104 @@
 """The localiser: an image CNN regressing theta (B, 6 + D).
 
-Backbones: "compact" (a small built-in CNN that trains on CPU), and, where torchvision is
-importable, "vgg16", "resnet18", "resnet50" (optionally with user weights from a ``.pth``).
+Backbones: "compact" (a small built-in CNN that trains on CPU), "vgg16", "resnet18",
+"resnet50" (plain-torch networks with torchvision's parameter names,
+:mod:`mmstn_runtime.learning.backbones`, optionally with user weights from a ``.pth``).
+The images arrive as ``(B, C, H, W)`` RGB in [0, 1] (what the STN samples); the localiser
+first puts them into the units its backbone's weights expect (:class:`InputNormalisation`:
+channel order, 0-1 or 0-255 range, mean and std; the identity by default).
 The last layer starts with small weights and a bias that puts the face frontal at the image
 centre, scaled so the model's width fills ``fill`` (60 %) of the input width.
 """
 from __future__ import annotations
 
 import math
-from typing import List, Optional
+from typing import List, Optional, Sequence
 
 import torch
 from torch import nn
 
-__all__ = ["Localiser", "compact_backbone", "theta_bias", "BACKBONES", "COMPACT_POOLS"]
+from mmstn_runtime.learning.backbones import build_backbone
+
+__all__ = ["Localiser", "InputNormalisation", "compact_backbone", "theta_bias", "BACKBONES",
+           "COMPACT_POOLS", "CHANNEL_ORDERS", "INPUT_RANGES", "KNOWN_INPUT_NORMALISATIONS"]
 
 BACKBONES = ("compact", "vgg16", "resnet18", "resnet50")
+
+#: channel order the backbone's weights expect ("bgr": Caffe-converted weights)
+CHANNEL_ORDERS = ("rgb", "bgr")
+#: intensity range the backbone's weights expect: 1 ([0, 1]) or 255 ([0, 255])
+INPUT_RANGES = (1.0, 255.0)
+
+#: documented input normalisations of published weights, as the ``[localiser]`` keys
+#: (channel_order, input_range, input_mean, input_std); mean and std are in the units of
+#: input_range, in the weights' channel order
+KNOWN_INPUT_NORMALISATIONS = {
+    # no normalisation: the compact backbone, and every checkpoint written before the keys
+    "identity": {"channel_order": "rgb", "input_range": 1.0, "input_mean": [0.0, 0.0, 0.0],
+                 "input_std": [1.0, 1.0, 1.0]},
+    # torchvision's ImageNet weights (VGG-16, ResNet-18/50): RGB in [0, 1]
+    "imagenet-torchvision": {"channel_order": "rgb", "input_range": 1.0,
+                             "input_mean": [0.485, 0.456, 0.406],
+                             "input_std": [0.229, 0.224, 0.225]},
+    # VGG-Face as MatConvNet's vgg-face.mat (what the original code loads): RGB in 0-255,
+    # meta.normalization.averageImage subtracted, no std
+    "vgg-face-matconvnet": {"channel_order": "rgb", "input_range": 255.0,
+                            "input_mean": [129.1863, 104.7624, 93.5940],
+                            "input_std": [1.0, 1.0, 1.0]},
+    # VGG-Face as the Oxford Caffe release (VGG_FACE.caffemodel): the same mean, BGR order
+    "vgg-face-caffe": {"channel_order": "bgr", "input_range": 255.0,
+                       "input_mean": [93.5940, 104.7624, 129.1863],
+                       "input_std": [1.0, 1.0, 1.0]},
+}
+
+
+class InputNormalisation(nn.Module):
+    """``images (B, C, H, W)`` RGB in [0, 1] -> what the backbone's weights expect:
+    ``(reorder(images) * input_range - mean) / std``.
+
+    ``reorder`` reverses the channels for ``channel_order="bgr"``; ``mean`` and ``std``
+    (``(C,)``) are in the units of ``input_range`` (1 or 255) and in the backbone's channel
+    order. Mean and std are non-persistent buffers: they follow ``.to(device)`` but are not
+    in the state dict (the config holds them), so checkpoints written before they existed
+    load unchanged. The identity (the default) returns its input as it is.
+    """
+
+    def __init__(self, channels: int = 3, mean: Optional[Sequence[float]] = None,
+                 std: Optional[Sequence[float]] = None, channel_order: str = "rgb",
+                 input_range: float = 1.0):
+        super().__init__()
+        mean = [0.0] * channels if mean is None else [float(v) for v in mean]
+        std = [1.0] * channels if std is None else [float(v) for v in std]
+        if channel_order not in CHANNEL_ORDERS:
+            raise ValueError(f"channel_order must be one of {', '.join(CHANNEL_ORDERS)}, "
+                             f"got {channel_order!r}")
+        if float(input_range) not in INPUT_RANGES:
+            raise ValueError(f"input_range must be 1 or 255, got {input_range!r}")
+        if len(mean) != channels or len(std) != channels:
+            raise ValueError(f"input_mean and input_std need {channels} values (one per "
+                             f"channel), got {len(mean)} and {len(std)}")
+        if not all(math.isfinite(v) for v in mean) or not all(math.isfinite(v) and v > 0 for v in std):
+            raise ValueError(f"input_mean must be finite and input_std positive, got {mean} "
+                             f"and {std}")
+        if channel_order == "bgr" and channels != 3:
+            raise ValueError(f"channel_order 'bgr' needs 3 channels, got {channels}")
+        self.channel_order = channel_order
+        self.input_range = float(input_range)
+        self.register_buffer("mean", torch.tensor(mean).view(1, channels, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, channels, 1, 1), persistent=False)
+        self.identity = (channel_order == "rgb" and self.input_range == 1.0
+                         and all(v == 0.0 for v in mean) and all(v == 1.0 for v in std))
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        if self.identity:
+            return images
+        x = images.flip(1) if self.channel_order == "bgr" else images
+        mean, std = self.mean.to(x.dtype), self.std.to(x.dtype)
+        return (x * self.input_range - mean) / std
+
+    def extra_repr(self) -> str:
+        return (f"channel_order={self.channel_order!r}, input_range={self.input_range:g}, "
+                f"mean={self.mean.flatten().tolist()}, std={self.std.flatten().tolist()}")
 
 
 class _CoordChannels(nn.Module):
@@ -66,27 +149,6 @@ def compact_backbone(in_channels: int = 3, width: int = 32, pool: str = "avg",
     return net
 
 
-def _torchvision_backbone(name: str, weights_path: Optional[str]):
-    try:
-        from torchvision import models  # optional dependency: the [vision] extra
-    except ImportError:
-        raise ImportError(f"backbone {name!r} needs torchvision (pip install 'mmstn[vision]'); "
-                          f"use backbone='compact' without it") from None
-    net = getattr(models, name)(weights=None)
-    if weights_path is not None:
-        state = torch.load(weights_path, map_location="cpu", weights_only=True)
-        net.load_state_dict(state.get("state_dict", state) if isinstance(state, dict) else state,
-                            strict=False)
-    if name.startswith("resnet"):
-        out = net.fc.in_features
-        net.fc = nn.Identity()
-    else:  # vgg16: keep the classifier up to the second 4096 ReLU, as the paper does
-        out = net.classifier[3].out_features
-        net.classifier = nn.Sequential(*list(net.classifier.children())[:5])
-    net.out_features = out
-    return net
-
-
 def theta_bias(n_basis: int, input_size, model_width_mm: float, fill: float = 0.6) -> torch.Tensor:
     """Theta of a frontal face at the image centre whose width is ``fill`` of the image width.
 
@@ -113,25 +175,38 @@ class Localiser(nn.Module):
         input_size: input (H, W) (or int), used for the initial bias.
         model_width_mm: model width (``GeometryImageModel.width_mm()``), for the initial scale.
         backbone: one of ``BACKBONES``.
-        weights: optional ``.pth`` state dict for a torchvision backbone.
-        in_channels: image channels (compact backbone).
+        weights: optional ``.pth`` state dict with torchvision's names for the vgg16 / resnet
+            backbones, loaded strictly (:func:`~mmstn_runtime.learning.backbones.load_backbone_weights`).
+        in_channels: image channels (compact backbone; the others take 3).
         init_std: standard deviation of the last layer's initial weights.
         pool: the compact backbone's pooling, one of ``COMPACT_POOLS``.
+        input_mean, input_std: ``(C,)`` per-channel mean and std of :class:`InputNormalisation`
+            in ``input_range`` units and the backbone's channel order (None: 0 and 1).
+        channel_order: "rgb" or "bgr", the order the backbone's weights expect.
+        input_range: 1 or 255, the intensity range the backbone's weights expect.
     """
 
     def __init__(self, n_basis: int, input_size=224, model_width_mm: float = 150.0,
                  backbone: str = "compact", weights: Optional[str] = None, in_channels: int = 3,
-                 init_std: float = 1e-3, fill: float = 0.6, pool: str = "avg"):
+                 init_std: float = 1e-3, fill: float = 0.6, pool: str = "avg",
+                 input_mean: Optional[Sequence[float]] = None,
+                 input_std: Optional[Sequence[float]] = None, channel_order: str = "rgb",
+                 input_range: float = 1.0):
         super().__init__()
         if backbone not in BACKBONES:
             raise ValueError(f"backbone must be one of {', '.join(BACKBONES)}, got {backbone!r}")
         if backbone == "compact":
             if weights is not None:
-                raise ValueError("weights apply to torchvision backbones only; load a compact "
-                                 "localiser with load_state_dict")
+                raise ValueError("weights apply to the vgg16 and resnet backbones only; load a "
+                                 "compact localiser with load_state_dict")
+        elif in_channels != 3:
+            raise ValueError(f"backbone {backbone!r} takes 3 channels, got in_channels={in_channels}")
+        self.normalise = InputNormalisation(in_channels, input_mean, input_std, channel_order,
+                                            input_range)
+        if backbone == "compact":
             self.backbone = compact_backbone(in_channels, pool=pool)
         else:
-            self.backbone = _torchvision_backbone(backbone, weights)
+            self.backbone = build_backbone(backbone, weights)
         self.head = nn.Linear(self.backbone.out_features, 6 + n_basis)
         with torch.no_grad():
             self.head.weight.normal_(0.0, init_std)
@@ -142,18 +217,34 @@ class Localiser(nn.Module):
     def for_model(cls, model, input_size=224, **kwargs) -> "Localiser":
         return cls(model.n_basis, input_size, model.width_mm(), **kwargs)
 
+    @staticmethod
+    def normalisation_kwargs(localiser_cfg: dict) -> dict:
+        """The :class:`InputNormalisation` arguments from a config's ``[localiser]`` table; a
+        table without the keys (a checkpoint written before they existed) gives the
+        identity."""
+        ident = KNOWN_INPUT_NORMALISATIONS["identity"]
+        get = lambda k: localiser_cfg.get(k, ident[k])  # noqa: E731
+        return {"input_mean": list(get("input_mean")), "input_std": list(get("input_std")),
+                "channel_order": get("channel_order"), "input_range": float(get("input_range"))}
+
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        """``images (B, C, H, W)`` -> ``theta (B, 6 + D)``."""
-        return self.head(self.backbone(images))
+        """``images (B, C, H, W)`` RGB in [0, 1] -> ``theta (B, 6 + D)``."""
+        return self.head(self.backbone(self.normalise(images)))
 
     def parameter_groups(self, lr: float, head_lr_mult: float = 4.0,
-                         head_bias_lr_mult: Optional[float] = 8.0) -> List[dict]:
+                         head_bias_lr_mult: Optional[float] = 8.0,
+                         head_bias_weight_decay: float = 0.0) -> List[dict]:
         """Optimizer parameter groups: backbone at ``lr``, the last layer's weight at
         ``lr * head_lr_mult`` and its bias at ``lr * head_bias_lr_mult`` (the original uses 4
-        and 8); ``head_bias_lr_mult=None`` uses ``head_lr_mult`` for both."""
+        and 8); ``head_bias_lr_mult=None`` uses ``head_lr_mult`` for both.
+
+        The bias group carries its own ``weight_decay`` (default 0: the original's
+        ``thetab_weightDecay = 0``; the bias is theta of the mean face, decaying it would pull
+        the start towards r = t = log s = 0); the other groups take the optimiser's."""
         bias_mult = head_lr_mult if head_bias_lr_mult is None else head_bias_lr_mult
         return [
             {"params": list(self.backbone.parameters()), "lr": lr},
             {"params": [self.head.weight], "lr": lr * head_lr_mult},
-            {"params": [self.head.bias], "lr": lr * bias_mult},
+            {"params": [self.head.bias], "lr": lr * bias_mult,
+             "weight_decay": float(head_bias_weight_decay)},
         ]
