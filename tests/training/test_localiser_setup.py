@@ -132,3 +132,39 @@ def test_bad_backbone_weights_at_the_cli(tmp_path, tiny_config, tiny_synth):
     assert len(lines) == 1 and lines[0].startswith(f"Error: {weights}: does not fit the resnet18: ")
     assert "unexpected key(s) (fc9.weight)" in lines[0] and "missing key(s) (bn1.bias," in lines[0]
     assert not (run_dir / "checkpoint.pt").exists()
+
+
+def test_paper_sgd_takes_the_original_steps(tiny_model_path):
+    """paper-aflw.toml's [optim] through make_optimizer takes the steps of MatConvNet's
+    cnn_train_dag SGD with the original's settings (transcribed here: parDer = der / 32 +
+    5e-4 * paramDecay * w; v = 0.9 v - parDer; w += 1e-10 * paramLR * v; theta weights LR 4,
+    bias LR 8 and decay 0), on a batch-summed loss, for three steps."""
+    cfg = load_config(CONFIGS / "paper-aflw.toml")
+    cfg["model"]["path"], cfg["data"]["input_size"] = tiny_model_path, 32
+    cfg["localiser"].update(backbone="compact", weights="", init_std=0.1)
+    torch.manual_seed(0)
+    loc = build_localiser(cfg, load_model(cfg)).double().eval()
+    ref = copy.deepcopy(loc)
+    x = torch.rand(4, 3, 32, 32, dtype=torch.float64)
+    target = torch.randn(4, loc.head.out_features, dtype=torch.float64) * 5
+    loss_of = lambda net: ((net(x) - target) ** 2).sum()  # noqa: E731  summed over the batch
+    start = {k: v.detach().clone() for k, v in loc.named_parameters()}
+    opt = make_optimizer(cfg, loc)
+    mult = {"head.weight": (4.0, 1.0), "head.bias": (8.0, 0.0)}  # (learningRate, weightDecay)
+    velocity = {k: torch.zeros_like(v) for k, v in ref.named_parameters()}
+    for _ in range(3):
+        opt.zero_grad()
+        loss_of(loc).backward()
+        opt.step()
+        ref.zero_grad()
+        loss_of(ref).backward()
+        with torch.no_grad():
+            for k, w in ref.named_parameters():
+                lr_mult, decay = mult.get(k, (1.0, 1.0))
+                der = w.grad / 32 + 5e-4 * decay * w
+                velocity[k] = 0.9 * velocity[k] - der
+                w += 1e-10 * lr_mult * velocity[k]
+    for (k, w), (_, r) in zip(loc.named_parameters(), ref.named_parameters()):
+        moved, expected = w.detach() - start[k], r.detach() - start[k]
+        assert expected.abs().max() > 0, k
+        assert torch.allclose(moved, expected, rtol=1e-6, atol=1e-6 * float(expected.abs().max())), k
