@@ -1,4 +1,5 @@
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,7 +9,7 @@ from mmstn_runtime.io import load_image, read_pts, write_pts
 from mmstn_runtime.learning.localiser import KNOWN_INPUT_NORMALISATIONS as KNOWN
 from mmstn_runtime.learning.localiser import InputNormalisation, Localiser, theta_bias
 
-FACES = "../shared/data/faces"
+FACES = str(Path(__file__).resolve().parents[3] / "shared" / "data" / "faces")  # ../shared/data/faces
 
 
 class TestLocaliser:
