@@ -39,7 +39,7 @@ DEFAULT_CONFIG: Dict[str, dict] = {
               "max_steps": 0, "schedule": "cosine", "warmup_steps": 0, "grad_clip": 0.0},
     "log": {"every": 10, "checkpoint_every": 500, "val_every_epochs": 1, "val_max_images": 0,
             "val_at_start": True, "tensorboard": True, "progress": True},
-    "run": {"seed": 0, "deterministic": False, "threads": 0, "device": "auto"},
+    "run": {"seed": 0, "deterministic": False, "threads": 0, "device": "auto", "max_minutes": 0.0},
 }
 
 _CHOICES = {

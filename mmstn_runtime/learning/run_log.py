@@ -6,7 +6,7 @@ import os
 
 __all__ = ["METRIC_COLUMNS", "truncate_metrics", "append_metrics", "write_curves"]
 
-METRIC_COLUMNS = ["step", "epoch", "lr", "loss", "landmark", "prior", "siamese", "symmetry",
+METRIC_COLUMNS = ["step", "epoch", "wall_s", "lr", "loss", "landmark", "prior", "siamese", "symmetry",
                   "images_per_s", "skipped", "val_landmark_px", "val_nme", "val_yaw_deg",
                   "val_pitch_deg", "val_roll_deg", "val_alpha", "val_texture"]
 

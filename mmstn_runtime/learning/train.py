@@ -16,6 +16,7 @@ import logging
 import math
 import os
 import random
+import shutil
 import time
 from typing import Optional
 
@@ -31,7 +32,7 @@ from mmstn_runtime.learning.data import ResumableSampler, collate_with_flips
 from mmstn_runtime.learning.data.readers import DatasetError
 from mmstn_runtime.learning.distributed import all_reduce, dist_info, pick_device, sync_batchnorm
 from mmstn_runtime.learning.objective import step_losses
-from mmstn_runtime.atomic import write_text
+from mmstn_runtime.atomic import atomic_path, write_text
 from mmstn_runtime.learning.report import write_report
 from mmstn_runtime.learning.run_log import append_metrics, truncate_metrics, write_curves
 from mmstn_runtime.core.stn import MorphableSTN
@@ -50,7 +51,7 @@ def train_one_epoch(stn, localiser, optimizer, scheduler, loader, cfg, state, ho
     clip = cfg["optim"]["grad_clip"]
     delay = float(os.environ.get("MMSTN_TEST_STEP_DELAY", "0") or 0)  # test hook: slow steps
     for batch in loader:
-        if state["step"] >= state["max_steps"]:
+        if state["step"] >= state["max_steps"] or time.perf_counter() > state["deadline"]:
             return False
         t0 = time.perf_counter()
         state["skipped"] += batch["n_skipped"]
@@ -110,6 +111,7 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
         os.makedirs(out_dir, exist_ok=True)
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")
     metrics_path = os.path.join(out_dir, "metrics.csv")
+    best_path = os.path.join(out_dir, "best.pt")
     if rank == 0:
         write_text(os.path.join(out_dir, "config.json"), json.dumps(cfg, indent=1) + "\n")
 
@@ -143,7 +145,7 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
         horizon = min(horizon, max_steps)
     state = {"step": 0, "epoch": 0, "batch_in_epoch": 0, "world": world, "device": device,
              "max_steps": horizon, "sums": np.zeros(5), "n_sum": 0, "images": 0.0,
-             "seconds": 0.0, "skipped": 0, "last_val": {}}
+             "seconds": 0.0, "skipped": 0, "last_val": {}, "wall0": 0.0, "best_val": math.inf}
     if resume and not os.path.isfile(ckpt_path):
         raise ValueError(f"{ckpt_path}: --resume given but there is no checkpoint to continue from")
     resumed = resume
@@ -158,6 +160,8 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
         for k in ("step", "epoch", "batch_in_epoch", "skipped"):
             state[k] = ck[k]
         state["last_val"] = ck.get("last_val", {})
+        state["wall0"] = float(ck.get("wall_s", 0.0))
+        state["best_val"] = float(ck.get("best_val", math.inf))
         sched_horizon = ck["horizon"]
         state["max_steps"] = max(max_steps, ck["step"]) if max_steps else sched_horizon
         scheduler = make_scheduler(cfg, optimizer, sched_horizon)
@@ -215,7 +219,12 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
                             "seed": seed, "world_size": world},
                 "horizon": sched_horizon, "skipped": state["skipped"], "config": cfg,
                 "rng": rng, "last_val": state["last_val"], "world_size": world,
-                "n_params": model.n_params, "input_size": cfg["data"]["input_size"]})
+                "n_params": model.n_params, "input_size": cfg["data"]["input_size"],
+                "wall_s": state["wall0"] + time.perf_counter() - t_start,
+                "best_val": state["best_val"]})
+            if state.pop("new_best", False):  # the checkpoint with the best validation NME
+                with atomic_path(best_path) as tmp:
+                    shutil.copyfile(ckpt_path, tmp)
 
     def write_row(val_figures=None):
         if rank != 0:
@@ -223,6 +232,7 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
         n = max(state["n_sum"], 1)
         avg = state["sums"] / n
         row = {"step": state["step"], "epoch": state["epoch"],
+               "wall_s": state["wall0"] + time.perf_counter() - t_start,
                "lr": optimizer.param_groups[0]["lr"],
                "images_per_s": state["images"] / max(state["seconds"], 1e-9),
                "skipped": state["skipped"]}
@@ -245,6 +255,12 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
         if rank == 0 and val_loader is not None:
             figs = evaluate(stn, localiser, val_loader, device)["summary"]
             state["last_val"] = figs
+            score = figs.get("nme", math.nan)
+            if not math.isfinite(score):
+                score = figs.get("landmark_px", math.nan)
+            if math.isfinite(score) and score < state["best_val"] and state["step"] > 0:
+                state["best_val"] = score
+                state["new_best"] = True
         if distributed:
             dist.barrier()
         return figs
@@ -263,6 +279,10 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
             checkpoint()
 
     t_start = time.perf_counter()
+    # run.max_minutes: a wall-clock budget for this invocation (0 = none); the run then ends
+    # as at its last step (validation, checkpoint), with the schedule where it is
+    budget = cfg["run"]["max_minutes"]
+    state["deadline"] = t_start + 60.0 * budget if budget > 0 else math.inf
     if not resumed and cfg["log"]["val_at_start"] and val_loader is not None:
         write_row(validate())  # the untrained localiser, for reference
     while state["step"] < state["max_steps"]:

@@ -39,7 +39,8 @@ def test_short_real_run_writes_every_artefact(tmp_path, sfm_build):
     run = tmp_path / "run"
     res = main(cfg, str(data), run, max_steps=24)
     assert res["step"] == 24
-    for name in ("checkpoint.pt", "metrics.csv", "curves.png", "config.json", "report.html"):
+    for name in ("checkpoint.pt", "best.pt", "metrics.csv", "curves.png", "config.json",
+                 "report.html"):
         assert (run / name).is_file(), name
     events = [f for _, _, fs in os.walk(run / "tensorboard") for f in fs if "tfevents" in f]
     assert events and os.path.getsize(os.path.join(run / "tensorboard", events[0])) > 100
@@ -51,3 +52,5 @@ def test_short_real_run_writes_every_artefact(tmp_path, sfm_build):
     assert sum(lm[-6:]) / 6 < 0.7 * sum(lm[:6]) / 6, lm
     val = [r for r in rows if r["val_landmark_px"]]
     assert len(val) >= 3 and all(r["val_nme"] for r in val)
+    wall = [float(r["wall_s"]) for r in rows]
+    assert all(b >= a for a, b in zip(wall, wall[1:])) and wall[-1] > 0
