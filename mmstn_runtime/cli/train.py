@@ -38,10 +38,10 @@ def _load_checkpoint(checkpoint, model_path):
     import pickle
 
     from mmstn_runtime.core.model import ModelFormatError
-    from mmstn_runtime.learning.checkpoint import load_for_inference
+    from mmstn_runtime.learning.checkpoint import CheckpointError, load_for_inference
     try:
         return load_for_inference(checkpoint, model_path)
-    except ModelFormatError as e:
+    except (ModelFormatError, CheckpointError) as e:
         raise _fail(e) from None
     except (ValueError, OSError, KeyError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
         text = str(e).splitlines()[0] if str(e) else type(e).__name__
@@ -120,13 +120,18 @@ def synth_cmd(model_path, n, out_dir, seed, size, vis_size, render_size, max_yaw
               help="Run folder: checkpoint.pt, metrics.csv, curves.png.")
 @click.option("--max-steps", default=0, show_default=True, help="Stop after N steps (0 = config).")
 @click.option("--resume", is_flag=True, help="Continue from RUN_DIR/checkpoint.pt exactly.")
+@click.option("--overwrite", is_flag=True,
+              help="Start afresh in a non-empty run folder (removes its checkpoint, metrics, "
+                   "curves and TensorBoard log).")
 @click.option("--strict", is_flag=True, help="Fail on an unreadable image instead of skipping it.")
 @click.option("--progress/--no-progress", default=None, help="tqdm progress bar (default: config).")
-def train_cmd(config, data, val, out_dir, max_steps, resume, strict, progress):
+def train_cmd(config, data, val, out_dir, max_steps, resume, overwrite, strict, progress):
     """Train the localiser with the paper's losses (landmark, prior, Siamese, symmetry).
 
     Runs on one process, or on N with torchrun (gloo on CPU, NCCL on GPU):
     torchrun --nproc_per_node=2 -m mmstn_runtime.cli.train train CONFIG ...
+
+    A run folder that already holds files is refused unless --resume or --overwrite is given.
 
     Example: mmstn train configs/synthetic.toml --data data/synth --out runs/synthetic
     """
@@ -141,7 +146,7 @@ def train_cmd(config, data, val, out_dir, max_steps, resume, strict, progress):
         if strict:
             cfg["data"]["strict"] = True
         result = main(cfg, data, out_dir, max_steps=max_steps or None, resume=resume, val=val,
-                      progress=progress)
+                      progress=progress, overwrite=overwrite)
     except (ConfigError, DatasetError, ModelFormatError, ImportError, KeyError) as e:
         raise _fail(e) from None
     except ValueError as e:

@@ -13,7 +13,13 @@ import torch
 from mmstn_runtime.learning.builders import build_localiser, load_model
 from mmstn_runtime.core.stn import MorphableSTN
 
-__all__ = ["save_checkpoint", "rng_state", "set_rng_state", "load_for_inference"]
+__all__ = ["CheckpointError", "save_checkpoint", "read_checkpoint", "rng_state", "set_rng_state",
+           "load_for_inference", "load_localiser_state"]
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read (truncated, not a checkpoint, unsafe pickle, another
+    model); the one-line message names the file."""
 
 
 def save_checkpoint(path, obj) -> None:
@@ -43,16 +49,66 @@ def save_checkpoint(path, obj) -> None:
         pass
 
 
-def rng_state():
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
-            "python": random.getstate(),
+def read_checkpoint(path) -> dict:
+    """The checkpoint dict at ``path``, loaded with ``torch.load(weights_only=True)``: tensors,
+    numbers, strings, lists and dicts only, so a crafted pickle cannot run code.
+
+    Raises:
+        CheckpointError: missing, empty, truncated, not a torch file, refused by the safe
+            unpickler, or not a dict (one line naming the file).
+    """
+    import pickle
+    import zipfile
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise CheckpointError(f"{path}: no such checkpoint")
+    if os.path.getsize(path) == 0:
+        raise CheckpointError(f"{path}: the checkpoint is empty")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        # torch's message: a long preamble line, the reason, then a pointer to the docs
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+        lines = [ln.split("WeightsUnpickler error:", 1)[1].strip() if "WeightsUnpickler error:" in ln
+                 else ln for ln in lines if not ln.startswith(("Weights only load failed",
+                                                               "Check the documentation"))]
+        why = next((ln for ln in lines if ln), type(e).__name__)
+        if "global" in why.lower():  # the safe unpickler refused a class or function
+            raise CheckpointError(f"{path}: not a safe mmstn checkpoint (refused to unpickle: "
+                                  f"{why})") from None
+        raise CheckpointError(f"{path}: truncated or not a torch checkpoint ({why})") from None
+    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile) as e:
+        text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"{path}: truncated or not a torch checkpoint ({text})") from None
+    if not isinstance(ck, dict):
+        raise CheckpointError(f"{path}: not an mmstn checkpoint (holds a {type(ck).__name__})")
+    return ck
+
+
+def rng_state() -> dict:
+    """The torch, numpy, python (and CUDA) RNG states as tensors and plain lists/ints, so the
+    checkpoint loads with ``weights_only=True``."""
+    np_state = np.random.get_state(legacy=False)
+    py_version, py_internal, py_gauss = random.getstate()
+    return {"torch": torch.get_rng_state(),
+            "numpy": {"bit_generator": str(np_state["bit_generator"]),
+                      "key": torch.from_numpy(np.asarray(np_state["state"]["key"], np.int64)),
+                      "pos": int(np_state["state"]["pos"]), "has_gauss": int(np_state["has_gauss"]),
+                      "gauss": float(np_state["gauss"])},
+            "python": [int(py_version), [int(v) for v in py_internal], py_gauss],
             "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None}
 
 
-def set_rng_state(s):
+def set_rng_state(s: dict) -> None:
+    """Restore the states written by :func:`rng_state`."""
     torch.set_rng_state(s["torch"])
-    np.random.set_state(s["numpy"])
-    random.setstate(s["python"])
+    n = s["numpy"]
+    np.random.set_state({"bit_generator": n["bit_generator"],
+                         "state": {"key": np.asarray(n["key"], dtype=np.uint32), "pos": int(n["pos"])},
+                         "has_gauss": int(n["has_gauss"]), "gauss": float(n["gauss"])})
+    version, internal, gauss = s["python"]
+    random.setstate((int(version), tuple(int(v) for v in internal), gauss))
     if s.get("cuda") is not None and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(s["cuda"])
 
@@ -62,16 +118,35 @@ def load_for_inference(checkpoint, model_path=None, device=None):
 
     ``model_path`` overrides the config's ``model.path`` (the model file must be the one the
     localiser was trained with, at the same grid size)."""
-    ck = torch.load(os.fspath(checkpoint), map_location="cpu", weights_only=False)
-    if not isinstance(ck, dict) or "localiser" not in ck or "config" not in ck:
-        raise ValueError(f"{checkpoint}: not an mmstn training checkpoint")
+    ck = read_checkpoint(checkpoint)
+    if "localiser" not in ck or "config" not in ck:
+        raise CheckpointError(f"{checkpoint}: not an mmstn training checkpoint")
     cfg = copy.deepcopy(ck["config"])
     if model_path is not None:
         cfg["model"]["path"] = os.fspath(model_path)
     device = torch.device(device) if device is not None else torch.device("cpu")
     model = load_model(cfg, device)
     localiser = build_localiser(cfg, model)
-    localiser.load_state_dict(ck["localiser"])
+    load_localiser_state(localiser, ck["localiser"], checkpoint)
     localiser.to(device).eval()
     stn = MorphableSTN(model, localiser, cfg["model"]["landmark_set"], cfg["model"]["visibility"])
     return stn, localiser, cfg
+
+
+def load_localiser_state(localiser, state: dict, checkpoint) -> None:
+    """``localiser.load_state_dict(state)`` with a one-line CheckpointError naming the first
+    mismatching tensor (a checkpoint of another model size or architecture)."""
+    own = localiser.state_dict()
+    for key, value in state.items():
+        if key in own and hasattr(value, "shape") and tuple(value.shape) != tuple(own[key].shape):
+            raise CheckpointError(
+                f"{checkpoint}: {key} is {tuple(value.shape)} in the checkpoint but "
+                f"{tuple(own[key].shape)} here (a localiser of another model or input size)")
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    if missing or unexpected:
+        raise CheckpointError(
+            f"{checkpoint}: the localiser does not match ("
+            + (f"missing {missing[0]}" + (f" and {len(missing) - 1} more" if len(missing) > 1 else "")
+               if missing else f"unexpected {unexpected[0]}") + ")")
+    localiser.load_state_dict(state)

@@ -24,7 +24,8 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from mmstn_runtime.learning.builders import build_localiser, load_model, make_datasets, make_optimizer, make_scheduler
-from mmstn_runtime.learning.checkpoint import rng_state, save_checkpoint, set_rng_state
+from mmstn_runtime.learning.checkpoint import (CheckpointError, load_localiser_state, read_checkpoint,
+                                               rng_state, save_checkpoint, set_rng_state)
 from mmstn_runtime.learning.config import ConfigError
 from mmstn_runtime.learning.data import ResumableSampler, collate_with_flips
 from mmstn_runtime.learning.data.readers import DatasetError
@@ -79,11 +80,71 @@ def train_one_epoch(stn, localiser, optimizer, scheduler, loader, cfg, state, ho
 
 
 # ----------------------------------------------------------------------------- main
+RUN_OUTPUTS = ("checkpoint.pt", "metrics.csv", "curves.png", "tensorboard")
+
+
+def check_run_folder(out_dir, resume: bool, overwrite: bool) -> None:
+    """Refuse to train into a run folder that already holds files unless ``resume`` (continue
+    it) or ``overwrite`` (start afresh, removing its previous outputs) is given."""
+    if resume and overwrite:
+        raise ValueError(f"{out_dir}: give --resume or --overwrite, not both")
+    if resume or overwrite or not os.path.isdir(out_dir):
+        return
+    present = sorted(os.listdir(out_dir))
+    if present:
+        raise ValueError(f"{out_dir}: the run folder is not empty ({', '.join(present[:3])}"
+                         f"{', ...' if len(present) > 3 else ''}); give --resume to continue "
+                         f"it or --overwrite to start afresh")
+
+
+def _remove_previous_outputs(out_dir) -> None:
+    import shutil
+
+    for name in RUN_OUTPUTS:
+        path = os.path.join(out_dir, name)
+        if os.path.isdir(path) and not os.path.islink(path):
+            shutil.rmtree(path)
+        elif os.path.lexists(path):
+            os.remove(path)
+
+
+def _restore(ck: dict, ckpt_path: str, localiser, optimizer, cfg, state, max_steps, rank):
+    """Apply a resume checkpoint; returns ``(scheduler, horizon)``. CheckpointError (one line)
+    when a part is missing or does not fit."""
+    needed = ("localiser", "optimizer", "scheduler", "step", "epoch", "batch_in_epoch",
+              "skipped", "horizon", "rng")
+    absent = [k for k in needed if k not in ck]
+    if absent:
+        raise CheckpointError(f"{ckpt_path}: not a resumable mmstn checkpoint (no "
+                              f"{', '.join(absent)})")
+    load_localiser_state(localiser, ck["localiser"], ckpt_path)
+    try:
+        optimizer.load_state_dict(ck["optimizer"])
+    except (ValueError, KeyError, RuntimeError) as e:
+        raise CheckpointError(f"{ckpt_path}: the optimizer state does not fit "
+                              f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+    for k in ("step", "epoch", "batch_in_epoch", "skipped"):
+        state[k] = int(ck[k])
+    state["last_val"] = ck.get("last_val", {})
+    horizon = int(ck["horizon"])
+    state["max_steps"] = max(max_steps, state["step"]) if max_steps else horizon
+    scheduler = make_scheduler(cfg, optimizer, horizon)
+    scheduler.load_state_dict(ck["scheduler"])
+    rng = ck["rng"]
+    set_rng_state(rng[rank] if isinstance(rng, list) and rank < len(rng)
+                  else rng[0] if isinstance(rng, list) else rng)
+    return scheduler, horizon
+
+
 def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool = False,
-         val=None, progress: Optional[bool] = None) -> dict:
-    """Train; returns the last validation figures (rank 0) and the run summary."""
+         val=None, progress: Optional[bool] = None, overwrite: bool = False) -> dict:
+    """Train; returns the last validation figures (rank 0) and the run summary.
+
+    ``out_dir`` must be empty or absent unless ``resume`` (continue from its checkpoint) or
+    ``overwrite`` (remove its checkpoint, metrics, curves and TensorBoard log first)."""
     from mmstn_runtime.learning.evaluate import evaluate
 
+    check_run_folder(os.fspath(out_dir), resume, overwrite)
     rank, world, local_rank = dist_info()
     distributed = world > 1
     device = pick_device(cfg, local_rank)
@@ -144,30 +205,20 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
     resumed = resume
     sched_horizon = horizon
     if resumed:
-        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        ck = read_checkpoint(ckpt_path)
         if ck.get("world_size", 1) != world:
             log.warning("checkpoint was written with %s process(es), resuming with %d: the "
                         "data order after the resume point differs", ck.get("world_size"), world)
-        localiser.load_state_dict(ck["localiser"])
-        optimizer.load_state_dict(ck["optimizer"])
-        for k in ("step", "epoch", "batch_in_epoch", "skipped"):
-            state[k] = ck[k]
-        state["last_val"] = ck.get("last_val", {})
-        sched_horizon = ck["horizon"]
-        state["max_steps"] = max(max_steps, ck["step"]) if max_steps else sched_horizon
-        scheduler = make_scheduler(cfg, optimizer, sched_horizon)
-        scheduler.load_state_dict(ck["scheduler"])
-        rng = ck["rng"]
-        set_rng_state(rng[rank] if isinstance(rng, list) and rank < len(rng)
-                       else rng[0] if isinstance(rng, list) else rng)
+        scheduler, sched_horizon = _restore(ck, ckpt_path, localiser, optimizer, cfg, state,
+                                            max_steps, rank)
         if rank == 0:
             truncate_metrics(metrics_path, state["step"])
             log.info("resumed from %s at step %d (epoch %d, batch %d)", ckpt_path,
                      state["step"], state["epoch"], state["batch_in_epoch"])
     else:
         scheduler = make_scheduler(cfg, optimizer, horizon)
-        if rank == 0 and os.path.exists(metrics_path):
-            os.remove(metrics_path)
+        if rank == 0 and overwrite:
+            _remove_previous_outputs(out_dir)
 
     loader = DataLoader(train_ds, batch_size=local_B, sampler=sampler,
                         num_workers=cfg["data"]["num_workers"], drop_last=True,

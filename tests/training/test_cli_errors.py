@@ -16,7 +16,7 @@ def test_a_corrupt_checkpoint_is_a_one_line_error(command, tmp_path):
     result = CliRunner().invoke(main, [command, "--checkpoint", str(junk), str(data), *extra])
     assert result.exit_code == 1, result.output
     lines = [line for line in result.output.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith(f"Error: {junk}: not a readable mmstn checkpoint (UnpicklingError")
+    assert len(lines) == 1 and lines[0].startswith(f"Error: {junk}: truncated or not a torch checkpoint (")
     assert not (tmp_path / "out").exists()
 
 

@@ -47,7 +47,7 @@ def test_few_steps_reduce_loss(tmp_path, tiny_config, tiny_synth):
     assert last < 0.7 * first, (first, last)
     for name in ("checkpoint.pt", "metrics.csv", "curves.png"):
         assert (tmp_path / "run" / name).is_file()
-    ck = torch.load(tmp_path / "run" / "checkpoint.pt", map_location="cpu", weights_only=False)
+    ck = torch.load(tmp_path / "run" / "checkpoint.pt", map_location="cpu", weights_only=True)
     assert ck["step"] == 30 and ck["config"]["optim"]["batch_size"] == 4
     assert {"torch", "numpy", "python"} <= set(ck["rng"]) and "sampler" in ck
     rows = _rows(tmp_path / "run")
@@ -68,7 +68,7 @@ def test_checkpoint_atomic_on_failure(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         save_checkpoint(path, {"step": 2, "w": torch.zeros(3)})
     monkeypatch.undo()
-    ck = torch.load(path, weights_only=False)
+    ck = torch.load(path, weights_only=True)
     assert ck["step"] == 1 and torch.equal(ck["w"], torch.ones(3))
 
 
@@ -87,7 +87,7 @@ def test_checkpoint_never_half_written(tmp_path):
         time.sleep(delay)
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
-        ck = torch.load(tmp_path / "c.pt", weights_only=False)
+        ck = torch.load(tmp_path / "c.pt", weights_only=True)
         # the saver writes x + i with x from torch.manual_seed(0): the file is one complete save
         base = torch.randn(1_000_000, generator=torch.Generator().manual_seed(0))
         assert torch.equal(ck["x"], base + ck["i"])
@@ -108,7 +108,7 @@ def test_sigkill_resume_is_exact(tmp_path, tiny_config, tiny_synth):
     killed_at = None
     while time.time() - t0 < 120 and b.poll() is None:
         if ck_path.exists():
-            step = torch.load(ck_path, map_location="cpu", weights_only=False)["step"]
+            step = torch.load(ck_path, map_location="cpu", weights_only=True)["step"]
             if step >= 7:  # 3 steps per epoch, checkpoints every 3: kill between checkpoints
                 time.sleep(0.2)
                 os.kill(b.pid, signal.SIGKILL)
@@ -117,13 +117,13 @@ def test_sigkill_resume_is_exact(tmp_path, tiny_config, tiny_synth):
         time.sleep(0.02)
     b.wait()
     assert killed_at is not None and b.returncode == -signal.SIGKILL
-    assert torch.load(ck_path, map_location="cpu", weights_only=False)["step"] < int(steps)
+    assert torch.load(ck_path, map_location="cpu", weights_only=True)["step"] < int(steps)
     c = _cli("train", tiny_config, "--data", tiny_synth, "--out", str(tmp_path / "b"),
              "--max-steps", steps, "--resume")
     out_c = c.communicate(timeout=120)[0].decode()
     assert c.returncode == 0, out_c
-    ka = torch.load(tmp_path / "a" / "checkpoint.pt", map_location="cpu", weights_only=False)
-    kb = torch.load(ck_path, map_location="cpu", weights_only=False)
+    ka = torch.load(tmp_path / "a" / "checkpoint.pt", map_location="cpu", weights_only=True)
+    kb = torch.load(ck_path, map_location="cpu", weights_only=True)
     assert ka["step"] == kb["step"] == int(steps)
     for k, v in ka["localiser"].items():
         assert torch.equal(v, kb["localiser"][k]), k
@@ -163,5 +163,5 @@ def test_torchrun_two_processes_match_one(tmp_path, tiny_config, tiny_synth):
         assert abs(a - b) <= 1e-3 * abs(a), (l1, l2)
     assert l1[-1][1] != l1[0][1]
     print("max relative difference", max(abs(a - b) / abs(a) for (_, a), (_, b) in zip(l1, l2)))
-    ck = torch.load(tmp_path / "two" / "checkpoint.pt", map_location="cpu", weights_only=False)
+    ck = torch.load(tmp_path / "two" / "checkpoint.pt", map_location="cpu", weights_only=True)
     assert ck["world_size"] == 2 and len(ck["rng"]) == 2
