@@ -204,15 +204,18 @@ def export_matlab(model, out, landmarks_dir):
         click.echo(str(path))
 
 
-def _summary_lines(path, image, problems) -> list[str]:
+def _summary_lines(path, image, problems, checksum="ok") -> list[str]:
     q = image.quality
     lines = [
         f"{path}: {image.source} geometry image {image.height}x{image.width}, "
         f"{image.n_identity} identity + {image.n_expression} expression components",
-        f"  schema v{geometry_image.FORMAT_VERSION}: " + ("valid" if not problems else "; ".join(problems)),
+        f"  schema v{geometry_image.FORMAT_VERSION}: " + ("valid" if not problems else "; ".join(problems))
+        + (", checksum verified" if checksum == "ok" else f", {checksum} (written before checksums)"),
         "  landmark sets: " + ", ".join(f"{n} ({int(s.available.sum())}/{len(s.names)} available)" for n, s in image.landmarks.items()),
     ]
-    if q:
+    shown = ("flipped_triangles", "grid_coverage", "valid_fraction", "hole_fraction", "nan_values",
+             "mirror_error_mm", "cell_area_ratio")
+    if q and all(k in q for k in shown):  # quality is optional (and free-form in foreign files)
         m, a = q["mirror_error_mm"], q["cell_area_ratio"]
         lines += [
             f"  flipped triangles {q['flipped_triangles']}, grid coverage {100 * q['grid_coverage']:.2f} %, "
@@ -242,15 +245,16 @@ def inspect(model, as_json):
     if problems:
         raise click.ClickException(f"{model}: {problems[0]}")
     image = geometry_image.read_model(model)
+    checksum = geometry_image.file_checksum_state(model)
     if as_json:
         click.echo(json.dumps({
-            "path": str(model), "valid": True, "source": image.source, "height": image.height, "width": image.width,
+            "path": str(model), "valid": True, "checksum": checksum, "source": image.source, "height": image.height, "width": image.width,
             "n_identity": image.n_identity, "n_expression": image.n_expression, "basis_names": image.basis_names,
             "landmark_sets": {n: {"count": len(s.names), "available": int(s.available.sum())} for n, s in image.landmarks.items()},
             "quality": image.quality, "provenance": image.provenance,
         }, indent=2, sort_keys=True))
     else:
-        click.echo("\n".join(_summary_lines(model, image, problems)))
+        click.echo("\n".join(_summary_lines(model, image, problems, checksum)))
 
 
 @main.command()

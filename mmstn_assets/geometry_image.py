@@ -14,6 +14,7 @@ import numpy as np
 
 from .atomic import atomic_path
 from .errors import AssetError
+from .safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, unsafe_object
 
 FORMAT = "mmstn-geometry-image"
 FORMAT_VERSION = 1
@@ -91,6 +92,23 @@ def write_model(path, image: GeometryImage) -> None:
             source.create_dataset("uv", data=image.source_uv.astype(np.float32))
             if image.source_mirror is not None:
                 source.create_dataset("mirror", data=image.source_mirror.astype(np.int32))
+        with h5py.File(temporary, "r+") as f:  # after every dataset is written, whatever they are
+            f.attrs[CHECKSUM_ATTR] = datasets_sha256(f)
+
+
+def file_checksum_state(path) -> str:
+    """:func:`checksum_state` of the file at ``path`` (call :func:`validate_file` first)."""
+    with h5py.File(path, "r") as f:
+        return checksum_state(f)
+
+
+def checksum_state(f: h5py.File) -> str:
+    """``"ok"``, ``"no checksum"`` (a file written before checksums) or ``"mismatch"``."""
+    if CHECKSUM_ATTR not in f.attrs:
+        return "no checksum"
+    stored = f.attrs[CHECKSUM_ATTR]
+    stored = stored.decode() if isinstance(stored, bytes) else str(stored)
+    return "ok" if stored == datasets_sha256(f) else "mismatch"
 
 
 def _decode(values) -> list[str]:
@@ -161,12 +179,21 @@ def validate_file(path) -> list[str]:
     except OSError as err:
         return [f"not an HDF5 file ({str(err).splitlines()[0]})"]
     with f:
+        unsafe = unsafe_object(f)
+        if unsafe:
+            return [unsafe]
         missing = [a for a in REQUIRED_ATTRS if a not in f.attrs]
         if missing:
             return [f"missing root attributes {', '.join(missing)}"]
         if f.attrs["format"] != FORMAT:
             return [f"format is {f.attrs['format']!r}, expected {FORMAT!r}"]
-        version = int(f.attrs["format_version"])
+        numbers = {}
+        for key in ("format_version", "height", "width", "n_identity", "n_expression"):
+            try:
+                numbers[key] = int(np.asarray(f.attrs[key]).reshape(()))
+            except (TypeError, ValueError):
+                return [f"attribute {key} is {f.attrs[key]!r}, expected an integer"]
+        version = numbers["format_version"]
         if version != FORMAT_VERSION:
             return [f"format_version {version} is not supported (this reader knows {FORMAT_VERSION})"]
         if f.attrs["units"] != "mm":
@@ -175,16 +202,22 @@ def validate_file(path) -> list[str]:
         absent = [k for k in needed if k not in f]
         if absent:
             return [f"missing datasets {', '.join(absent)}"]
+        not_data = [k for k in needed if not isinstance(f[k], h5py.Dataset)]
+        if not_data:
+            return [f"{not_data[0]} is a group, expected a dataset"]
+        if checksum_state(f) == "mismatch":
+            return [f"the datasets do not match the stored {CHECKSUM_ATTR} (the file is corrupt "
+                    "or was changed after it was written)"]
         expected_dtypes = {"mean": np.float32, "basis": np.float32, "faces": np.int32, "valid": np.uint8}
         for key, dtype in expected_dtypes.items():
             if f[key].dtype != dtype:
                 return [f"{key} has dtype {f[key].dtype}, expected {np.dtype(dtype)}"]
-        h, w = int(f.attrs["height"]), int(f.attrs["width"])
+        h, w = numbers["height"], numbers["width"]
         if f["mean"].shape != (h, w, 3):
             return [f"mean is {f['mean'].shape}, attributes say ({h}, {w}, 3)"]
         landmarks = {}
         for name, group in (f["landmarks"].items() if "landmarks" in f else []):
-            if not all(k in group for k in ("names", "uv", "available")):
+            if not isinstance(group, h5py.Group) or not all(k in group for k in ("names", "uv", "available")):
                 return [f"landmarks/{name} needs names, uv and available"]
             landmarks[name] = LandmarkSet(_decode(group["names"][()]), group["uv"][()], group["available"][()].astype(bool))
         try:
@@ -194,6 +227,6 @@ def validate_file(path) -> list[str]:
         image = GeometryImage(
             mean=f["mean"][()], basis=f["basis"][()], basis_names=_decode(f["basis_names"][()]), faces=f["faces"][()],
             valid=f["valid"][()], landmarks=landmarks, source_vertices=f["source/vertices"][()],
-            source_faces=f["source/faces"][()], source_uv=f["source/uv"][()], n_identity=int(f.attrs["n_identity"]),
-            n_expression=int(f.attrs["n_expression"]), source=str(f.attrs["source"]), provenance=provenance)
+            source_faces=f["source/faces"][()], source_uv=f["source/uv"][()], n_identity=numbers["n_identity"],
+            n_expression=numbers["n_expression"], source=str(f.attrs["source"]), provenance=provenance)
     return validate_arrays(image)

@@ -16,6 +16,7 @@ import numpy as np
 
 from .atomic import atomic_path
 from .errors import AssetError
+from .safe_hdf5 import unsafe_object
 from .prepare import PreparedLandmarks, PreparedModel
 
 FORMAT = "mmstn-embedding"
@@ -51,6 +52,9 @@ def read_prepared(path) -> PreparedModel:
     except OSError:
         raise AssetError("not an HDF5 file", path) from None
     with f:
+        unsafe = unsafe_object(f)
+        if unsafe:
+            raise AssetError(unsafe, path)
         if f.attrs.get("format") != FORMAT:
             raise AssetError(f"not an embedding file (format {f.attrs.get('format')!r}, expected {FORMAT!r})", path)
         if int(f.attrs["format_version"]) != FORMAT_VERSION:

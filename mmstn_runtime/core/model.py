@@ -17,6 +17,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from mmstn_runtime.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, unsafe_object
+
 __all__ = ["ModelFormatError", "GeometryImageModel", "FORMAT_NAME", "FORMAT_MAJOR"]
 
 FORMAT_NAME = "mmstn-geometry-image"
@@ -130,6 +132,9 @@ class GeometryImageModel(nn.Module):
         except OSError:
             raise ModelFormatError(f"{path}: not an HDF5 file") from None
         with f:
+            unsafe = unsafe_object(f)
+            if unsafe:
+                raise ModelFormatError(f"{path}: {unsafe}")
             fmt = _attr_str(f.attrs["format"]) if "format" in f.attrs else None
             if fmt != FORMAT_NAME:
                 raise ModelFormatError(
@@ -150,9 +155,20 @@ class GeometryImageModel(nn.Module):
                         + (f" ending in {last}" if last is not None else ""))
                 return a
 
+            if CHECKSUM_ATTR in f.attrs and _attr_str(f.attrs[CHECKSUM_ATTR]) != datasets_sha256(f):
+                raise ModelFormatError(f"{path}: the datasets do not match the stored "
+                                       f"{CHECKSUM_ATTR} (the file is corrupt or was changed "
+                                       "after it was written)")
             mean = need("mean", 3, 3)
             basis = need("basis", 4, 3)
             faces = need("faces", 2, 3)
+            for key, values in (("mean", mean), ("basis", basis)):
+                if not np.issubdtype(values.dtype, np.number):
+                    raise ModelFormatError(f"{path}: dataset {key!r} has dtype {values.dtype}, "
+                                           "expected numbers")
+                bad = int(np.size(values) - np.count_nonzero(np.isfinite(values)))
+                if bad:
+                    raise ModelFormatError(f"{path}: dataset {key!r} has {bad} NaN/Inf value(s)")
             H, W = mean.shape[:2]
             if basis.shape[1:] != mean.shape:
                 raise ModelFormatError(f"{path}: basis has shape {basis.shape}, expected "

@@ -177,7 +177,16 @@ def read_synthetic(root, landmark_set: Optional[str] = None) -> List[Record]:
     path = os.path.join(root, "labels.h5")
     if not os.path.isfile(path):
         raise DatasetError(f"{root}: no labels.h5 (not a folder written by mmstn synth)")
-    with h5py.File(path, "r") as f:
+    from mmstn_runtime.safe_hdf5 import unsafe_object
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError:
+        raise DatasetError(f"{path}: not an HDF5 file") from None
+    with f:
+        unsafe = unsafe_object(f)
+        if unsafe:
+            raise DatasetError(f"{path}: {unsafe}")
         names = [n.decode() if isinstance(n, bytes) else str(n) for n in f["images"][()]]
         theta = f["theta"][()]
         pose = f["pose_deg"][()]

@@ -1,0 +1,197 @@
+"""A model file may only hold its own data, must be finite, and must match its checksum:
+both readers (mmstn_assets.geometry_image and mmstn_runtime.core.model) refuse the rest with
+a one-line error."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from mmstn_assets import geometry_image
+from mmstn_assets import safe_hdf5 as assets_safe
+from mmstn_assets.cli import main as assets_cli
+from mmstn_runtime import safe_hdf5 as runtime_safe
+from mmstn_runtime.cli.main import main as mmstn
+from mmstn_runtime.core.model import GeometryImageModel, ModelFormatError
+from tests.test_assets_model_file import small_image
+
+ROOT = Path(__file__).resolve().parents[1]
+SECRET = ["root:x:0:0:root:/root:/bin/bash", "daemon:x:1:1"]
+
+
+def _model(tmp_path) -> Path:
+    path = tmp_path / "m.h5"
+    geometry_image.write_model(path, small_image())
+    return path
+
+
+def _secret_file(tmp_path) -> Path:
+    """Another HDF5 file whose strings a crafted model would show as its basis names."""
+    path = tmp_path / "secret.h5"
+    with h5py.File(path, "w") as f:
+        f.create_dataset("names", data=np.array(SECRET, dtype=object), dtype=h5py.string_dtype())
+    return path
+
+
+def _point_basis_names_elsewhere(model, secret, how):
+    with h5py.File(model, "r+") as f:
+        del f["basis_names"]
+        if how == "external link":
+            f["basis_names"] = h5py.ExternalLink(str(secret), "names")
+        elif how == "soft link":
+            f["elsewhere"] = np.array(SECRET, dtype=object).astype(h5py.string_dtype())
+            f["basis_names"] = h5py.SoftLink("/elsewhere")
+        elif how == "virtual dataset":
+            layout = h5py.VirtualLayout(shape=(2,), dtype=h5py.string_dtype())
+            layout[:] = h5py.VirtualSource(str(secret), "names", shape=(2,))
+            f.create_virtual_dataset("basis_names", layout)
+        else:
+            raise AssertionError(how)
+
+
+def _one_error(result):
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert result.exit_code == 1 and len(lines) == 1 and lines[0].startswith("Error: "), result.output
+    return lines[0]
+
+
+@pytest.mark.parametrize("how", ["external link", "soft link", "virtual dataset"])
+def test_inspect_refuses_links_out_of_the_file(how, tmp_path):
+    model, secret = _model(tmp_path), _secret_file(tmp_path)
+    _point_basis_names_elsewhere(model, secret, how)
+    result = CliRunner().invoke(assets_cli, ["inspect", str(model), "--json"])
+    assert "root:x" not in result.output
+    line = _one_error(result)
+    assert line.startswith(f"Error: {model}: basis_names is a"), line
+    assert how.split()[0] in line
+    with pytest.raises(ModelFormatError, match="basis_names is a"):
+        GeometryImageModel.from_file(model)
+
+
+def test_external_storage_is_refused(tmp_path):
+    """A dataset whose raw data lives in another file (here: any local file) is not read."""
+    model = _model(tmp_path)
+    raw = tmp_path / "raw.bin"
+    raw.write_bytes(np.full(6 * 5 * 3, 7.0, np.float32).tobytes())
+    with h5py.File(model, "r+") as f:
+        del f["mean"]
+        f.create_dataset("mean", shape=(6, 5, 3), dtype=np.float32, external=[(str(raw), 0, h5py.h5f.UNLIMITED)])
+    line = _one_error(CliRunner().invoke(assets_cli, ["inspect", str(model)]))
+    assert line.startswith(f"Error: {model}: mean has external storage in"), line
+    with pytest.raises(ModelFormatError, match="mean has external storage"):
+        GeometryImageModel.from_file(model)
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no FIFOs on this platform")
+def test_external_storage_on_a_fifo_does_not_hang(tmp_path):
+    model = _model(tmp_path)
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    with h5py.File(model, "r+") as f:
+        del f["mean"]
+        f.create_dataset("mean", shape=(6, 5, 3), dtype=np.float32, external=[(str(fifo), 0, h5py.h5f.UNLIMITED)])
+    code = ("import sys; from mmstn_runtime.core.model import GeometryImageModel, ModelFormatError\n"
+            "try:\n    GeometryImageModel.from_file(sys.argv[1])\n"
+            "except ModelFormatError as e:\n    print(e)\n")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    for args in ([sys.executable, "-m", "mmstn_assets.cli", "inspect", str(model)],
+                 [sys.executable, "-c", code, str(model)]):
+        try:
+            done = subprocess.run(args, capture_output=True, text=True, timeout=60, env=env, cwd=tmp_path)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"{args[1:3]} hung on a FIFO")
+        assert "mean has external storage" in done.stdout + done.stderr, done.stdout + done.stderr
+
+
+def test_a_nan_in_mean_is_refused_by_the_runtime(tmp_path):
+    """(Written with h5py, no checksum, as an old or foreign file would be.)"""
+    from tests.runtime.fixture_model import write_fixture_model
+
+    path = write_fixture_model(tmp_path / "nan.h5", 8, 8, 2)
+    with h5py.File(path, "r+") as f:
+        f["mean"][3, 4, 1] = np.nan
+    with pytest.raises(ModelFormatError, match=r"'mean' has 1 NaN/Inf value"):
+        GeometryImageModel.from_file(path)
+    result = CliRunner().invoke(mmstn, ["synth", str(path), "-n", "1", "-o", str(tmp_path / "s"),
+                                        "--size", "24", "--no-progress"])
+    assert _one_error(result).startswith(f"Error: {path}: dataset 'mean' has 1 NaN/Inf")
+    assert not (tmp_path / "s").exists()
+
+
+def test_an_all_nan_basis_is_refused_by_fit(tmp_path):
+    from tests.runtime.fixture_model import write_fixture_model
+
+    path = write_fixture_model(tmp_path / "nan.h5", 8, 8, 2)
+    with h5py.File(path, "r+") as f:
+        f["basis"][...] = np.nan
+    image = tmp_path / "face.png"
+    from PIL import Image
+    Image.new("RGB", (64, 64)).save(image)
+    pts = tmp_path / "face.pts"
+    pts.write_text("version: 1\nn_points: 68\n{\n" + "".join(f"{10 + i % 9 * 5} {10 + i // 9 * 5}\n" for i in range(68)) + "}\n")
+    result = CliRunner().invoke(mmstn, ["fit", str(path), "--image", str(image), "--landmarks", str(pts),
+                                        "--out", str(tmp_path / "out")])
+    assert _one_error(result).startswith(f"Error: {path}: dataset 'basis' has 384 NaN/Inf"), result.output
+    assert not (tmp_path / "out").exists()
+
+
+def test_flipped_bits_are_caught_by_the_checksum(tmp_path):
+    """A finite but corrupted value (1e27 mm) is caught by inspect and by from_file."""
+    model = _model(tmp_path)
+    with h5py.File(model, "r+") as f:
+        f["basis"][1, 2, 3, 0] = 1e27
+    line = _one_error(CliRunner().invoke(assets_cli, ["inspect", str(model)]))
+    assert line == (f"Error: {model}: the datasets do not match the stored datasets_sha256 "
+                    "(the file is corrupt or was changed after it was written)")
+    with pytest.raises(ModelFormatError, match="do not match the stored datasets_sha256"):
+        GeometryImageModel.from_file(model)
+
+
+def test_the_checksum_covers_a_dataset_added_later(tmp_path):
+    """Any dataset counts, also one this code does not know (e.g. a future contour set)."""
+    model = _model(tmp_path)
+    with h5py.File(model, "r+") as f:
+        f["contours/right"] = np.arange(4, dtype=np.int32)
+    assert geometry_image.validate_file(model)[0].startswith("the datasets do not match")
+    with pytest.raises(ModelFormatError, match="do not match"):
+        GeometryImageModel.from_file(model)
+
+
+def test_a_fresh_file_verifies_and_both_packages_agree(tmp_path):
+    model = _model(tmp_path)
+    result = CliRunner().invoke(assets_cli, ["inspect", str(model)])
+    assert result.exit_code == 0 and "valid, checksum verified" in result.output, result.output
+    with h5py.File(model) as f:
+        stored = f.attrs["datasets_sha256"]
+        assert assets_safe.datasets_sha256(f) == runtime_safe.datasets_sha256(f) == stored
+    GeometryImageModel.from_file(model)
+
+
+def test_a_file_without_checksum_still_loads(tmp_path):
+    model = _model(tmp_path)
+    with h5py.File(model, "r+") as f:
+        del f.attrs["datasets_sha256"]
+        f["basis"][0, 0, 0, 0] = 5.0  # undetectable without a checksum, and accepted
+    result = CliRunner().invoke(assets_cli, ["inspect", str(model)])
+    assert result.exit_code == 0 and "no checksum" in result.output, result.output
+    result = CliRunner().invoke(assets_cli, ["inspect", str(model), "--json"])
+    assert '"checksum": "no checksum"' in result.output
+    GeometryImageModel.from_file(model)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda f: f.attrs.__setitem__("format_version", "one"), "attribute format_version is 'one', expected an integer"),
+    (lambda f: f.attrs.__setitem__("height", "six"), "attribute height is 'six', expected an integer"),
+    (lambda f: (f.__delitem__("mean"), f.create_group("mean")), "mean is a group, expected a dataset"),
+])
+def test_inspect_on_malformed_attributes_is_one_line(edit, message, tmp_path):
+    model = _model(tmp_path)
+    with h5py.File(model, "r+") as f:
+        edit(f)
+    assert _one_error(CliRunner().invoke(assets_cli, ["inspect", str(model)])) == f"Error: {model}: {message}"
