@@ -22,7 +22,7 @@ def _parser() -> argparse.ArgumentParser:
     show.add_argument("name")
     f = sub.add_parser("fetch", help="find (mirror, cache) or download a recipe's files")
     f.add_argument("name", nargs="+", help="recipe name(s), see `list`")
-    f.add_argument("--dest", help="also hard-link/copy the verified files into this directory")
+    f.add_argument("--dest", help="also copy the verified files into this directory")
     f.add_argument("--mirror", help="data mirror root (default $MMSTN_DATA_MIRROR or "
                                     "../shared/data); '' for none")
     f.add_argument("--cache", help="cache root (default $MMSTN_CACHE or ~/.cache/mmstn)")

@@ -161,6 +161,15 @@ def load_recipe(name: str) -> Recipe:
     return recipe_from_dict(data, source=f"{name}.toml")
 
 
+def _plain_name(value, where: str) -> str:
+    """``value`` as one path component: no separator, not '.', '..' or empty (a name with a
+    path in it would write outside the cache)."""
+    text = str(value)
+    if not text or "/" in text or "\\" in text or text in (".", "..") or "\0" in text:
+        raise RecipeError(f"{where}: {text!r} must be a plain name, without a path")
+    return text
+
+
 def recipe_from_dict(data: Mapping, *, source: str = "<dict>") -> Recipe:
     """Build and validate a Recipe from the TOML schema (see docs/data.md)."""
 
@@ -169,7 +178,7 @@ def recipe_from_dict(data: Mapping, *, source: str = "<dict>") -> Recipe:
             raise RecipeError(f"{source}: {where} has no {key!r}")
         return mapping[key]
 
-    name = need(data, "name", "the recipe")
+    name = _plain_name(need(data, "name", "the recipe"), f"{source}: the recipe name")
     licence = _one_line(need(data, "licence", "the recipe"))
     base_url = data.get("base_url")
     if base_url and not base_url.endswith("/"):
@@ -181,8 +190,9 @@ def recipe_from_dict(data: Mapping, *, source: str = "<dict>") -> Recipe:
         url = need(a, "url", f"archive {aid!r}")
         sha = need(a, "sha256", f"archive {aid!r}").lower()
         _check_sha(sha, f"{source}: archive {aid!r}")
-        archives[aid] = Archive(id=aid, url=url, sha256=sha,
-                                filename=a.get("filename") or url.rsplit("/", 1)[-1])
+        filename = _plain_name(a.get("filename") or url.rsplit("/", 1)[-1],
+                               f"{source}: archive {aid!r} filename")
+        archives[aid] = Archive(id=aid, url=url, sha256=sha, filename=filename)
 
     files = []
     seen = set()
@@ -240,7 +250,7 @@ def recipe_from_dict(data: Mapping, *, source: str = "<dict>") -> Recipe:
         raise RecipeError(f"{source}: recipe {name!r} lists no files")
     return Recipe(
         name=name, licence=licence, files=tuple(files),
-        mirror_subdir=data.get("mirror_subdir") or name,
+        mirror_subdir=_plain_name(data.get("mirror_subdir") or name, f"{source}: mirror_subdir"),
         title=_one_line(data.get("title", "")), provides=_one_line(data.get("provides", "")),
         licence_url=data.get("licence_url"), homepage=data.get("homepage"),
         base_url=base_url, archives=archives)
@@ -330,6 +340,7 @@ def _download(url: str, dest: Path, sha256: str, label: str, progress: bool) -> 
     On any failure no file (neither ``dest`` nor the temp file) is left behind.
     """
     dest.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_parts(dest)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".part", dir=dest.parent)
     tmp = Path(tmp_name)
     try:
@@ -367,6 +378,27 @@ def _download(url: str, dest: Path, sha256: str, label: str, progress: bool) -> 
         if fd != -1:
             os.close(fd)
         tmp.unlink(missing_ok=True)
+
+
+STALE_PART_S = 10 * DOWNLOAD_TIMEOUT_S  # a live download writes at least every 60 s
+
+
+def remove_stale_parts(dest: Path, older_than_s: float = None) -> list[Path]:
+    """Delete the ``.<dest name>.*.part`` temporaries a killed download of ``dest`` left next
+    to it, when untouched for ``older_than_s`` (default 10 minutes: a running download writes
+    to its own at least every 60 s, so it is never taken). Returns what was removed."""
+    import time
+
+    limit = STALE_PART_S if older_than_s is None else older_than_s
+    removed = []
+    for part in dest.parent.glob(f".{dest.name}.*.part"):
+        try:
+            if part.is_file() and not part.is_symlink() and time.time() - part.stat().st_mtime > limit:
+                part.unlink()
+                removed.append(part)
+        except OSError:
+            pass
+    return removed
 
 
 def _install_verified(tmp: Path, dest: Path, got: str, expected: str, label: str, origin: str) -> None:
@@ -494,10 +526,16 @@ def resolve(recipe: Recipe, f: RecipeFile, *, mirror=None, cache=None,
 
 
 def _install(src: Path, dst: Path, f: RecipeFile) -> None:
-    """Put a verified file at ``dst``: hard link if possible, else copy (temp + os.replace)."""
+    """Put a verified file at ``dst`` as an independent copy (temp + os.replace): never a hard
+    link, so editing the destination in place cannot change the cache or the mirror. A
+    destination that already holds the verified content is left as it is."""
     if dst.exists() or dst.is_symlink():
         try:
-            if dst.resolve() == src.resolve() or os.path.samefile(src, dst):
+            if dst.resolve() == src.resolve():
+                return
+            if (f.kind != "directory" and dst.is_file() and not dst.is_symlink()
+                    and not os.path.samefile(src, dst) and f.sha256
+                    and _sha256_cached(dst) == f.sha256):
                 return
         except OSError:
             pass
@@ -514,12 +552,8 @@ def _install(src: Path, dst: Path, f: RecipeFile) -> None:
     os.close(fd)
     tmp = Path(tmp_name)
     try:
-        tmp.unlink()
-        try:
-            os.link(src, tmp)
-        except OSError:  # other filesystem, or protected_hardlinks on a file we do not own
-            shutil.copyfile(src, tmp)
-            _make_readable(tmp)
+        shutil.copyfile(src, tmp)
+        _make_readable(tmp)
         os.replace(tmp, dst)
     except OSError as err:
         raise RecipeError(f"{f.name}: cannot write {dst}: {err}") from None
@@ -533,8 +567,9 @@ def fetch(name: str | Recipe, dest: str | os.PathLike | None = None, *, mirror=N
     """Obtain every file of a recipe, verified; returns ``{filename: path}``.
 
     ``name``: a recipe name (see ``list_recipes()``) or a ``Recipe``.
-    ``dest``: if given, the verified files are hard-linked (or copied) into this directory and
-    the returned paths point there (directories are symlinked).
+    ``dest``: if given, the verified files are copied into this directory (never hard-linked:
+    an edit there cannot reach the cache or mirror) and the returned paths point there
+    (manual directories are symlinked).
     ``mirror``: a mirror root (its ``<mirror_subdir>`` is searched), ``False`` for none, ``None``
     for the default (``$MMSTN_DATA_MIRROR``, else ``<repo>/../shared/data`` if present).
     ``cache``: cache root (default ``$MMSTN_CACHE`` or ``~/.cache/mmstn``).

@@ -385,3 +385,81 @@ def test_python_dash_m_entry_point(tmp_path):
                          env=env, capture_output=True, text=True)
     assert res.returncode == 1
     assert res.stderr.startswith("error: 01_MorphableModel.mat: not found in cache")
+
+
+# --- names that would leave the cache, --dest copies, stale temporaries ----------------------
+
+
+@pytest.mark.parametrize("field, value", [
+    ("name", "../outside"), ("name", "a/b"), ("name", ".."), ("mirror_subdir", "../../etc"),
+    ("archive filename", "../../escape.tar"), ("archive filename", "sub\\escape.tar")])
+def test_a_name_with_a_path_is_refused(field, value, tmp_path):
+    data = {"name": "unit", "licence": "test", "files": [
+        {"name": "m.txt", "sha256": "0" * 64, "archive": "a", "member": "m.txt"}],
+        "archives": {"a": {"url": "https://example.invalid/a.tar", "sha256": "1" * 64}}}
+    if field == "archive filename":
+        data["archives"]["a"]["filename"] = value
+    else:
+        data[field] = value
+    with pytest.raises(RecipeError, match="must be a plain name, without a path"):
+        recipe_from_dict(data)
+
+
+def test_an_archive_filename_cannot_write_outside_the_cache(tmp_path):
+    """(What the refusal prevents: the archive would land in ``<cache>/..``.)"""
+    member = b"payload\n"
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as tf:
+        info = tarfile.TarInfo("m.txt")
+        info.size = len(member)
+        tf.addfile(info, io.BytesIO(member))
+    www = tmp_path / "www"
+    www.mkdir()
+    (www / "a.tar").write_bytes(buf.getvalue())
+    cache = tmp_path / "deep" / "cache"
+    with serve(www) as url:
+        with pytest.raises(RecipeError):
+            recipe = recipe_from_dict({
+                "name": "unit", "licence": "test", "files": [
+                    {"name": "m.txt", "sha256": hashlib.sha256(member).hexdigest(),
+                     "archive": "a", "member": "m.txt"}],
+                "archives": {"a": {"url": url + "a.tar", "filename": "../../../escaped.tar",
+                                   "sha256": hashlib.sha256(buf.getvalue()).hexdigest()}}})
+            fetch(recipe, mirror=False, cache=cache, progress=False)
+    assert not list(tmp_path.rglob("escaped.tar"))
+
+
+def test_dest_is_a_copy_not_a_link_into_the_cache(tmp_path):
+    """Editing a --dest file in place leaves the mirror and the cache as they were."""
+    mirror = tmp_path / "mirror"
+    payload = b"original bytes\n"
+    (mirror / "unit").mkdir(parents=True)
+    (mirror / "unit" / "beta.txt").write_bytes(payload)
+    recipe = recipe_from_dict({"name": "unit", "licence": "test", "files": [
+        {"name": "beta.txt", "sha256": hashlib.sha256(payload).hexdigest(),
+         "url": "https://example.invalid/beta.txt"}]})
+    out = fetch(recipe, tmp_path / "dest", mirror=mirror, cache=tmp_path / "cache", progress=False)
+    target = out["beta.txt"]
+    assert target.read_bytes() == payload
+    assert not os.path.samefile(target, mirror / "unit" / "beta.txt")
+    with open(target, "r+b") as fh:  # an in-place edit, as an editor or a script would do
+        fh.write(b"EDITED")
+    assert (mirror / "unit" / "beta.txt").read_bytes() == payload
+    # the next fetch restores the destination from the verified source
+    out = fetch(recipe, tmp_path / "dest", mirror=mirror, cache=tmp_path / "cache", progress=False)
+    assert out["beta.txt"].read_bytes() == payload
+
+
+def test_a_stale_part_file_of_a_killed_download_is_removed(tmp_path):
+    served = _publish(tmp_path / "www")
+    cache = tmp_path / "cache"
+    (cache / "unit").mkdir(parents=True)
+    stale = cache / "unit" / ".alpha.bin.k1ll3d.part"
+    stale.write_bytes(b"half a download")
+    os.utime(stale, (1_000_000, 1_000_000))  # untouched for decades
+    fresh = cache / "unit" / ".alpha.bin.runn1ng.part"  # another process still downloading
+    fresh.write_bytes(b"in progress")
+    with serve(served) as url:
+        fetch(_recipe(url), mirror=False, cache=cache, progress=False, files=["alpha.bin"])
+    assert not stale.exists() and fresh.exists()
+    assert (cache / "unit" / "alpha.bin").read_bytes() == PAYLOAD["alpha.bin"]
