@@ -86,11 +86,17 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
             photos.append(load_image(img_path))
         except ValueError as e:
             raise click.ClickException(str(e)) from None
+        _check_inside(pts_path, p, available.numpy(), photos[-1].shape[-2:])
         pts.append(p)
     lms = torch.tensor(np.stack(pts), dtype=torch.float64)
     try:
         result = fit_landmarks(model, lms, landmark_set=landmark_set)
     except ValueError as e:
+        if str(e).startswith("batch item "):  # name the file instead of the batch position
+            index, _, rest = str(e)[len("batch item "):].partition(" ")
+            if index.rstrip(":").isdigit():
+                raise click.ClickException(f"{landmark_files[int(index.rstrip(':'))]}: "
+                                           f"{rest.lstrip(': ')}") from None
         raise click.ClickException(f"fit: {e}") from None
     try:
         _write_fits(out_dir, stems, images, landmark_files, model_path, model, landmark_set,
@@ -99,6 +105,21 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
         raise click.ClickException(f"{e.filename or out_dir}: {e.strerror or e}") from None
     click.echo(f"fitted {len(stems)} image(s) to {out_dir}: mean landmark error "
                + ", ".join(f"{s} {float(e):.2f} px" for s, e in zip(stems, result.mean_error)))
+
+
+def _check_inside(pts_path, points, available, image_hw) -> None:
+    """One-line error when a landmark the model uses lies farther than one image size outside
+    the image (a .pts of another image, or of another resolution)."""
+    H, W = int(image_hw[0]), int(image_hw[1])
+    reach = float(max(H, W))
+    x, y = points[:, 0], points[:, 1]
+    far = available.astype(bool) & ((x < -reach) | (x > W - 1 + reach) | (y < -reach)
+                                    | (y > H - 1 + reach))
+    if far.any():
+        k = int(np.nonzero(far)[0][0])
+        raise click.ClickException(
+            f"{pts_path}: point {k + 1} at ({x[k]:.1f}, {y[k]:.1f}) px is far outside the "
+            f"{W}x{H} image ({int(far.sum())} such point(s)); is it the .pts of this image?")
 
 
 def _write_fits(out_dir, stems, images, landmark_files, model_path, model, landmark_set,

@@ -17,3 +17,7 @@ ZBUFFER_BARY_SLACK = 1e-6
 
 #: minimum number of usable landmarks for fit_landmarks
 MIN_LANDMARKS = 4
+
+#: smallest RMS extent (px) of the usable landmarks along their minor axis for fit_landmarks
+#: (below it they are all at one point or on one line: no scale or pose fits them)
+MIN_SPREAD_PX = 0.5

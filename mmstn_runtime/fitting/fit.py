@@ -19,7 +19,7 @@ import torch
 from mmstn_runtime.core.geometry import axis_angle_to_matrix, landmark_weights, matrix_to_axis_angle
 from mmstn_runtime._threads import intra_op_threads
 from mmstn_runtime.core.losses import PAPER_WEIGHTS
-from mmstn_runtime.core.tolerances import MIN_LANDMARKS
+from mmstn_runtime.core.tolerances import MIN_LANDMARKS, MIN_SPREAD_PX
 
 __all__ = ["FitResult", "fit_landmarks", "procrustes_pose", "project_landmarks", "model_landmarks"]
 
@@ -112,7 +112,27 @@ def _check_inputs(model, landmarks, confidence, landmark_set):
         b = int(torch.nonzero(n < MIN_LANDMARKS)[0])
         raise ValueError(f"batch item {b} has {int(n[b])} usable landmarks (confidence > 0 and "
                          f"available in the model), need at least {MIN_LANDMARKS}")
+    _check_spread(landmarks, usable)
     return uv, confidence, usable
+
+
+def _check_spread(landmarks, usable) -> None:
+    """ValueError when an item's usable landmarks span less than MIN_SPREAD_PX along either
+    principal axis (all at one point, or on one line): no pose or scale fits them (the fit
+    would end at log s -> -inf with a 0 px error)."""
+    m = usable.to(torch.float64)[..., None]
+    y = torch.where(usable[..., None], landmarks.detach().to(torch.float64), torch.zeros(()))
+    centre = (y * m).sum(1, keepdim=True) / m.sum(1, keepdim=True)
+    d = (y - centre) * m
+    cov = d.transpose(1, 2) @ d / m.sum(1)[..., None]  # (B, 2, 2)
+    spread = torch.linalg.eigvalsh(cov).clamp_min(0).sqrt()  # (B, 2) ascending, px
+    bad = spread[:, 0] < MIN_SPREAD_PX
+    if bool(bad.any()):
+        b = int(torch.nonzero(bad)[0])
+        lo, hi = spread[b].tolist()
+        what = "all at one point" if hi < MIN_SPREAD_PX else "on one line"
+        raise ValueError(f"batch item {b}: the landmarks are degenerate ({what}: spread "
+                         f"{hi:.3g} x {lo:.3g} px, need at least {MIN_SPREAD_PX} px across)")
 
 
 def model_landmarks(model, landmark_set: str, dtype=torch.float64, device="cpu"):
