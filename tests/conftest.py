@@ -11,14 +11,42 @@ SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SFM_DIR = SHARED_DATA / "sfm"
 FACES_DIR = SHARED_DATA / "faces"
 
+#: the recipes whose mirrored files the tests read (every real-data skip is on one of them)
+TEST_DATA_RECIPES = ("sfm", "faces", "3dmmasstn", "eos-bfm")
+
+
+def required_data_files() -> list[Path]:
+    """Every required file of TEST_DATA_RECIPES, at its place in ../shared/data."""
+    from data_recipes import load_recipe
+
+    paths = []
+    for name in TEST_DATA_RECIPES:
+        recipe = load_recipe(name)
+        paths += [SHARED_DATA / recipe.mirror_subdir / f.name for f in recipe.files if not f.optional]
+    return paths
+
+
 def pytest_sessionstart(session):
-    """With MMSTN_REQUIRE_DATA=1 (set by .ci/run) missing shared data fails the run instead of skipping tests."""
+    """With MMSTN_REQUIRE_DATA=1 (set by .ci/run) missing shared data fails the run instead of
+    skipping tests: every required file of the recipes the tests read is checked."""
     import os
 
     if os.environ.get("MMSTN_REQUIRE_DATA") == "1":
-        missing = [str(p) for p in (SFM_DIR / "sfm_shape_3448.bin", FACES_DIR / "image_0010.pts", SHARED_DATA / "bfm" / "BFM_UV.mat") if not p.is_file()]
+        missing = [str(p) for p in required_data_files() if not p.exists()]
         if missing:
             raise pytest.UsageError(f"MMSTN_REQUIRE_DATA=1 but shared data is missing: {', '.join(missing)}")
+
+
+def skip_without(*paths) -> None:
+    """In a test or fixture: skip when one of ``paths`` is missing (fail under
+    MMSTN_REQUIRE_DATA=1, which pytest_sessionstart normally reports first)."""
+    import os
+
+    missing = [str(p) for p in paths if not Path(p).exists()]
+    if missing:
+        if os.environ.get("MMSTN_REQUIRE_DATA") == "1":
+            pytest.fail(f"MMSTN_REQUIRE_DATA=1 but {', '.join(missing)} is missing")
+        pytest.skip(f"{', '.join(missing)} is not present")
 
 
 needs_sfm = pytest.mark.skipif(not (SFM_DIR / "sfm_shape_3448.bin").is_file(), reason="../shared/data/sfm is not present")

@@ -26,3 +26,19 @@ def test_runtime_does_not_import_assets():
         "    importlib.import_module(m.name)")
     assert "mmstn_runtime.core.stn" in loaded
     assert not any(name.startswith("mmstn_assets") for name in loaded)
+
+
+def test_require_data_covers_every_file_a_test_skips_on():
+    """MMSTN_REQUIRE_DATA=1 checks every required file of the recipes the tests read; the
+    files the skip conditions name are among them."""
+    from pathlib import Path
+
+    from tests.bfm_fixtures import BFM_DIR
+    from tests.conftest import FACES_DIR, SFM_DIR, required_data_files
+    from tests.runtime.test_fit import FACES, PHOTOS
+
+    required = set(required_data_files())
+    skipped_on = {SFM_DIR / "sfm_shape_3448.bin", BFM_DIR / "BFM_UV.mat", BFM_DIR / "Landmarks68_BFM.anl",
+                  BFM_DIR / "map_tddfa_to_basel.mat", FACES_DIR / "image_0010.pts"}
+    skipped_on |= {Path(FACES) / f"{p}.pts" for p in PHOTOS}
+    assert skipped_on <= required, sorted(map(str, skipped_on - required))

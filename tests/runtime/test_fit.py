@@ -103,6 +103,9 @@ def _rodrigues(r):
 
 @pytest.fixture(scope="module")
 def fitted(sfm_model):
+    from tests.conftest import skip_without
+
+    skip_without(*(f"{FACES}/{p}.pts" for p in PHOTOS))
     lm = torch.tensor(np.stack([read_pts(f"{FACES}/{p}.pts") for p in PHOTOS]))
     return lm, fit_landmarks(sfm_model, lm)
 
@@ -111,7 +114,7 @@ class TestRealPhotos:
     """The real SFM geometry image (224 x 224, 5 + 5 components) on the four photos."""
 
     def test_optimal(self, sfm_model, fitted):
-        """fit_landmarks' objective is within 5 % of the best that scipy's least_squares
+        """fit_landmarks' objective is within 2e-6 (relative) of the best that scipy's least_squares
         finds from 21 starts (Procrustes, its mirror and 19 random starts around it)."""
         from scipy.optimize import least_squares
 
@@ -150,8 +153,9 @@ class TestRealPhotos:
             best = min(2 * least_squares(residuals, th0, method="lm", xtol=1e-12, ftol=1e-12).cost
                        for th0 in starts)
             ours = float(res.cost[i])
-            print(f"{name}: fit_landmarks {ours:.4f}, least_squares best of 21 {best:.4f}")
-            assert ours <= 1.05 * best, (name, ours, best)
+            print(f"{name}: fit_landmarks {ours:.4f}, least_squares best of 21 {best:.4f}, "
+                  f"relative excess {(ours - best) / best:.2e}")
+            assert ours <= (1 + 2e-6) * best, (name, ours, best)  # measured: at most 3.3e-7 (takeo)
             assert abs(float((residuals(res.theta[i].numpy()) ** 2).sum()) - ours) < 1e-6 * ours
 
     def test_image_0010_error_beats_eos(self, fitted):
@@ -179,3 +183,4 @@ class TestRealPhotos:
         assert int(res.usable[0].sum()) == 50 and len(common) == 50
         assert 5.5 < eos_error < 6.6  # the shared README's figure for eos-py is 6.1 px
         assert ours < eos_error
+        assert abs(ours - 5.654) < 0.005, ours  # measured 5.654 px: a worse fit is a regression

@@ -19,7 +19,9 @@ from .conftest import write_image
 
 
 def _aflw_db(path, with_pose=True):
-    """A database in exactly the AFLW schema: 2 faces, face 2 misses points 13 and 17."""
+    """A database in exactly the AFLW schema: 2 faces, face 2 misses points 2 and 13 (not
+    each other's mirror: the flip moves them to 5 and 17, so a flip that forgets to permute
+    the confidences is seen)."""
     con = sqlite3.connect(path)
     con.executescript("""
         CREATE TABLE Faces (face_id INTEGER PRIMARY KEY, file_id TEXT, db_id TEXT);
@@ -41,7 +43,7 @@ def _aflw_db(path, with_pose=True):
         if with_pose:
             con.execute("INSERT INTO FacePose VALUES (?, 0.1, -0.2, 0.5, 1)", (face_id,))
         for fid in range(1, 22):
-            if face_id == 2 and fid in (13, 17):
+            if face_id == 2 and fid in (2, 13):
                 continue  # missing points have no row
             con.execute("INSERT INTO FeatureCoords VALUES (?, ?, ?, ?, 1)",
                         (face_id, fid, 5.0 + fid, 4.0 + 0.5 * fid))
@@ -71,15 +73,19 @@ class TestAFLW:
         write_image(tmp_path / "0" / "img1.png", seed=1)
         _aflw_db(tmp_path / "aflw.sqlite")
         rec = read_aflw_sqlite(tmp_path / "aflw.sqlite")[1]
-        assert rec.confidence[12] == 0 and rec.confidence[16] == 0
-        assert np.isnan(rec.landmarks[[12, 16]]).all()
+        assert rec.confidence[1] == 0 and rec.confidence[12] == 0
+        assert np.isnan(rec.landmarks[[1, 12]]).all()
         assert rec.confidence.sum() == 19
         ds = FaceDataset([rec], size=24)
         s = ds[0]
         assert s["ok"] and s["confidence"][12] == 0 and torch.isnan(s["landmarks"][12]).all()
         b = collate_with_flips([s], "aflw21")
-        # after the flip point 13 (0-based 12) becomes point 17 (0-based 16) and vice versa
-        assert b["confidence"][1, 16] == 0 and b["confidence"][1, 12] == 0
+        # the flip sends point 2 (0-based 1) to point 5 (0-based 4), 13 (12) to 17 (16)
+        assert torch.nonzero(b["confidence"][0] == 0).flatten().tolist() == [1, 12]
+        assert torch.nonzero(b["confidence"][1] == 0).flatten().tolist() == [4, 16]
+        perm = torch.from_numpy(flip_permutation("aflw21"))
+        assert torch.equal(b["confidence"][1], b["confidence"][0][perm])
+        assert torch.isnan(b["landmarks"][1, [4, 16]]).all() and not torch.isnan(b["landmarks"][1, [1, 12]]).any()
 
     def test_bad_schema_one_line_error(self, tmp_path):
         """A database without the AFLW tables fails with one line naming the table."""
