@@ -1,5 +1,7 @@
 """Schema v1 round trip, validation, atomic writes, and the grid helpers."""
 
+import dataclasses
+
 import h5py
 import numpy as np
 import pytest
@@ -34,6 +36,63 @@ def test_round_trip(tmp_path):
     with h5py.File(path) as f:
         assert f.attrs["format"] == "mmstn-geometry-image" and f.attrs["format_version"] == 1 and f.attrs["units"] == "mm"
         assert f["mean"].dtype == np.float32 and f["faces"].dtype == np.int32 and f["valid"].dtype == np.uint8
+
+
+def test_round_trip_every_field_non_square_unequal_counts(tmp_path):
+    """7 x 4 grid, 3 identity + 1 expression components, two landmark sets of different
+    lengths, asymmetric values: the assets reader and the runtime reader give back every field
+    (a writer that swaps n_identity/n_expression, height/width, u/v or reorders the basis fails)."""
+    import torch
+
+    from mmstn_runtime.core.model import GeometryImageModel
+
+    h, w, n_id, n_exp = 7, 4, 3, 1
+    rng = np.random.default_rng(11)
+    uv = remesh.grid_uv(h, w)
+    mean = np.column_stack([uv[:, 0] * 90 - 45, 60 - uv[:, 1] * 120, rng.normal(size=h * w)]).reshape(h, w, 3)
+    valid = np.ones((h, w), np.uint8)
+    valid[3, 1] = 2
+    image = GeometryImage(
+        mean=mean, basis=rng.normal(size=(n_id + n_exp, h, w, 3)), basis_names=["id00", "id01", "id02", "exp00"],
+        faces=remesh.grid_faces(h, w), valid=valid,
+        landmarks={"ibug68": LandmarkSet(["a", "b", "c"], np.array([[0.1, 0.7], [0.3, 0.2], [0.9, 0.4]]), np.array([True, False, True])),
+                   "aflw21": LandmarkSet(["e", "f"], np.array([[0.25, 0.75], [0.6, 0.05]]), np.array([False, True]))},
+        source_vertices=rng.normal(size=(9, 3)), source_faces=np.array([[0, 1, 2], [2, 3, 4], [5, 6, 8]]),
+        source_uv=rng.uniform(size=(9, 2)), n_identity=n_id, n_expression=n_exp, source="test",
+        provenance={"inputs": [], "k": [1, 2]}, quality={"x": 1.5}, source_mirror=rng.permutation(9))
+    path = tmp_path / "m.h5"
+    geometry_image.write_model(path, image)
+
+    back = geometry_image.read_model(path)
+    for field in dataclasses.fields(GeometryImage):
+        a, b = getattr(image, field.name), getattr(back, field.name)
+        if field.name == "landmarks":
+            assert set(a) == set(b)  # (HDF5 lists groups by name)
+            for name in a:
+                assert a[name].names == b[name].names, name
+                np.testing.assert_allclose(b[name].uv, a[name].uv, rtol=1e-6, err_msg=name)
+                np.testing.assert_array_equal(b[name].available, a[name].available, err_msg=name)
+        elif isinstance(a, np.ndarray):
+            assert b.shape == a.shape, field.name
+            np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-6, err_msg=field.name)
+        else:
+            assert a == b, field.name
+    assert (back.height, back.width) == (7, 4)
+
+    model = GeometryImageModel.from_file(path, dtype=torch.float64)
+    assert (model.height, model.width, model.n_basis) == (h, w, n_id + n_exp)
+    assert model.attrs["n_identity"] == n_id and model.attrs["n_expression"] == n_exp
+    assert model.basis_names == image.basis_names
+    np.testing.assert_allclose(model.mean.numpy(), image.mean, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(model.basis.numpy(), image.basis, rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(model.faces.numpy(), image.faces)
+    np.testing.assert_array_equal(model.valid.numpy(), image.valid)
+    assert set(model.landmark_sets) == {"aflw21", "ibug68"}
+    for name, marks in image.landmarks.items():
+        got_uv, got_available = model.landmarks(name)
+        np.testing.assert_allclose(got_uv.numpy(), marks.uv, rtol=1e-6)
+        np.testing.assert_array_equal(got_available.numpy(), marks.available)
+        assert model.landmark_names(name) == marks.names
 
 
 def test_invalid_image_is_not_written_and_leaves_no_file(tmp_path):

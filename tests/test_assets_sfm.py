@@ -36,7 +36,7 @@ def test_blendshape_basis_is_orthogonal_and_keeps_the_second_moment():
 
 
 def test_acceptance_figures(sfm_build):
-    """0 flips, full coverage, valid everywhere, mirror error and cell areas better than the paper's, landmarks < 0.15 mm."""
+    """0 flips, full coverage, valid everywhere, mirror error and cell areas better than the paper's, landmarks < 0.1 mm."""
     _, image, prepared = sfm_build
     q = image.quality
     assert prepared.report["symmetric_topology"] and prepared.report["weights"] == "cotangent"
@@ -48,9 +48,12 @@ def test_acceptance_figures(sfm_build):
     # acceptance: median <= 0.66, p95 <= 1.29 mm (the paper's); measured 0.269 / 0.506, so the
     # bounds sit near the measurement to catch a fall-back to the topological embedding (0.50 / 1.15)
     assert q["mirror_error_mm"]["p50"] <= 0.30 and q["mirror_error_mm"]["p95"] <= 0.55
-    assert q["cell_area_ratio"]["p5"] >= 0.57 and q["cell_area_ratio"]["p95"] <= 1.78  # the paper's BFM figures
-    assert q["cell_area_ratio"]["p1"] >= 0.45 and q["cell_area_ratio"]["min"] > 0.05
-    assert q["landmark_error_mm"]["ibug68"]["mean"] <= 0.15
+    # cell areas: the paper's BFM figures are p5 0.57, p95 1.78; measured here p1 0.499, p5 0.645,
+    # p95 1.397, min 0.118: the bounds sit just outside the measurement
+    assert q["cell_area_ratio"]["p5"] >= 0.63 and q["cell_area_ratio"]["p95"] <= 1.42
+    assert q["cell_area_ratio"]["p1"] >= 0.48 and q["cell_area_ratio"]["min"] >= 0.11
+    # landmarks vs their source vertices: measured mean 0.0896 mm, max 0.488 mm
+    assert q["landmark_error_mm"]["ibug68"]["mean"] <= 0.10 and q["landmark_error_mm"]["ibug68"]["max"] <= 0.55
     assert image.mean.shape == (224, 224, 3) and image.basis.shape == (10, 224, 224, 3)
 
 
@@ -94,6 +97,27 @@ def test_remesh_is_linear(sfm_build):
         reference = np.einsum("pk,pkd->pd", weights, shaped[faces[triangle]]).reshape(224, 224, 3)
         from_file = stored.mean.astype(np.float64) + np.tensordot(alpha, stored.basis.astype(np.float64), axes=1)
         assert np.abs(reference - from_file).max() < tolerances.LINEARITY_MM
+
+
+def test_file_landmarks_and_basis_match_the_source(sfm_build):
+    """Read back from the file: the mean and every basis component interpolated at each
+    landmark's stored (u, v) equal the source mesh at the landmark's vertex (a (v, u) swap,
+    a scrambled or reordered basis is off by millimetres; measured: mean 0.090 / max 0.488 mm,
+    per component at most 0.044 mm mean / 0.376 mm max, components' rms 0.6-5.7 mm)."""
+    path, _, prepared = sfm_build
+    stored = geometry_image.read_model(path)
+    marks = prepared.landmarks["ibug68"]
+    defined = marks.vertex >= 0
+    uv = stored.landmarks["ibug68"].uv[defined].astype(np.float64)
+    vertex = marks.vertex[defined]
+    error = np.linalg.norm(pipeline.remesh.interpolate_grid(stored.mean.astype(np.float64), uv)
+                           - prepared.vertices[vertex], axis=1)
+    assert error.mean() <= 0.10 and error.max() <= 0.55, (error.mean(), error.max())
+    assert len(stored.basis) == len(prepared.basis) == 10
+    for k in range(len(prepared.basis)):
+        error = np.linalg.norm(pipeline.remesh.interpolate_grid(stored.basis[k].astype(np.float64), uv)
+                               - prepared.basis[k][vertex], axis=1)
+        assert error.mean() <= 0.05 and error.max() <= 0.40, (k, error.mean(), error.max())
 
 
 def test_two_builds_are_identical(sfm_build, tmp_path):
