@@ -26,6 +26,7 @@ def save_checkpoint(path, obj) -> None:
     """``torch.save`` to a temporary file in the same folder, fsync, then ``os.replace``: a
     reader sees the old or the new checkpoint, never a partial one."""
     path = os.fspath(path)
+    remove_stale_temporaries(path)
     tmp = f"{path}.tmp.{os.getpid()}"
     buf = io.BytesIO()
     torch.save(obj, buf)
@@ -47,6 +48,29 @@ def save_checkpoint(path, obj) -> None:
             os.close(fd)
     except OSError:
         pass
+
+
+def remove_stale_temporaries(path) -> list:
+    """Delete ``<path>.tmp.<pid>`` files left by a saver that was killed (its process no
+    longer exists); returns the removed paths. Temporaries of live processes are kept."""
+    import glob
+
+    removed = []
+    for tmp in glob.glob(glob.escape(os.fspath(path)) + ".tmp.*"):
+        pid = tmp.rsplit(".", 1)[-1]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+            continue  # alive
+        except ProcessLookupError:
+            pass
+        except (PermissionError, OverflowError):
+            continue  # alive (another user's), or not a pid
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+            removed.append(tmp)
+    return removed
 
 
 def read_checkpoint(path) -> dict:

@@ -118,6 +118,10 @@ def _restore(ck: dict, ckpt_path: str, localiser, optimizer, cfg, state, max_ste
         raise CheckpointError(f"{ckpt_path}: not a resumable mmstn checkpoint (no "
                               f"{', '.join(absent)})")
     load_localiser_state(localiser, ck["localiser"], ckpt_path)
+    horizon = int(ck["horizon"])
+    # the scheduler first: creating a LambdaLR sets every group's lr to lambda(0) x base; the
+    # optimizer state loaded after it brings back the lr of the checkpoint's step
+    scheduler = make_scheduler(cfg, optimizer, horizon)
     try:
         optimizer.load_state_dict(ck["optimizer"])
     except (ValueError, KeyError, RuntimeError) as e:
@@ -126,9 +130,7 @@ def _restore(ck: dict, ckpt_path: str, localiser, optimizer, cfg, state, max_ste
     for k in ("step", "epoch", "batch_in_epoch", "skipped"):
         state[k] = int(ck[k])
     state["last_val"] = ck.get("last_val", {})
-    horizon = int(ck["horizon"])
     state["max_steps"] = max(max_steps, state["step"]) if max_steps else horizon
-    scheduler = make_scheduler(cfg, optimizer, horizon)
     scheduler.load_state_dict(ck["scheduler"])
     rng = ck["rng"]
     set_rng_state(rng[rank] if isinstance(rng, list) and rank < len(rng)
@@ -220,7 +222,11 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
         if rank == 0 and overwrite:
             _remove_previous_outputs(out_dir)
 
+    # Each DataLoader iterator draws a base seed; from its own generator, not the global torch
+    # RNG, so starting an epoch's iterator mid-epoch after --resume leaves the global draws
+    # (the checkpointed RNG state) exactly as in an uninterrupted run.
     loader = DataLoader(train_ds, batch_size=local_B, sampler=sampler,
+                        generator=torch.Generator().manual_seed(seed),
                         num_workers=cfg["data"]["num_workers"], drop_last=True,
                         collate_fn=functools.partial(collate_with_flips, scheme=train_ds.scheme))
     val_loader = None
@@ -229,6 +235,7 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
         if cfg["log"]["val_max_images"] and len(vds) > cfg["log"]["val_max_images"]:
             vds = torch.utils.data.Subset(vds, range(cfg["log"]["val_max_images"]))
         val_loader = DataLoader(vds, batch_size=max(local_B, 16), shuffle=False,
+                                generator=torch.Generator().manual_seed(seed),
                                 num_workers=cfg["data"]["num_workers"],
                                 collate_fn=functools.partial(collate_with_flips, scheme=val_ds.scheme,
                                                                flips=False))

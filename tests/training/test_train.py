@@ -72,25 +72,50 @@ def test_checkpoint_atomic_on_failure(tmp_path, monkeypatch):
     assert ck["step"] == 1 and torch.equal(ck["w"], torch.ones(3))
 
 
-def test_checkpoint_never_half_written(tmp_path):
-    """A process saving checkpoints in a loop is SIGKILLed: the file always loads."""
-    code = ("import torch, sys; sys.path.insert(0, %r)\n"
-            "from mmstn_runtime.learning.checkpoint import save_checkpoint\n"
-            "x = torch.randn(1_000_000, generator=torch.Generator().manual_seed(0))\n"
-            "for i in range(10000):\n"
-            "    save_checkpoint(%r, {'i': i, 'x': x + i})\n" % (str(ROOT), str(tmp_path / "c.pt")))
-    for delay in (0.8, 1.3):
-        p = subprocess.Popen([PY, "-c", code])
-        t0 = time.time()
-        while not (tmp_path / "c.pt").exists() and time.time() - t0 < 30:
-            time.sleep(0.01)
-        time.sleep(delay)
+_SAVER = """
+import os, sys, torch
+sys.path.insert(0, {root!r})
+from mmstn_runtime.learning import checkpoint as ck
+x = torch.randn(1_000_000, generator=torch.Generator().manual_seed(0))
+ck.save_checkpoint({path!r}, {{"i": 0, "x": x}})
+real = getattr(os, {hook!r})
+
+def hooked(*args):
+    real(*args)
+    print("inside", flush=True)
+    sys.stdin.readline()  # held here until SIGKILLed
+
+setattr(os, {hook!r}, hooked)
+ck.save_checkpoint({path!r}, {{"i": 1, "x": x + 1}})
+"""
+
+
+@pytest.mark.parametrize("hook, expected", [("fsync", 0), ("replace", 1)])
+def test_checkpoint_never_half_written(hook, expected, tmp_path):
+    """A saver SIGKILLed inside its second save (``fsync``: the temporary is written, not yet
+    renamed; ``replace``: just renamed) leaves a checkpoint that loads and is one complete
+    save; the next save removes the dead saver's temporary. No sleeps: the saver says when
+    it is inside the save and waits there."""
+    import select
+
+    path = tmp_path / "c.pt"
+    p = subprocess.Popen([PY, "-c", _SAVER.format(root=str(ROOT), path=str(path), hook=hook)],
+                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        ready, _, _ = select.select([p.stdout], [], [], 120)
+        assert ready and p.stdout.readline().strip() == "inside"
         os.kill(p.pid, signal.SIGKILL)
-        p.wait()
-        ck = torch.load(tmp_path / "c.pt", weights_only=True)
-        # the saver writes x + i with x from torch.manual_seed(0): the file is one complete save
-        base = torch.randn(1_000_000, generator=torch.Generator().manual_seed(0))
-        assert torch.equal(ck["x"], base + ck["i"])
+        p.wait(30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    ck = torch.load(path, weights_only=True)
+    base = torch.randn(1_000_000, generator=torch.Generator().manual_seed(0))
+    assert ck["i"] == expected and torch.equal(ck["x"], base + expected)
+    stale = tmp_path / f"c.pt.tmp.{p.pid}"
+    assert stale.exists() == (hook == "fsync")
+    save_checkpoint(path, {"i": 2})
+    assert not stale.exists() and sorted(q.name for q in tmp_path.iterdir()) == ["c.pt"]
 
 
 def test_sigkill_resume_is_exact(tmp_path, tiny_config, tiny_synth):
