@@ -48,6 +48,22 @@ def _load_checkpoint(checkpoint, model_path):
         raise click.ClickException(f"{checkpoint}: not a readable mmstn checkpoint ({type(e).__name__}: {text})") from None
 
 
+def _one_line_os_errors(command):
+    """A filesystem error (read-only or missing folder, disk full) in ``command`` becomes
+    ``Error: <file>: <reason>`` instead of a traceback."""
+    import functools
+
+    @functools.wraps(command)
+    def run(*args, **kwargs):
+        try:
+            return command(*args, **kwargs)
+        except OSError as e:
+            where = e.filename or "output"
+            raise click.ClickException(f"{where}: {e.strerror or e}") from None
+
+    return run
+
+
 def _threads(n):
     import torch
     if n:
@@ -60,17 +76,19 @@ checkpoint_option = click.option("--checkpoint", "checkpoint", required=True,
 model_option = click.option("--model", "model_path", default=None,
                             type=click.Path(exists=True, dir_okay=False),
                             help="Model file (default: the one in the checkpoint's config).")
-threads_option = click.option("--threads", default=0, show_default=True,
+threads_option = click.option("--threads", default=0, show_default=True, type=click.IntRange(min=0),
                               help="torch CPU threads (0 = torch's default).")
 
 
 @click.command("synth")
 @click.argument("model_path", metavar="MODEL", type=click.Path(exists=True, dir_okay=False))
-@click.option("-n", "n", default=1000, show_default=True, help="Number of renders.")
+@click.option("-n", "n", default=1000, show_default=True, type=click.IntRange(min=1),
+              help="Number of renders.")
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Output folder (images/ + labels.h5).")
 @click.option("--seed", default=0, show_default=True, help="Render i uses rng([seed, i]).")
-@click.option("--size", default=128, show_default=True, help="Image side in pixels.")
+@click.option("--size", default=128, show_default=True, type=click.IntRange(min=8),
+              help="Image side in pixels.")
 @click.option("--vis-size", default=0, show_default=True,
               help="Grid side of the stored uv visibility (0 = the model grid).")
 @click.option("--render-size", default=0, show_default=True,
@@ -83,6 +101,7 @@ threads_option = click.option("--threads", default=0, show_default=True,
 @click.option("--photo-fraction", default=0.5, show_default=True, type=click.FloatRange(0, 1),
               help="Share of renders wearing a photo texture (with --photo-textures).")
 @click.option("--progress/--no-progress", default=True, help="tqdm progress bar.")
+@_one_line_os_errors
 def synth_cmd(model_path, n, out_dir, seed, size, vis_size, render_size, max_yaw, max_pitch,
               max_roll, photo_textures, photo_fraction, progress):
     """Render synthetic faces of MODEL by ray casting, with exact labels.
@@ -118,13 +137,15 @@ def synth_cmd(model_path, n, out_dir, seed, size, vis_size, render_size, max_yaw
               help="Validation dataset (default: see --data).")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Run folder: checkpoint.pt, metrics.csv, curves.png.")
-@click.option("--max-steps", default=0, show_default=True, help="Stop after N steps (0 = config).")
+@click.option("--max-steps", default=0, show_default=True, type=click.IntRange(min=0),
+              help="Stop after N steps (0 = config).")
 @click.option("--resume", is_flag=True, help="Continue from RUN_DIR/checkpoint.pt exactly.")
 @click.option("--overwrite", is_flag=True,
               help="Start afresh in a non-empty run folder (removes its checkpoint, metrics, "
                    "curves and TensorBoard log).")
 @click.option("--strict", is_flag=True, help="Fail on an unreadable image instead of skipping it.")
 @click.option("--progress/--no-progress", default=None, help="tqdm progress bar (default: config).")
+@_one_line_os_errors
 def train_cmd(config, data, val, out_dir, max_steps, resume, overwrite, strict, progress):
     """Train the localiser with the paper's losses (landmark, prior, Siamese, symmetry).
 
@@ -138,6 +159,7 @@ def train_cmd(config, data, val, out_dir, max_steps, resume, overwrite, strict, 
     from mmstn_runtime.learning.data.readers import DatasetError
     from mmstn_runtime.core.model import ModelFormatError
     from mmstn_runtime.learning.config import ConfigError, load_config
+    from mmstn_runtime.learning.distributed import DistributedStartError
     from mmstn_runtime.learning.train import main
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -149,7 +171,7 @@ def train_cmd(config, data, val, out_dir, max_steps, resume, overwrite, strict, 
                       progress=progress, overwrite=overwrite)
     except (ConfigError, DatasetError, ModelFormatError, ImportError, KeyError) as e:
         raise _fail(e) from None
-    except ValueError as e:
+    except (ValueError, DistributedStartError) as e:
         raise _fail(e) from None
     if result["rank"] == 0:
         v = result["val"]
@@ -170,9 +192,10 @@ def train_cmd(config, data, val, out_dir, max_steps, resume, overwrite, strict, 
 @click.option("--crop", default=None, type=click.Choice(["auto", "rect", "landmarks", "none"]),
               help="Face crop (default: the training config's).")
 @click.option("--margin", default=None, type=float, help="Crop side / face extent.")
-@click.option("--batch-size", default=16, show_default=True)
+@click.option("--batch-size", default=16, show_default=True, type=click.IntRange(min=1))
 @model_option
 @threads_option
+@_one_line_os_errors
 def eval_cmd(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, model_path, threads):
     """Landmark error (mean, median, per landmark), NME and a CED curve of a checkpoint.
 
@@ -241,7 +264,7 @@ def eval_cmd(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, model
 @checkpoint_option
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True))
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))
-@click.option("--batch-size", default=16, show_default=True)
+@click.option("--batch-size", default=16, show_default=True, type=click.IntRange(min=1))
 @click.option("--crop", default="auto", show_default=True,
               type=click.Choice(["auto", "landmarks", "none"]),
               help="auto: from STEM.pts beside the photo when present, else the whole photo.")
@@ -249,6 +272,7 @@ def eval_cmd(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, model
 @click.option("--strict", is_flag=True, help="Fail on an unreadable image.")
 @model_option
 @threads_option
+@_one_line_os_errors
 def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, strict, model_path, threads):
     """Pose-normalised textures of photos: per image STEM_texture.png, STEM_mask.png,
     STEM.json (theta, landmarks) and a contact_sheet.png.
@@ -278,9 +302,10 @@ def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, strict,
                    "output folders.")
 @click.option("--out", "out_path", required=True, type=click.Path(dir_okay=False),
               help="Average texture PNG (a STEM_coverage.png is written beside it).")
-@click.option("--batch-size", default=16, show_default=True)
+@click.option("--batch-size", default=16, show_default=True, type=click.IntRange(min=1))
 @model_option
 @threads_option
+@_one_line_os_errors
 def average_cmd(inputs, checkpoint, out_path, batch_size, model_path, threads):
     """Mask-weighted mean of the normalised textures of many photos of one person
     (the paper's Figure 4).

@@ -45,6 +45,22 @@ _CHOICES = {
 }
 
 
+#: smallest allowed value of numeric keys (inclusive), and keys that must be strictly positive
+_MINIMUM = {
+    ("model", "grid_size"): 0, ("data", "input_size"): 16, ("data", "num_workers"): 0,
+    ("data", "val_fraction"): 0.0, ("localiser", "init_std"): 0.0,
+    ("loss", "landmark"): 0.0, ("loss", "prior"): 0.0, ("loss", "siamese"): 0.0,
+    ("loss", "symmetry"): 0.0, ("optim", "momentum"): 0.0, ("optim", "weight_decay"): 0.0,
+    ("optim", "batch_size"): 1, ("optim", "epochs"): 1, ("optim", "max_steps"): 0,
+    ("optim", "warmup_steps"): 0, ("optim", "grad_clip"): 0.0, ("log", "every"): 1,
+    ("log", "checkpoint_every"): 0, ("log", "val_every_epochs"): 0,
+    ("log", "val_max_images"): 0, ("run", "threads"): 0,
+}
+_POSITIVE = {("data", "margin"), ("localiser", "fill"), ("optim", "lr"), ("optim", "head_lr_mult"),
+             ("optim", "head_bias_lr_mult")}
+_BELOW_ONE = {("data", "val_fraction"), ("optim", "momentum")}
+
+
 class ConfigError(ValueError):
     """A config file with an unknown key or a value of the wrong kind (one-line message)."""
 
@@ -80,8 +96,24 @@ def merge_config(user: dict, source: str = "<config>") -> dict:
             if choices is not None and value not in choices:
                 raise ConfigError(f"{source}: {name} must be one of {', '.join(choices)}, "
                                   f"got {value!r}")
+            _check_range(section, key, value, source)
             cfg[section][key] = value
     return cfg
+
+
+def _check_range(section: str, key: str, value, source: str) -> None:
+    import math
+
+    name = f"{section}.{key}"
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{source}: {name} must be finite, got {value!r}")
+    low = _MINIMUM.get((section, key))
+    if low is not None and value < low:
+        raise ConfigError(f"{source}: {name} must be >= {low}, got {value!r}")
+    if (section, key) in _POSITIVE and not value > 0:
+        raise ConfigError(f"{source}: {name} must be > 0, got {value!r}")
+    if (section, key) in _BELOW_ONE and not value < 1:
+        raise ConfigError(f"{source}: {name} must be < 1, got {value!r}")
 
 
 def load_config(path) -> dict:

@@ -9,14 +9,55 @@ import os
 import torch
 import torch.distributed as dist
 
-__all__ = ["dist_info", "pick_device", "AllReduceBatchNorm2d", "sync_batchnorm", "all_reduce"]
+__all__ = ["DistributedStartError", "dist_info", "init_process_group", "pick_device", "AllReduceBatchNorm2d", "sync_batchnorm", "all_reduce"]
 
 
 def dist_info():
+    """``(rank, world_size, local_rank)`` from torchrun's environment, else ``(0, 1, 0)``.
+
+    Raises:
+        ValueError: a non-integer value, WORLD_SIZE < 1, RANK outside 0..WORLD_SIZE-1 or a
+            negative LOCAL_RANK (one line naming the variables).
+    """
     if "RANK" in os.environ and "WORLD_SIZE" in os.environ:
-        return int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]), \
-            int(os.environ.get("LOCAL_RANK", 0))
+        names = ("RANK", "WORLD_SIZE", "LOCAL_RANK")
+        raw = [os.environ["RANK"], os.environ["WORLD_SIZE"], os.environ.get("LOCAL_RANK", "0")]
+        try:
+            rank, world, local = (int(v) for v in raw)
+        except ValueError:
+            shown = ", ".join(f"{n}={v!r}" for n, v in zip(names, raw))
+            raise ValueError(f"environment: {shown}: expected integers") from None
+        if world < 1:
+            raise ValueError(f"environment: WORLD_SIZE={world} must be at least 1")
+        if not 0 <= rank < world:
+            raise ValueError(f"environment: RANK={rank} must be in 0..{world - 1} "
+                             f"(WORLD_SIZE={world})")
+        if local < 0:
+            raise ValueError(f"environment: LOCAL_RANK={local} must be >= 0")
+        return rank, world, local
     return 0, 1, 0
+
+
+class DistributedStartError(RuntimeError):
+    """The processes of a torchrun launch did not all join (one-line message)."""
+
+
+def init_process_group(backend: str) -> None:
+    """``dist.init_process_group`` that gives up after ``$MMSTN_DIST_TIMEOUT_S`` seconds
+    (default 300) with a one-line DistributedStartError naming the missing peers, instead of waiting
+    30 minutes for a process that will never come."""
+    import datetime
+
+    timeout = float(os.environ.get("MMSTN_DIST_TIMEOUT_S", "300") or 300)
+    try:
+        dist.init_process_group(backend, timeout=datetime.timedelta(seconds=timeout))
+    except (RuntimeError, ValueError, OSError) as e:  # DistStoreError is a RuntimeError
+        where = f"{os.environ.get('MASTER_ADDR', '?')}:{os.environ.get('MASTER_PORT', '?')}"
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise DistributedStartError(
+            f"distributed start: the {os.environ.get('WORLD_SIZE')} processes did not all "
+            f"join at {where} within {timeout:g} s (rank {os.environ.get('RANK')}; a peer is "
+            f"missing or RANK/WORLD_SIZE disagree; {first[:160]})") from None
 
 
 def pick_device(cfg, local_rank: int) -> torch.device:

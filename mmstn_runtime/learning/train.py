@@ -29,7 +29,8 @@ from mmstn_runtime.learning.checkpoint import (CheckpointError, load_localiser_s
 from mmstn_runtime.learning.config import ConfigError
 from mmstn_runtime.learning.data import ResumableSampler, collate_with_flips
 from mmstn_runtime.learning.data.readers import DatasetError
-from mmstn_runtime.learning.distributed import all_reduce, dist_info, pick_device, sync_batchnorm
+from mmstn_runtime.learning.distributed import (all_reduce, dist_info, init_process_group, pick_device,
+                                                sync_batchnorm)
 from mmstn_runtime.learning.objective import step_losses
 from mmstn_runtime.learning.run_log import append_metrics, truncate_metrics, write_curves
 from mmstn_runtime.core.stn import MorphableSTN
@@ -151,9 +152,9 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
     distributed = world > 1
     device = pick_device(cfg, local_rank)
     if distributed and not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        init_process_group("nccl" if device.type == "cuda" else "gloo")
     if device.type == "cuda":
-        torch.cuda.setpick_device(device)
+        torch.cuda.set_device(device)
     rc = cfg["run"]
     if rc["threads"]:
         torch.set_num_threads(rc["threads"])

@@ -1,0 +1,118 @@
+"""Bad values and bad places are one-line errors (issue 9, item 8), never a traceback, a hang
+or a silent exit 0."""
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from mmstn_runtime.cli.main import main as mmstn
+from mmstn_runtime.learning.config import ConfigError, merge_config
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _one_error(result):
+    lines = [line for line in result.output.splitlines() if line.strip() and not line.startswith("INFO")]
+    assert result.exit_code == 1 and len(lines) == 1 and lines[0].startswith("Error: "), result.output
+    return lines[0]
+
+
+@pytest.mark.parametrize("section, key, value, message", [
+    ("optim", "batch_size", 0, "optim.batch_size must be >= 1, got 0"),
+    ("log", "every", 0, "log.every must be >= 1, got 0"),
+    ("run", "threads", -1, "run.threads must be >= 0, got -1"),
+    ("data", "input_size", 0, "data.input_size must be >= 16, got 0"),
+    ("optim", "lr", 0.0, "optim.lr must be > 0, got 0.0"),
+    ("optim", "lr", float("nan"), "optim.lr must be finite, got nan"),
+    ("data", "val_fraction", 1.0, "data.val_fraction must be < 1, got 1.0"),
+])
+def test_config_values_out_of_range(section, key, value, message):
+    with pytest.raises(ConfigError) as e:
+        merge_config({section: {key: value}}, "bad.toml")
+    assert str(e.value) == f"bad.toml: {message}"
+
+
+def test_config_defaults_and_shipped_configs_pass_the_ranges():
+    from mmstn_runtime.learning.config import DEFAULT_CONFIG, load_config
+
+    merge_config({s: dict(v) for s, v in DEFAULT_CONFIG.items()})
+    for path in sorted((ROOT / "configs").glob("*.toml")):
+        load_config(path)
+
+
+def test_train_with_batch_size_zero_is_one_line(tmp_path, tiny_config, tiny_synth):
+    Path(tiny_config).write_text(Path(tiny_config).read_text().replace("batch_size = 4", "batch_size = 0"))
+    line = _one_error(CliRunner().invoke(mmstn, ["train", tiny_config, "--data", tiny_synth, "--out",
+                                                 str(tmp_path / "run")]))
+    assert line == f"Error: {tiny_config}: optim.batch_size must be >= 1, got 0"
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("env, message", [
+    ({"RANK": "0", "WORLD_SIZE": "0"}, "environment: WORLD_SIZE=0 must be at least 1"),
+    ({"RANK": "5", "WORLD_SIZE": "2"}, "environment: RANK=5 must be in 0..1 (WORLD_SIZE=2)"),
+    ({"RANK": "x", "WORLD_SIZE": "2"}, "environment: RANK='x', WORLD_SIZE='2', LOCAL_RANK='0': expected integers"),
+])
+def test_a_bad_torchrun_environment_is_one_line(env, message, tmp_path, tiny_config, tiny_synth, monkeypatch):
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    line = _one_error(CliRunner().invoke(mmstn, ["train", tiny_config, "--data", tiny_synth, "--out",
+                                                 str(tmp_path / "run"), "--max-steps", "1"]))
+    assert line == f"Error: {message}"
+
+
+def test_a_missing_peer_times_out_with_a_message(tmp_path, tiny_config, tiny_synth):
+    """Rank 1 of 2 with nobody at the rendezvous gives up after MMSTN_DIST_TIMEOUT_S."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    env = dict(os.environ, PYTHONPATH=str(ROOT), RANK="1", WORLD_SIZE="2", LOCAL_RANK="0",
+               MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), MMSTN_DIST_TIMEOUT_S="3",
+               OMP_NUM_THREADS="1")
+    try:
+        done = subprocess.run([sys.executable, "-m", "mmstn_runtime.cli.train", "train", tiny_config,
+                               "--data", tiny_synth, "--out", str(tmp_path / "run"), "--max-steps", "1"],
+                              capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path)
+    except subprocess.TimeoutExpired:
+        pytest.fail("a launch with a missing peer hung")
+    errors = [line for line in done.stderr.splitlines() if line.startswith("Error")]
+    assert done.returncode == 1 and len(errors) == 1, done.stderr[-2000:]
+    assert errors[0].startswith("Error: distributed start: the 2 processes did not all join at "
+                                f"127.0.0.1:{port} within 3 s (rank 1"), errors[0]
+
+
+def test_negative_max_steps_is_refused(tmp_path, tiny_config, tiny_synth):
+    result = CliRunner().invoke(mmstn, ["train", tiny_config, "--data", tiny_synth, "--out",
+                                        str(tmp_path / "run"), "--max-steps", "-1"])
+    assert result.exit_code == 2 and "-1 is not in the range x>=0" in result.output
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("command", ["eval", "normalize", "average"])
+def test_negative_threads_and_zero_batch_are_refused(command, tmp_path):
+    ck = tmp_path / "c.pt"
+    ck.write_bytes(b"x")
+    out = ["--out", str(tmp_path / ("o.png" if command == "average" else "o"))]
+    for option, value, text in (("--threads", "-1", "-1 is not in the range x>=0"),
+                                ("--batch-size", "0", "0 is not in the range x>=1")):
+        result = CliRunner().invoke(mmstn, [command, "--checkpoint", str(ck), str(tmp_path), *out, option, value])
+        assert result.exit_code == 2 and text in result.output, result.output
+
+
+def test_an_unwritable_output_folder_is_one_line(tmp_path, tiny_model_path, tiny_config, tiny_synth):
+    """(Run as root, a read-only folder is writable; a path below a file fails for everyone.)"""
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    target = blocker / "out"
+    r = CliRunner().invoke(mmstn, ["synth", tiny_model_path, "-n", "1", "-o", str(target), "--size", "24",
+                                   "--no-progress"])
+    assert _one_error(r) == f"Error: {target}: Not a directory"
+    r = CliRunner().invoke(mmstn, ["train", tiny_config, "--data", tiny_synth, "--out", str(target),
+                                   "--max-steps", "1"])
+    assert _one_error(r) == f"Error: {target}: Not a directory"
