@@ -3,9 +3,52 @@
 from __future__ import annotations
 
 import contextlib
+import glob
 import os
 import tempfile
 from pathlib import Path
+
+
+STALE_TMP_S = 3600.0  # a temporary without a pid in its name, untouched this long, is stale
+DEAD_TMP_S = 60.0  # a dead writer's temporary must also be this old (a pid of another host
+#                    sharing the folder looks dead here; its writer touches the file meanwhile)
+
+
+def remove_stale_temporaries(path) -> list:
+    """Delete the hidden ``.<name>.<pid>.<random>.tmp`` siblings of ``path`` whose writer
+    process no longer exists and that are untouched for DEAD_TMP_S (a SIGKILLed build leaves
+    one, up to tens of MB), and older ``.<name>.<random>.tmp`` ones untouched for
+    STALE_TMP_S. Returns the removed paths."""
+    import time
+
+    path = Path(path)
+    removed = []
+    for tmp in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+        middle = tmp.name[len(path.name) + 2:-len(".tmp")]
+        pid = middle.split(".", 1)[0]
+        try:
+            age = time.time() - tmp.stat().st_mtime
+            if "." in middle and pid.isdigit():
+                if int(pid) == os.getpid() or _alive(int(pid)) or age < DEAD_TMP_S:
+                    continue
+            elif age < STALE_TMP_S:
+                continue
+            if tmp.is_file() and not tmp.is_symlink():
+                tmp.unlink()
+                removed.append(tmp)
+        except OSError:
+            pass
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True
+    return True
 
 
 @contextlib.contextmanager
@@ -13,7 +56,9 @@ def atomic_path(path):
     """Yield a temporary path next to ``path``; on success rename it to ``path``, else delete it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    remove_stale_temporaries(path)
+    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp",
+                                         dir=path.parent)
     os.close(handle)
     try:
         yield Path(temporary)

@@ -1,6 +1,7 @@
 """Schema v1 round trip, validation, atomic writes, and the grid helpers."""
 
 import dataclasses
+import os
 
 import h5py
 import numpy as np
@@ -163,3 +164,30 @@ def test_locate_gives_barycentric_weights_that_reproduce_linear_fields():
     linear = 2 * vertices[:, 0] - vertices[:, 1] + 0.5
     np.testing.assert_allclose(location.weights @ linear, 2 * points[:, 0] - points[:, 1] + 0.5, atol=1e-12)
     assert location.distance.max() < 1e-12
+
+
+def test_a_killed_writers_temporary_is_removed_by_the_next_write(tmp_path):
+    """A SIGKILLed build leaves ``.m.h5.<pid>.<random>.tmp``; the next write of m.h5 deletes it
+    when that process is gone, and keeps a live writer's."""
+    import subprocess
+    import sys
+
+    from mmstn_runtime.atomic import atomic_path as runtime_atomic_path
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".m.h5.{dead.pid}.abc123.tmp"
+    stale.write_bytes(b"half a build")
+    live = tmp_path / f".m.h5.{os.getppid()}.def456.tmp"  # our parent is alive
+    live.write_bytes(b"another build in progress")
+    recent = tmp_path / f".m.h5.{dead.pid}.ghi789.tmp"  # dead here, but touched a moment ago
+    recent.write_bytes(b"perhaps a writer on another host")
+    for old in (stale, live):
+        os.utime(old, (1_000_000, 1_000_000))
+    geometry_image.write_model(tmp_path / "m.h5", small_image())
+    assert not stale.exists() and live.exists() and recent.exists()
+    stale.write_bytes(b"half a fit output")
+    os.utime(stale, (1_000_000, 1_000_000))
+    with runtime_atomic_path(tmp_path / "m.h5") as temporary:
+        temporary.write_bytes(b"x")
+    assert not stale.exists() and live.exists() and recent.exists()
