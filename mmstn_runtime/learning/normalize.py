@@ -71,6 +71,8 @@ def normalize_images(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
     """Textures, masks, landmarks and theta of every photo; written to ``out_dir`` when given
     (``STEM_texture.png``, ``STEM_mask.png``, ``STEM.json``, ``contact_sheet.png``).
 
+    Photos smaller than 2 x 2 px are skipped like unreadable ones (``strict``: ValueError).
+
     Returns:
         one dict per readable photo: ``path``, ``theta`` (photo pixels), ``landmarks (L, 2)``
         photo pixels, ``texture (C, H', W')``, ``mask (1, H', W')``, ``crop`` (PIL image).
@@ -100,6 +102,11 @@ def normalize_images(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
             box = batch["box"][b].tolist()
             th = theta_to_image(theta_crop[b:b + 1].double(), box, S)
             photo = load_image(path).to(device)
+            if min(photo.shape[-2:]) < 2:  # the sampler needs 2 x 2 pixels
+                if strict:
+                    raise ValueError(f"{path}: the image is {photo.shape[-1]}x{photo.shape[-2]} "
+                                     "px, too small to sample (at least 2x2)")
+                continue  # counted as skipped, as an unreadable image
             out = stn(photo.to(stn.model.mean.dtype), th.to(stn.model.mean.dtype))
             available = stn.landmark_available.cpu().numpy()
             res = {"path": path, "theta": th[0].cpu().numpy(), "box": box,

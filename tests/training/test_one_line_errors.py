@@ -116,3 +116,35 @@ def test_an_unwritable_output_folder_is_one_line(tmp_path, tiny_model_path, tiny
     r = CliRunner().invoke(mmstn, ["train", tiny_config, "--data", tiny_synth, "--out", str(target),
                                    "--max-steps", "1"])
     assert _one_error(r) == f"Error: {target}: Not a directory"
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, tiny_synth, tiny_model_path):
+    from mmstn_runtime.learning.config import load_config
+    from mmstn_runtime.learning.train import main
+
+    from .conftest import TINY_CONFIG
+
+    d = tmp_path_factory.mktemp("one_line_run")
+    (d / "tiny.toml").write_text(TINY_CONFIG.format(model=tiny_model_path))
+    main(load_config(d / "tiny.toml"), tiny_synth, d / "run", max_steps=1)
+    return d / "run" / "checkpoint.pt"
+
+
+def test_a_one_pixel_photo_is_skipped_by_normalize(tmp_path, trained):
+    from PIL import Image
+
+    from .conftest import write_image
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    Image.new("RGB", (1, 1), (200, 10, 10)).save(photos / "dot.png")
+    write_image(photos / "face.png", size=(40, 30))
+    result = CliRunner().invoke(mmstn, ["normalize", "--checkpoint", str(trained), str(photos),
+                                        "--out", str(tmp_path / "norm")])
+    assert result.exit_code == 0, result.output
+    assert "normalised 1 image(s)" in result.output and "skipped 1 unreadable" in result.output
+    assert (tmp_path / "norm" / "face_texture.png").is_file() and not (tmp_path / "norm" / "dot.json").exists()
+    strict = CliRunner().invoke(mmstn, ["normalize", "--checkpoint", str(trained), str(photos),
+                                        "--out", str(tmp_path / "norm2"), "--strict"])
+    assert _one_error(strict) == f"Error: {photos / 'dot.png'}: the image is 1x1 px, too small to sample (at least 2x2)"
