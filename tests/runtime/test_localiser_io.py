@@ -7,7 +7,9 @@ import torch
 from mmstn_runtime.io import load_image, read_pts, write_pts
 from mmstn_runtime.learning.localiser import Localiser, theta_bias
 
-FACES = "../shared/data/faces"
+from tests.conftest import FACES_DIR
+
+FACES = str(FACES_DIR)  # not relative to the current folder: pytest may run from anywhere
 
 
 class TestLocaliser:
