@@ -54,6 +54,11 @@ def _load_v73(path, names) -> dict[str, np.ndarray]:
         raise AssetError(f"cannot read MATLAB v7.3 file ({str(err).splitlines()[0]})", path) from None
     out = {}
     with f:
+        from .safe_hdf5 import unsafe_object
+
+        unsafe = unsafe_object(f)
+        if unsafe:
+            raise AssetError(unsafe, path)
         for name in names if names is not None else list(f.keys()):
             if name not in f or not isinstance(f[name], h5py.Dataset):
                 continue

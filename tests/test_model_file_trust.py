@@ -195,3 +195,20 @@ def test_inspect_on_malformed_attributes_is_one_line(edit, message, tmp_path):
     with h5py.File(model, "r+") as f:
         edit(f)
     assert _one_error(CliRunner().invoke(assets_cli, ["inspect", str(model)])) == f"Error: {model}: {message}"
+
+
+@pytest.mark.parametrize("reader", ["bfm2017", "matlab v7.3", "embedding"])
+def test_the_other_hdf5_readers_refuse_links_out_of_the_file(reader, tmp_path):
+    from mmstn_assets import matlab, stage_file
+    from mmstn_assets.errors import AssetError
+    from mmstn_assets.sources import bfm2017
+
+    secret = _secret_file(tmp_path)
+    path = tmp_path / "input.h5"
+    with h5py.File(path, "w") as f:
+        f["shape/model/mean"] = h5py.ExternalLink(str(secret), "names")
+    read = {"bfm2017": lambda: bfm2017.read_bfm2017(path),
+            "matlab v7.3": lambda: matlab._load_v73(path, None),
+            "embedding": lambda: stage_file.read_prepared(path)}[reader]
+    with pytest.raises(AssetError, match="shape/model/mean is an external link to"):
+        read()

@@ -56,6 +56,11 @@ def read_bfm2017(bfm=None, expressions=None, **_ignored) -> LinearFaceModel:
     except OSError as err:
         raise AssetError(f"not an HDF5 file ({str(err).splitlines()[0]})", path) from None
     with f:
+        from ..safe_hdf5 import unsafe_object
+
+        unsafe = unsafe_object(f)
+        if unsafe:
+            raise AssetError(unsafe, path)
         missing = [name for name in DATASETS if name not in f]
         if missing:
             raise AssetError(f"missing dataset '{missing[0]}' (not a BFM 2017 Statismo file)", path)
