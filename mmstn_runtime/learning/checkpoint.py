@@ -73,6 +73,17 @@ def remove_stale_temporaries(path) -> list:
     return removed
 
 
+def _legacy_numpy_globals() -> list:
+    """What checkpoints written before the RNG states were tensors need: numpy's plain-array
+    reconstruction (ndarray, dtype, the uint32 dtype class). None of them runs code; an array of
+    Python objects would still need its objects' classes, which stay refused."""
+    try:
+        from numpy._core.multiarray import _reconstruct
+    except ImportError:  # numpy < 2
+        from numpy.core.multiarray import _reconstruct
+    return [_reconstruct, np.ndarray, np.dtype, type(np.dtype(np.uint32))]
+
+
 def read_checkpoint(path) -> dict:
     """The checkpoint dict at ``path``, loaded with ``torch.load(weights_only=True)``: tensors,
     numbers, strings, lists and dicts only, so a crafted pickle cannot run code.
@@ -90,7 +101,8 @@ def read_checkpoint(path) -> dict:
     if os.path.getsize(path) == 0:
         raise CheckpointError(f"{path}: the checkpoint is empty")
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
+        with torch.serialization.safe_globals(_legacy_numpy_globals()):
+            ck = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
         # torch's message: a long preamble line, the reason, then a pointer to the docs
         lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
@@ -128,11 +140,19 @@ def set_rng_state(s: dict) -> None:
     """Restore the states written by :func:`rng_state`."""
     torch.set_rng_state(s["torch"])
     n = s["numpy"]
+    if not isinstance(n, dict):  # a legacy checkpoint: np.random.get_state()'s tuple
+        np.random.set_state(tuple(n))
+        random.setstate(tuple(tuple(v) if isinstance(v, list) else v for v in s["python"]))
+        return _set_cuda_state(s)
     np.random.set_state({"bit_generator": n["bit_generator"],
                          "state": {"key": np.asarray(n["key"], dtype=np.uint32), "pos": int(n["pos"])},
                          "has_gauss": int(n["has_gauss"]), "gauss": float(n["gauss"])})
     version, internal, gauss = s["python"]
     random.setstate((int(version), tuple(int(v) for v in internal), gauss))
+    _set_cuda_state(s)
+
+
+def _set_cuda_state(s: dict) -> None:
     if s.get("cuda") is not None and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(s["cuda"])
 

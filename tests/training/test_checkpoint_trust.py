@@ -161,3 +161,30 @@ def test_overwrite_and_resume_together_are_refused(tmp_path, tiny_config, tiny_s
                                         str(tmp_path / "run"), "--resume", "--overwrite"])
     assert result.exit_code == 1
     assert "not both" in result.output
+
+
+def test_a_checkpoint_with_legacy_numpy_rng_state_still_loads(tmp_path, tiny_run):
+    """Checkpoints written before the change hold numpy's RNG state as an ndarray tuple: plain
+    arrays are allowed, and their state still restores."""
+    run, _ = tiny_run
+    ck = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=True)
+    np.random.seed(5)
+    ck["rng"]["numpy"] = np.random.get_state()  # the old format: ('MT19937', ndarray, ...)
+    ck["rng"]["python"] = random.getstate()
+    expected = np.random.rand(3)
+    torch.save(ck, tmp_path / "old.pt")
+    back = ckmod.read_checkpoint(tmp_path / "old.pt")
+    assert isinstance(back["rng"]["numpy"][1], np.ndarray)
+    np.random.seed(0)
+    ckmod.set_rng_state(back["rng"])
+    assert np.array_equal(np.random.rand(3), expected)
+
+
+def test_an_array_of_objects_is_still_refused(tmp_path):
+    marker = tmp_path / "code-ran"
+    bad = np.empty(1, dtype=object)
+    bad[0] = _Trap(marker)
+    torch.save({"rng": bad}, tmp_path / "objects.pt")
+    with pytest.raises(ckmod.CheckpointError, match="not a safe mmstn checkpoint"):
+        ckmod.read_checkpoint(tmp_path / "objects.pt")
+    assert not marker.exists()
