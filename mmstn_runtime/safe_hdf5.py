@@ -34,6 +34,8 @@ def unsafe_object(f: h5py.Group) -> Optional[str]:
                             "(refused: a model file must hold its own data)")
         elif isinstance(info, h5py.SoftLink):
             problems.append(f"{name} is a soft link to {info.path} (refused)")
+        elif not isinstance(info, h5py.HardLink):  # a user-defined link class
+            problems.append(f"{name} is a {type(info).__name__} (refused)")
         return None
 
     f.visititems_links(link)
