@@ -212,3 +212,15 @@ def test_the_other_hdf5_readers_refuse_links_out_of_the_file(reader, tmp_path):
             "embedding": lambda: stage_file.read_prepared(path)}[reader]
     with pytest.raises(AssetError, match="shape/model/mean is an external link to"):
         read()
+
+
+def test_the_two_safe_hdf5_copies_are_the_same_code():
+    """The runtime may not import mmstn_assets, so the module exists twice; only the
+    docstring may differ."""
+    import inspect
+
+    def body(module):
+        text = inspect.getsource(module)
+        return text[text.index('"""', 3) + 3:]
+
+    assert body(assets_safe) == body(runtime_safe)
