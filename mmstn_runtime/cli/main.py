@@ -98,6 +98,11 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
                 raise click.ClickException(f"{landmark_files[int(index.rstrip(':'))]}: "
                                            f"{rest.lstrip(': ')}") from None
         raise click.ClickException(f"fit: {e}") from None
+    finite = torch.isfinite(result.theta).all(1) & torch.isfinite(result.mean_error)
+    if not bool(finite.all()):
+        i = int(torch.nonzero(~finite)[0])
+        raise click.ClickException(f"{landmark_files[i]}: the fit did not converge (NaN or inf "
+                                   "in theta); nothing was written")
     try:
         _write_fits(out_dir, stems, images, landmark_files, model_path, model, landmark_set,
                     visibility, photos, pts, result)
@@ -149,7 +154,7 @@ def _write_fits(out_dir, stems, images, landmark_files, model_path, model, landm
             "objective": float(result.cost[i]),
         }
         with atomic_path(os.path.join(out_dir, f"{stem}.json")) as temporary:
-            temporary.write_text(json.dumps(doc, indent=2), encoding="utf-8")
+            temporary.write_text(json.dumps(doc, indent=2, allow_nan=False), encoding="utf-8")
         _overlay(os.path.join(out_dir, f"{stem}_overlay.png"), photos[i][0], out.points[0],
                  model.valid, pts[i], out.landmarks[0].numpy(), result.usable[i].numpy())
 

@@ -57,3 +57,27 @@ def test_fit_cli_reports_degenerate_landmarks(case, message, tmp_path, model_pat
     assert result.exit_code == 1 and len(lines) == 1, result.output
     assert lines[0].startswith(f"Error: {pts}: ") and message in lines[0], lines[0]
     assert not (tmp_path / "out").exists()
+
+
+def test_a_fit_that_ends_in_nan_writes_nothing(tmp_path, model_path, model64, monkeypatch):
+    """(Whatever the cause) a non-finite theta is an error, never a JSON with a bare NaN."""
+    import mmstn_runtime.fitting.fit as fit_module
+
+    real = fit_module.fit_landmarks
+
+    def broken(*args, **kwargs):
+        res = real(*args, **kwargs)
+        theta = res.theta.clone()
+        theta[0, 6] = float("nan")
+        return res._replace(theta=theta)
+
+    monkeypatch.setattr(fit_module, "fit_landmarks", broken)
+    image = tmp_path / "face.png"
+    Image.fromarray(np.zeros((160, 200, 3), np.uint8)).save(image)
+    pts = _write_pts(tmp_path / "face.pts", _face_points(model64))
+    result = CliRunner().invoke(main, ["fit", model_path, "--image", str(image), "--landmarks",
+                                       str(pts), "--out", str(tmp_path / "out")])
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert result.exit_code == 1 and lines == [f"Error: {pts}: the fit did not converge (NaN or inf "
+                                               "in theta); nothing was written"], result.output
+    assert not (tmp_path / "out").exists()
