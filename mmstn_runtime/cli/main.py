@@ -104,16 +104,32 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
         raise click.ClickException(f"no face to fit ({len(problems)} photo(s) skipped)")
     if strict or landmark_files:  # named pairs (or --strict): an unreadable image fails before any output
         from mmstn_runtime.io import ImageReadError, WORK_PIXELS, read_image
+        sizes = {}
         for path in dict.fromkeys(f.image for f in faces if f.source != "detected"):
             try:
-                read_image(path, "RGB", WORK_PIXELS)
+                d = read_image(path, "RGB", WORK_PIXELS)
             except ImageReadError as e:
                 raise click.ClickException(str(e)) from None
+            sizes[path] = (d.image.size[1] * d.scale, d.image.size[0] * d.scale)
+        usable = model.landmarks(landmark_set)[1].numpy()
+        for f in faces:
+            if f.source != "detected" and f.image in sizes:
+                _check_inside(f.source, f.landmarks, usable, sizes[f.image])
     lms = torch.tensor(np.stack([f.landmarks for f in faces]), dtype=torch.float64)
     try:
         result = fit_landmarks(model, lms, landmark_set=landmark_set)
     except ValueError as e:
+        if str(e).startswith("batch item "):  # name the file instead of the batch position
+            index, _, rest = str(e)[len("batch item "):].partition(" ")
+            if index.rstrip(":").isdigit():
+                raise click.ClickException(f"{landmark_files[int(index.rstrip(':'))]}: "
+                                           f"{rest.lstrip(': ')}") from None
         raise click.ClickException(f"fit: {e}") from None
+    finite = torch.isfinite(result.theta).all(1) & torch.isfinite(result.mean_error)
+    if not bool(finite.all()):
+        i = int(torch.nonzero(~finite)[0])
+        raise click.ClickException(f"{landmark_files[i]}: the fit did not converge (NaN or inf "
+                                   "in theta); nothing was written")
     try:
         written = _write_fits(out_dir, faces, model_path, model, landmark_set, visibility,
                               result, strict)
@@ -129,6 +145,21 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
         raise click.ClickException(f"no face fitted ({len(problems)} photo(s) skipped)")
     click.echo(_summary([(f, float(result.mean_error[i])) for i, (f, msg) in enumerate(written)
                          if not msg], out_dir, problems))
+
+
+def _check_inside(pts_path, points, available, image_hw) -> None:
+    """One-line error when a landmark the model uses lies farther than one image size outside
+    the image (a .pts of another image, or of another resolution)."""
+    H, W = int(image_hw[0]), int(image_hw[1])
+    reach = float(max(H, W))
+    x, y = points[:, 0], points[:, 1]
+    far = available.astype(bool) & ((x < -reach) | (x > W - 1 + reach) | (y < -reach)
+                                    | (y > H - 1 + reach))
+    if far.any():
+        k = int(np.nonzero(far)[0][0])
+        raise click.ClickException(
+            f"{pts_path}: point {k + 1} at ({x[k]:.1f}, {y[k]:.1f}) px is far outside the "
+            f"{W}x{H} image ({int(far.sum())} such point(s)); is it the .pts of this image?")
 
 
 @main.command("detect")
@@ -262,7 +293,7 @@ def _write_fits(out_dir, faces, model_path, model, landmark_set, visibility, res
             doc["detection"] = {"score": face.score, "box": [float(v) for v in face.box],
                                 "points": face.landmarks.tolist()}
         with atomic_path(os.path.join(out_dir, f"{stem}.json")) as temporary:
-            temporary.write_text(json.dumps(doc, indent=2), encoding="utf-8")
+            temporary.write_text(json.dumps(doc, indent=2, allow_nan=False), encoding="utf-8")
         given = (face.landmarks + 0.5) / k - 0.5
         _overlay(os.path.join(out_dir, f"{stem}_overlay.png"), photo[0], out.points[0],
                  model.valid, given, out.landmarks[0].numpy(), result.usable[i].numpy())

@@ -110,6 +110,8 @@ def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
             called when first needed (default: ``FaceDetector()``; raises
             ``DetectionUnavailable`` without the extra).
 
+    Photos smaller than 2 x 2 px are skipped like unreadable ones (``strict``: ValueError).
+
     Returns:
         ``(results, problems)``: one dict per face: ``path``, ``stem``, ``theta`` (photo
         pixels), ``landmarks (L, 2)`` photo pixels, ``texture (C, H', W')``, ``mask (1, H', W')``,

@@ -26,11 +26,13 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from mmstn_runtime.learning.builders import build_localiser, load_model, make_datasets, make_optimizer, make_scheduler
-from mmstn_runtime.learning.checkpoint import rng_state, save_checkpoint, set_rng_state
+from mmstn_runtime.learning.checkpoint import (CheckpointError, load_localiser_state, read_checkpoint,
+                                               rng_state, save_checkpoint, set_rng_state)
 from mmstn_runtime.learning.config import ConfigError
 from mmstn_runtime.learning.data import ResumableSampler, collate_with_flips
 from mmstn_runtime.learning.data.readers import DatasetError
-from mmstn_runtime.learning.distributed import all_reduce, dist_info, pick_device, sync_batchnorm
+from mmstn_runtime.learning.distributed import (all_reduce, dist_info, init_process_group, pick_device,
+                                                sync_batchnorm)
 from mmstn_runtime.learning.objective import step_losses
 from mmstn_runtime.atomic import atomic_path, write_text
 from mmstn_runtime.learning.report import write_report
@@ -83,18 +85,83 @@ def train_one_epoch(stn, localiser, optimizer, scheduler, loader, cfg, state, ho
 
 
 # ----------------------------------------------------------------------------- main
+RUN_OUTPUTS = ("checkpoint.pt", "best.pt", "metrics.csv", "curves.png", "tensorboard", "config.json",
+               "report.html")
+
+
+def check_run_folder(out_dir, resume: bool, overwrite: bool) -> None:
+    """Refuse to train into a run folder that already holds files unless ``resume`` (continue
+    it) or ``overwrite`` (start afresh, removing its previous outputs) is given."""
+    if resume and overwrite:
+        raise ValueError(f"{out_dir}: give --resume or --overwrite, not both")
+    if resume or overwrite or not os.path.isdir(out_dir):
+        return
+    present = sorted(os.listdir(out_dir))
+    if present:
+        raise ValueError(f"{out_dir}: the run folder is not empty ({', '.join(present[:3])}"
+                         f"{', ...' if len(present) > 3 else ''}); give --resume to continue "
+                         f"it or --overwrite to start afresh")
+
+
+def _remove_previous_outputs(out_dir) -> None:
+    import shutil
+
+    for name in RUN_OUTPUTS:
+        path = os.path.join(out_dir, name)
+        if os.path.isdir(path) and not os.path.islink(path):
+            shutil.rmtree(path)
+        elif os.path.lexists(path):
+            os.remove(path)
+
+
+def _restore(ck: dict, ckpt_path: str, localiser, optimizer, cfg, state, max_steps, rank):
+    """Apply a resume checkpoint; returns ``(scheduler, horizon)``. CheckpointError (one line)
+    when a part is missing or does not fit."""
+    needed = ("localiser", "optimizer", "scheduler", "step", "epoch", "batch_in_epoch",
+              "skipped", "horizon", "rng")
+    absent = [k for k in needed if k not in ck]
+    if absent:
+        raise CheckpointError(f"{ckpt_path}: not a resumable mmstn checkpoint (no "
+                              f"{', '.join(absent)})")
+    load_localiser_state(localiser, ck["localiser"], ckpt_path)
+    horizon = int(ck["horizon"])
+    # the scheduler first: creating a LambdaLR sets every group's lr to lambda(0) x base; the
+    # optimizer state loaded after it brings back the lr of the checkpoint's step
+    scheduler = make_scheduler(cfg, optimizer, horizon)
+    try:
+        optimizer.load_state_dict(ck["optimizer"])
+    except (ValueError, KeyError, RuntimeError) as e:
+        raise CheckpointError(f"{ckpt_path}: the optimizer state does not fit "
+                              f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+    for k in ("step", "epoch", "batch_in_epoch", "skipped"):
+        state[k] = int(ck[k])
+    state["last_val"] = ck.get("last_val", {})
+    state["wall0"] = float(ck.get("wall_s", 0.0))
+    state["best_val"] = float(ck.get("best_val", math.inf))
+    state["max_steps"] = max(max_steps, state["step"]) if max_steps else horizon
+    scheduler.load_state_dict(ck["scheduler"])
+    rng = ck["rng"]
+    set_rng_state(rng[rank] if isinstance(rng, list) and rank < len(rng)
+                  else rng[0] if isinstance(rng, list) else rng)
+    return scheduler, horizon
+
+
 def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool = False,
-         val=None, progress: Optional[bool] = None) -> dict:
-    """Train; returns the last validation figures (rank 0) and the run summary."""
+         val=None, progress: Optional[bool] = None, overwrite: bool = False) -> dict:
+    """Train; returns the last validation figures (rank 0) and the run summary.
+
+    ``out_dir`` must be empty or absent unless ``resume`` (continue from its checkpoint) or
+    ``overwrite`` (remove its checkpoint, metrics, curves and TensorBoard log first)."""
     from mmstn_runtime.learning.evaluate import evaluate
 
+    check_run_folder(os.fspath(out_dir), resume, overwrite)
     rank, world, local_rank = dist_info()
     distributed = world > 1
     device = pick_device(cfg, local_rank)
     if distributed and not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        init_process_group("nccl" if device.type == "cuda" else "gloo")
     if device.type == "cuda":
-        torch.cuda.setpick_device(device)
+        torch.cuda.set_device(device)
     rc = cfg["run"]
     if rc["threads"]:
         torch.set_num_threads(rc["threads"])
@@ -112,8 +179,6 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")
     metrics_path = os.path.join(out_dir, "metrics.csv")
     best_path = os.path.join(out_dir, "best.pt")
-    if rank == 0:
-        write_text(os.path.join(out_dir, "config.json"), json.dumps(cfg, indent=1) + "\n")
 
     model = load_model(cfg, device)
     train_ds, val_ds = make_datasets(cfg, os.fspath(data), val, model.n_params)
@@ -151,34 +216,28 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
     resumed = resume
     sched_horizon = horizon
     if resumed:
-        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        ck = read_checkpoint(ckpt_path)
         if ck.get("world_size", 1) != world:
             log.warning("checkpoint was written with %s process(es), resuming with %d: the "
                         "data order after the resume point differs", ck.get("world_size"), world)
-        localiser.load_state_dict(ck["localiser"])
-        optimizer.load_state_dict(ck["optimizer"])
-        for k in ("step", "epoch", "batch_in_epoch", "skipped"):
-            state[k] = ck[k]
-        state["last_val"] = ck.get("last_val", {})
-        state["wall0"] = float(ck.get("wall_s", 0.0))
-        state["best_val"] = float(ck.get("best_val", math.inf))
-        sched_horizon = ck["horizon"]
-        state["max_steps"] = max(max_steps, ck["step"]) if max_steps else sched_horizon
-        scheduler = make_scheduler(cfg, optimizer, sched_horizon)
-        scheduler.load_state_dict(ck["scheduler"])
-        rng = ck["rng"]
-        set_rng_state(rng[rank] if isinstance(rng, list) and rank < len(rng)
-                       else rng[0] if isinstance(rng, list) else rng)
+        scheduler, sched_horizon = _restore(ck, ckpt_path, localiser, optimizer, cfg, state,
+                                            max_steps, rank)
         if rank == 0:
             truncate_metrics(metrics_path, state["step"])
             log.info("resumed from %s at step %d (epoch %d, batch %d)", ckpt_path,
                      state["step"], state["epoch"], state["batch_in_epoch"])
     else:
         scheduler = make_scheduler(cfg, optimizer, horizon)
-        if rank == 0 and os.path.exists(metrics_path):
-            os.remove(metrics_path)
+        if rank == 0 and overwrite:
+            _remove_previous_outputs(out_dir)
+    if rank == 0:
+        write_text(os.path.join(out_dir, "config.json"), json.dumps(cfg, indent=1) + "\n")
 
+    # Each DataLoader iterator draws a base seed; from its own generator, not the global torch
+    # RNG, so starting an epoch's iterator mid-epoch after --resume leaves the global draws
+    # (the checkpointed RNG state) exactly as in an uninterrupted run.
     loader = DataLoader(train_ds, batch_size=local_B, sampler=sampler,
+                        generator=torch.Generator().manual_seed(seed),
                         num_workers=cfg["data"]["num_workers"], drop_last=True,
                         collate_fn=functools.partial(collate_with_flips, scheme=train_ds.scheme))
     val_loader = None
@@ -187,6 +246,7 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
         if cfg["log"]["val_max_images"] and len(vds) > cfg["log"]["val_max_images"]:
             vds = torch.utils.data.Subset(vds, range(cfg["log"]["val_max_images"]))
         val_loader = DataLoader(vds, batch_size=max(local_B, 16), shuffle=False,
+                                generator=torch.Generator().manual_seed(seed),
                                 num_workers=cfg["data"]["num_workers"],
                                 collate_fn=functools.partial(collate_with_flips, scheme=val_ds.scheme,
                                                                flips=False))
