@@ -29,7 +29,7 @@ SOURCE_FILES := $(MESH) $(BASIS) $(BFM) $(EXP) $(filter-out paper,$(UV))
 FLATTEN_PARAMS := $(BUILD)/.flatten-$(SOURCE)-$(N_ID)-$(N_EXP)-$(notdir $(MESH))-$(notdir $(BASIS))-$(notdir $(BFM))-$(notdir $(EXP))-$(EXP_SCALE)-$(notdir $(UV))
 REMESH_PARAMS  := $(BUILD)/.remesh-$(SIZE)
 
-.PHONY: venv model test demo bench lint clean
+.PHONY: venv model model-300w weights test demo bench lint clean
 
 venv: $(STAMP)
 
@@ -57,6 +57,18 @@ $(MODEL): $(EMBEDDING) $(REMESH_PARAMS)
 
 model: $(MODEL)
 	$(VENV)/bin/mmstn-assets inspect $(MODEL)
+
+# The model of the shipped localiser (weights/mmstn-300w-sfm.pt): SFM, 10 identity + 6 expression.
+MODEL_300W := $(BUILD)/model-10-6.h5
+MIRROR ?= $(or $(MMSTN_DATA_MIRROR),../shared/data)
+model-300w: $(MODEL_300W)
+$(MODEL_300W): $(STAMP) $(ASSET_CODE)
+	$(VENV)/bin/mmstn-assets build --source sfm --size 224 --n-identity 10 --n-expression 6 -o $@
+
+# Retrain the shipped localiser on 300-W (about 40 min on 2 CPU cores) and export it to weights/.
+weights: $(MODEL_300W)
+	$(VENV)/bin/mmstn train configs/300w.toml --data $(MIRROR)/300w/trainset --out runs/300w --overwrite
+	$(PY) -m mmstn_runtime.learning.shipped runs/300w/best.pt weights/mmstn-300w-sfm.pt
 
 test: $(STAMP)
 	$(PY) -m pytest -q

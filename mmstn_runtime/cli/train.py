@@ -35,9 +35,24 @@ def _load_model(path):
         raise _fail(e) from None
 
 
+def _resolve_checkpoint(checkpoint):
+    """``checkpoint``, else the localiser shipped in weights/ (trained on 300-W, research use)."""
+    if checkpoint is not None:
+        return checkpoint
+    from mmstn_runtime.learning.shipped import DEFAULT_WEIGHTS, default_weights
+
+    found = default_weights()
+    if found is None:
+        raise click.UsageError(f"no --checkpoint given and no shipped localiser at {DEFAULT_WEIGHTS}")
+    click.echo(f"using the shipped localiser {os.path.relpath(found)} (trained on 300-W: research "
+               f"use only, weights/README.md)", err=True)
+    return found
+
+
 def _load_checkpoint(checkpoint, model_path):
     import pickle
 
+    checkpoint = _resolve_checkpoint(checkpoint)
     from mmstn_runtime.core.model import ModelFormatError
     from mmstn_runtime.learning.checkpoint import CheckpointError, load_for_inference
     try:
@@ -71,9 +86,10 @@ def _threads(n):
         torch.set_num_threads(n)
 
 
-checkpoint_option = click.option("--checkpoint", "checkpoint", required=True,
+checkpoint_option = click.option("--checkpoint", "checkpoint", default=None,
                                  type=click.Path(exists=True, dir_okay=False),
-                                 help="checkpoint.pt of `mmstn train`.")
+                                 help="checkpoint.pt of `mmstn train` (default: the localiser "
+                                      "shipped in weights/, trained on 300-W).")
 model_option = click.option("--model", "model_path", default=None,
                             type=click.Path(exists=True, dir_okay=False),
                             help="Model file (default: the one in the checkpoint's config).")
@@ -218,8 +234,10 @@ def eval_cmd(checkpoint, predictions, dataset, out_dir, kind, crop, margin, batc
     """
     from mmstn_runtime.learning.data.readers import DatasetError
 
-    if (checkpoint is None) == (predictions is None):
-        raise click.UsageError("give exactly one of --checkpoint and --predictions")
+    if checkpoint is not None and predictions is not None:
+        raise click.UsageError("give --checkpoint or --predictions, not both")
+    if predictions is None:
+        checkpoint = _resolve_checkpoint(checkpoint)
     name = os.path.basename(os.path.normpath(dataset))
     label = label or name
     if predictions is not None:

@@ -168,8 +168,25 @@ def load_for_inference(checkpoint, model_path=None, device=None):
     cfg = copy.deepcopy(ck["config"])
     if model_path is not None:
         cfg["model"]["path"] = os.fspath(model_path)
+    elif ck.get("format") == "mmstn-localiser-1":  # a shipped file: its model path is the repo's
+        from mmstn_runtime.learning.shipped import REPO_ROOT
+
+        p = cfg["model"]["path"]
+        if not os.path.isabs(p) and not os.path.exists(p):
+            cfg["model"]["path"] = os.path.join(REPO_ROOT, p)
     device = torch.device(device) if device is not None else torch.device("cpu")
+    if not os.path.isfile(cfg["model"]["path"]):
+        hint = ck.get("model_build", "")
+        raise CheckpointError(f"{cfg['model']['path']}: the model file of {checkpoint} is missing"
+                              + (f"; build it with `{hint}`" if hint else ""))
     model = load_model(cfg, device)
+    want = ck.get("model_fingerprint")
+    if want:
+        from mmstn_runtime.learning.shipped import model_fingerprint
+
+        if model_fingerprint(model) != want:
+            raise CheckpointError(f"{cfg['model']['path']}: not the model {checkpoint} was trained "
+                                  f"with (its mean and basis differ)")
     localiser = build_localiser(cfg, model)
     load_localiser_state(localiser, ck["localiser"], checkpoint)
     localiser.to(device).eval()

@@ -188,6 +188,13 @@ def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
                 raise
             problems.append((path, str(e)))
             continue
+        w, h = decoded.image.size
+        if min(w, h) < 2:  # the sampler needs 2 x 2 pixels
+            text = f"{path}: the image is {w}x{h} px, too small to sample (at least 2x2)"
+            if strict:
+                raise ValueError(text)
+            problems.append((path, text))
+            continue
         faces = _faces_of(path, decoded, crop, L, stn.landmark_set, get_detector)
         if not faces:
             if strict:

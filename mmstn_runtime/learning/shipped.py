@@ -5,7 +5,8 @@ A shipped file holds what inference needs and nothing of the run's state: ``loca
 state dict, float32), ``config`` (the training config; ``model.path`` is where the model file is
 expected, relative to the repository), ``n_params``, ``input_size``, ``model_fingerprint``
 (sha256 of the model's mean and basis, so a different model file is refused) and ``trained_on``
-(a line on the training data and its terms). It loads with ``torch.load(weights_only=True)``.
+(a line on the training data and its terms), ``model_build`` (the command that builds the model
+file). It loads with ``torch.load(weights_only=True)``.
 """
 from __future__ import annotations
 
@@ -37,7 +38,7 @@ def model_fingerprint(model) -> str:
     return h.hexdigest()
 
 
-def export_weights(checkpoint, out, trained_on: str) -> str:
+def export_weights(checkpoint, out, trained_on: str, model_build: str = "") -> str:
     """Write the shipped form of a training checkpoint to ``out`` (atomically); returns ``out``."""
     from mmstn_runtime.atomic import atomic_path
     from mmstn_runtime.learning.checkpoint import load_for_inference
@@ -47,7 +48,33 @@ def export_weights(checkpoint, out, trained_on: str) -> str:
              for k, v in localiser.state_dict().items()}
     obj = {"localiser": state, "config": cfg, "n_params": stn.model.n_params,
            "input_size": cfg["data"]["input_size"], "model_fingerprint": model_fingerprint(stn.model),
-           "trained_on": trained_on, "format": "mmstn-localiser-1"}
+           "trained_on": trained_on, "model_build": model_build, "format": "mmstn-localiser-1"}
     with atomic_path(out) as tmp:
         torch.save(obj, tmp)
     return os.fspath(out)
+
+
+TRAINED_ON = ("300-W training set (LFPW, HELEN, AFW; 2,012 faces, 10 % held out by photo for "
+              "validation): research use only, not for commercial use (300-W terms)")
+MODEL_BUILD = "make model-300w"
+
+
+def main(argv=None) -> int:
+    """``python -m mmstn_runtime.learning.shipped CHECKPOINT OUT``: export for weights/."""
+    import sys
+
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 2:
+        print("usage: python -m mmstn_runtime.learning.shipped CHECKPOINT OUT", file=sys.stderr)
+        return 2
+    try:
+        export_weights(args[0], args[1], TRAINED_ON, MODEL_BUILD)
+    except (ValueError, OSError) as e:
+        print(f"Error: {str(e).splitlines()[0]}", file=sys.stderr)
+        return 1
+    print(f"wrote {args[1]} ({os.path.getsize(args[1]) / 1e6:.1f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

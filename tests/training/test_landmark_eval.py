@@ -150,7 +150,7 @@ def test_eval_predictions_round_trip(tmp_path):
         assert (tmp_path / "e1" / f).is_file()
 
 
-def test_eval_predictions_missing_file_is_one_line(tmp_path):
+def test_eval_predictions_missing_file_is_one_line(tmp_path, monkeypatch):
     gt = _faces_folder(tmp_path / "data")
     (tmp_path / "pred").mkdir()
     write_pts(tmp_path / "pred" / "solo.pts", gt["solo"])
@@ -159,8 +159,13 @@ def test_eval_predictions_missing_file_is_one_line(tmp_path):
     assert r.output.strip() == (f"Error: {tmp_path / 'pred'}: no prediction for 2 of 3 faces "
                                 f"(first: group_1.pts)")
     assert not (tmp_path / "e").exists()
+    r = _run(["--predictions", tmp_path / "pred", "--checkpoint", tmp_path / "pred" / "solo.pts",
+              tmp_path / "data"])
+    assert r.exit_code == 2 and "give --checkpoint or --predictions, not both" in r.output
+    import mmstn_runtime.learning.shipped as shipped
+    monkeypatch.setattr(shipped, "DEFAULT_WEIGHTS", str(tmp_path / "none.pt"))
     r = _run([tmp_path / "data"])
-    assert r.exit_code == 2 and "exactly one of --checkpoint and --predictions" in r.output
+    assert r.exit_code == 2 and "no --checkpoint given and no shipped localiser" in r.output
 
 
 @pytest.fixture(scope="module")

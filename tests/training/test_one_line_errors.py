@@ -141,10 +141,10 @@ def test_a_one_pixel_photo_is_skipped_by_normalize(tmp_path, trained):
     Image.new("RGB", (1, 1), (200, 10, 10)).save(photos / "dot.png")
     write_image(photos / "face.png", size=(40, 30))
     result = CliRunner().invoke(mmstn, ["normalize", "--checkpoint", str(trained), str(photos),
-                                        "--out", str(tmp_path / "norm")])
+                                        "--out", str(tmp_path / "norm"), "--crop", "none"])
     assert result.exit_code == 0, result.output
-    assert "normalised 1 image(s)" in result.output and "skipped 1 unreadable" in result.output
+    assert "normalised 1 face(s) of 1 image(s)" in result.output and "skipped 1 " in result.output
     assert (tmp_path / "norm" / "face_texture.png").is_file() and not (tmp_path / "norm" / "dot.json").exists()
     strict = CliRunner().invoke(mmstn, ["normalize", "--checkpoint", str(trained), str(photos),
-                                        "--out", str(tmp_path / "norm2"), "--strict"])
+                                        "--out", str(tmp_path / "norm2"), "--strict", "--crop", "none"])
     assert _one_error(strict) == f"Error: {photos / 'dot.png'}: the image is 1x1 px, too small to sample (at least 2x2)"
