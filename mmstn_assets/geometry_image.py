@@ -13,6 +13,7 @@ import h5py
 import numpy as np
 
 from .atomic import atomic_path
+from .contour import ContourCurves
 from .errors import AssetError
 
 FORMAT = "mmstn-geometry-image"
@@ -46,6 +47,7 @@ class GeometryImage:
     provenance: dict
     quality: dict = dataclasses.field(default_factory=dict)
     source_mirror: np.ndarray | None = None  # (N,) mirror vertex of each source vertex
+    contours: dict[str, ContourCurves] = dataclasses.field(default_factory=dict)  # optional jaw curves per set
 
     @property
     def height(self) -> int:
@@ -85,12 +87,47 @@ def write_model(path, image: GeometryImage) -> None:
                 group.create_dataset("names", data=_strings(marks.names))
                 group.create_dataset("uv", data=marks.uv.astype(np.float32))
                 group.create_dataset("available", data=marks.available.astype(np.uint8))
+            for name, curves in image.contours.items():
+                _write_contour(f.create_group(f"landmarks/{name}/contour"), curves)
             source = f.create_group("source")
             source.create_dataset("vertices", data=image.source_vertices.astype(np.float32))
             source.create_dataset("faces", data=image.source_faces.astype(np.int32))
             source.create_dataset("uv", data=image.source_uv.astype(np.float32))
             if image.source_mirror is not None:
                 source.create_dataset("mirror", data=image.source_mirror.astype(np.int32))
+
+
+CONTOUR_DATASETS = ("point", "uv", "count", "outward", "frontal")
+
+
+def _write_contour(group, curves: ContourCurves) -> None:
+    """``landmarks/<set>/contour``: the jaw curves (docs/model-format.md, mmstn_assets.contour)."""
+    group.create_dataset("point", data=curves.point.astype(np.int32))
+    group.create_dataset("uv", data=curves.uv.astype(np.float32))
+    group.create_dataset("count", data=curves.count.astype(np.int32))
+    group.create_dataset("outward", data=curves.outward.astype(np.float32))
+    group.create_dataset("frontal", data=curves.frontal.astype(np.float32))
+
+
+def _read_contours(f) -> dict[str, ContourCurves]:
+    return {name: ContourCurves(**{key: group[f"contour/{key}"][()] for key in CONTOUR_DATASETS})
+            for name, group in (f["landmarks"].items() if "landmarks" in f else []) if "contour" in group}
+
+
+def _contour_problems(name: str, curves: ContourCurves, n_points: int) -> list[str]:
+    k = len(curves.point)
+    shapes = {"uv": curves.uv.shape, "count": curves.count.shape, "outward": curves.outward.shape, "frontal": curves.frontal.shape}
+    if curves.uv.ndim != 3 or shapes != {"uv": (k, curves.uv.shape[1], 2), "count": (k,), "outward": (k, 3), "frontal": (k, 2)}:
+        return [f"landmarks/{name}/contour: point, uv (K, C, 2), count, outward (K, 3) and frontal (K, 2) disagree in shape"]
+    if k and (curves.point.min() < 0 or curves.point.max() >= n_points):
+        return [f"landmarks/{name}/contour/point must index the set's {n_points} points"]
+    if k and (curves.count.min() < 1 or curves.count.max() > curves.uv.shape[1]):
+        return [f"landmarks/{name}/contour/count must lie in 1..{curves.uv.shape[1]}"]
+    if not np.isfinite(curves.uv).all() or (curves.uv < 0).any() or (curves.uv > 1).any():
+        return [f"landmarks/{name}/contour/uv must lie in [0, 1]"]
+    if not np.isfinite(curves.outward).all():
+        return [f"landmarks/{name}/contour/outward has NaN/Inf values"]
+    return []
 
 
 def _decode(values) -> list[str]:
@@ -114,7 +151,7 @@ def read_model(path) -> GeometryImage:
             source_vertices=f["source/vertices"][()], source_faces=f["source/faces"][()], source_uv=f["source/uv"][()],
             n_identity=int(attrs["n_identity"]), n_expression=int(attrs["n_expression"]), source=str(attrs["source"]),
             provenance=json.loads(attrs["provenance"]), quality=json.loads(attrs.get("quality", "{}")),
-            source_mirror=f["source/mirror"][()] if "source/mirror" in f else None,
+            source_mirror=f["source/mirror"][()] if "source/mirror" in f else None, contours=_read_contours(f),
         )
 
 
@@ -149,6 +186,9 @@ def validate_arrays(image: GeometryImage) -> list[str]:
             problems.append(f"landmarks/{name}: names, uv and available disagree in length")
         elif not np.isfinite(marks.uv).all() or (marks.uv < 0).any() or (marks.uv > 1).any():
             problems.append(f"landmarks/{name}/uv must lie in [0, 1]")
+    for name, curves in image.contours.items():
+        count = len(image.landmarks[name].names) if name in image.landmarks else 0
+        problems += _contour_problems(name, curves, count)
     return problems
 
 
@@ -187,6 +227,8 @@ def validate_file(path) -> list[str]:
             if not all(k in group for k in ("names", "uv", "available")):
                 return [f"landmarks/{name} needs names, uv and available"]
             landmarks[name] = LandmarkSet(_decode(group["names"][()]), group["uv"][()], group["available"][()].astype(bool))
+            if "contour" in group and not all(key in group["contour"] for key in CONTOUR_DATASETS):
+                return [f"landmarks/{name}/contour needs {', '.join(CONTOUR_DATASETS)}"]
         try:
             provenance = json.loads(f.attrs["provenance"])
         except json.JSONDecodeError:
@@ -195,5 +237,6 @@ def validate_file(path) -> list[str]:
             mean=f["mean"][()], basis=f["basis"][()], basis_names=_decode(f["basis_names"][()]), faces=f["faces"][()],
             valid=f["valid"][()], landmarks=landmarks, source_vertices=f["source/vertices"][()],
             source_faces=f["source/faces"][()], source_uv=f["source/uv"][()], n_identity=int(f.attrs["n_identity"]),
-            n_expression=int(f.attrs["n_expression"]), source=str(f.attrs["source"]), provenance=provenance)
+            n_expression=int(f.attrs["n_expression"]), source=str(f.attrs["source"]), provenance=provenance,
+            contours=_read_contours(f))
     return validate_arrays(image)

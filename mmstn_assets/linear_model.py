@@ -8,7 +8,9 @@ A ``LinearFaceModel`` holds a triangle mesh in millimetres and its linear bases:
 - ``identity (K, N, 3) float64`` identity components *scaled by their standard deviation*
   (mm per unit alpha, alpha ~ N(0, I));
 - ``expression (E, N, 3) float64`` expression components, same scaling convention;
-- ``landmarks``: set name -> (names (L,), vertex index (L,) int64 with -1 where undefined).
+- ``landmarks``: set name -> (names (L,), vertex index (L,) int64 with -1 where undefined);
+- ``contours`` (optional): eos's face-outline vertex lists ``{"right", "left"}`` for the iBUG
+  jaw curves (``mmstn_assets.contour``).
 """
 
 from __future__ import annotations
@@ -36,6 +38,8 @@ class LinearFaceModel:
     parameters: dict = dataclasses.field(default_factory=dict)
     #: optional partial mirror map from the source (index -> mirror index, -1 unknown)
     mirror_hint: np.ndarray | None = None
+    #: optional eos contour candidates: {"right": (n,) int64, "left": (n,) int64} vertex indices
+    contours: dict | None = None
 
     @property
     def n_vertices(self) -> int:

@@ -7,7 +7,7 @@ import time
 import numpy as np
 from tqdm.auto import tqdm
 
-from . import geometry_image, remesh
+from . import contour, geometry_image, remesh
 from .errors import AssetError
 from .geometry_image import GeometryImage, LandmarkSet
 from .prepare import PreparedModel, prepare
@@ -43,6 +43,10 @@ def to_geometry_image(prepared: PreparedModel, height: int, width: int | None = 
         landmarks[name] = LandmarkSet(marks.names, marks.uv, marks.available)
         defined = marks.vertex >= 0
         checks[name] = (marks.names, marks.uv, prepared.vertices[np.maximum(marks.vertex, 0)], defined)
+    contours = {}
+    if prepared.contours is not None and "ibug68" in prepared.landmarks:
+        ibug = prepared.landmarks["ibug68"]
+        contours["ibug68"] = contour.jaw_curves(mean, prepared.vertices, prepared.uv, prepared.contours, ibug.uv, ibug.vertex)
     quality = quality_report(mean, valid, location.distance.reshape(height, width), prepared.report["flipped_triangles"], checks)
     quality["flatten"] = prepared.report
     provenance = {**prepared.provenance, "grid": {"height": height, "width": width}}
@@ -50,7 +54,7 @@ def to_geometry_image(prepared: PreparedModel, height: int, width: int | None = 
         mean=mean, basis=basis, basis_names=prepared.basis_names, faces=remesh.grid_faces(height, width), valid=valid,
         landmarks=landmarks, source_vertices=prepared.vertices, source_faces=prepared.faces, source_uv=prepared.uv,
         n_identity=prepared.n_identity, n_expression=prepared.n_expression, source=prepared.source,
-        provenance=provenance, quality=quality, source_mirror=prepared.mirror,
+        provenance=provenance, quality=quality, source_mirror=prepared.mirror, contours=contours,
     )
 
 

@@ -44,6 +44,7 @@ class PreparedModel:
     source: str
     provenance: dict
     report: dict
+    contours: dict | None = None  # eos outline vertex lists {"right", "left"} (n,) int64
 
 
 def _landmark_sets(model: LinearFaceModel, uv: np.ndarray) -> dict[str, PreparedLandmarks]:
@@ -169,4 +170,5 @@ def _prepare(model: LinearFaceModel, n_identity: int, n_expression: int, progres
         vertices=vertices, basis=basis, basis_names=basis_names, n_identity=n_identity, n_expression=n_expression,
         faces=closed.faces, fill_face=closed.fill_face, n_original=model.n_vertices, mirror=np.asarray(mirror, dtype=np.int64),
         uv=embedding.uv, landmarks=landmarks, source=model.source, provenance=provenance, report=report,
+        contours=model.contours,
     )

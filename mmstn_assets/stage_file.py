@@ -4,7 +4,8 @@ Layout: root attrs ``format = "mmstn-embedding"``, ``format_version = 1``, ``sou
 ``n_identity``, ``n_expression``, ``n_original``, ``provenance`` and ``report`` (JSON);
 datasets ``vertices (N, 3)``, ``basis (D, N, 3)``, ``basis_names (D,)``, ``faces (M, 3)``,
 ``fill_face (M,)``, ``mirror (N,)``, ``uv (N, 2)`` (float64, the stage is exact) and
-``landmarks/<set>/{names, vertex, uv, available}``.
+``landmarks/<set>/{names, vertex, uv, available}``; optional ``contours/right``, ``contours/left``
+(int64, eos outline vertex indices, see ``mmstn_assets.contour``).
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ def write_prepared(path, prepared: PreparedModel) -> None:
             group.create_dataset("vertex", data=marks.vertex)
             group.create_dataset("uv", data=marks.uv)
             group.create_dataset("available", data=marks.available.astype(np.uint8))
+        for side, index in (prepared.contours or {}).items():
+            f.create_dataset(f"contours/{side}", data=np.asarray(index, dtype=np.int64))
 
 
 def read_prepared(path) -> PreparedModel:
@@ -64,8 +67,10 @@ def read_prepared(path) -> PreparedModel:
             name: PreparedLandmarks(decode(g["names"][()]), g["vertex"][()], g["uv"][()], g["available"][()].astype(bool))
             for name, g in (f["landmarks"].items() if "landmarks" in f else [])
         }
+        contours = {side: f[f"contours/{side}"][()] for side in ("right", "left")} if "contours" in f else None
         return PreparedModel(
             **arrays, basis_names=decode(f["basis_names"][()]), n_identity=int(f.attrs["n_identity"]),
             n_expression=int(f.attrs["n_expression"]), n_original=int(f.attrs["n_original"]), landmarks=landmarks,
             source=str(f.attrs["source"]), provenance=json.loads(f.attrs["provenance"]), report=json.loads(f.attrs["report"]),
+            contours=contours,
         )

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..contour import read_eos_contours
 from ..errors import AssetError
 from ..landmark_sets import IBUG68_NAMES
 from ..linear_model import LinearFaceModel, input_record, require_file
@@ -23,6 +24,7 @@ SHAPE_FILE = "sfm_shape_3448.bin"
 BLENDSHAPE_FILE = "expression_blendshapes_3448.bin"
 LANDMARK_FILE = "ibug_to_sfm.txt"
 SYMMETRY_FILE = "sfm_reference_symmetry.txt"
+CONTOUR_FILE = "sfm_model_contours.json"
 
 
 def read_ibug_map(path, n_vertices: int) -> np.ndarray:
@@ -92,6 +94,10 @@ def read_sfm(folder, **_ignored) -> LinearFaceModel:
     if (folder / SYMMETRY_FILE).is_file():
         hint = read_reference_symmetry(folder / SYMMETRY_FILE, n)
         files.append(folder / SYMMETRY_FILE)
+    contours = None
+    if (folder / CONTOUR_FILE).is_file():
+        contours = read_eos_contours(folder / CONTOUR_FILE, n)
+        files.append(folder / CONTOUR_FILE)
     model = LinearFaceModel(
         vertices=vertices,
         faces=faces,
@@ -104,5 +110,6 @@ def read_sfm(folder, **_ignored) -> LinearFaceModel:
         inputs=[input_record(p) for p in files],
         parameters={"expression_scaling": "blendshape-pca-rms"},
         mirror_hint=hint,
+        contours=contours,
     )
     return model.validate(shape_path)

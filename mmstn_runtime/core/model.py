@@ -17,6 +17,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from mmstn_runtime.core.contour import JawCurves, contour_tensors, read_contour_group
+
 __all__ = ["ModelFormatError", "GeometryImageModel", "FORMAT_NAME", "FORMAT_MAJOR"]
 
 FORMAT_NAME = "mmstn-geometry-image"
@@ -58,12 +60,15 @@ class GeometryImageModel(nn.Module):
     Buffers (follow ``.to()``): ``mean (H, W, 3)``, ``basis (D, H, W, 3)``, ``faces (F, 3)``
     long, ``valid (H, W)`` uint8 and, per landmark set, its ``uv (L, 2)`` and
     ``available (L,)`` bool. With ``trainable_basis=True`` mean and basis are parameters.
+    ``contours``: optional jaw curves per landmark set (the arrays of
+    ``landmarks/<set>/contour``; :mod:`mmstn_runtime.core.contour`), see :meth:`contour`.
     """
 
     def __init__(self, mean: torch.Tensor, basis: torch.Tensor, faces: torch.Tensor,
                  valid: Optional[torch.Tensor] = None, basis_names: Optional[List[str]] = None,
                  landmarks: Optional[Dict[str, Tuple[torch.Tensor, torch.Tensor, List[str]]]] = None,
-                 attrs: Optional[dict] = None, trainable_basis: bool = False):
+                 attrs: Optional[dict] = None, trainable_basis: bool = False,
+                 contours: Optional[Dict[str, Dict[str, np.ndarray]]] = None):
         super().__init__()
         if mean.ndim != 3 or mean.shape[-1] != 3:
             raise ValueError(f"mean must be (H, W, 3), got {tuple(mean.shape)}")
@@ -109,6 +114,15 @@ class GeometryImageModel(nn.Module):
             self.register_buffer(_buffer_name(name, "available"), avail)
             self._landmark_sets[name] = list(names) if names is not None else [
                 str(i) for i in range(uv.shape[0])]
+        self._contour_sets: List[str] = []
+        for name, arrays in (contours or {}).items():
+            if name not in self._landmark_sets:
+                raise ValueError(f"contour of landmark set {name!r}, which the model does not have")
+            tensors = contour_tensors(arrays, H, W, len(self._landmark_sets[name]))
+            for key, value in tensors.items():
+                self.register_buffer(_buffer_name(name, "contour_" + key),
+                                     value.to(mean.dtype) if value.is_floating_point() else value)
+            self._contour_sets.append(name)
         self.attrs = dict(attrs or {})
 
     # ------------------------------------------------------------------ reading
@@ -164,7 +178,7 @@ class GeometryImageModel(nn.Module):
             if basis_names is not None and len(basis_names) != basis.shape[0]:
                 raise ModelFormatError(f"{path}: basis_names has {len(basis_names)} entries, "
                                        f"expected {basis.shape[0]}")
-            landmarks = {}
+            landmarks, contours = {}, {}
             if "landmarks" in f:
                 for set_name, g in f["landmarks"].items():
                     if "uv" not in g:
@@ -181,6 +195,11 @@ class GeometryImageModel(nn.Module):
                                                f"lengths (uv {len(uv)})")
                     landmarks[set_name] = (torch.from_numpy(uv), torch.from_numpy(avail != 0),
                                            names)
+                    if "contour" in g:
+                        try:
+                            contours[set_name] = read_contour_group(g["contour"])
+                        except ValueError as e:
+                            raise ModelFormatError(f"{path}: landmarks/{set_name}/{e}") from None
             attrs = {k: (_attr_str(v) if isinstance(v, (bytes, str)) else
                          (v.item() if isinstance(v, np.generic) else v))
                      for k, v in f.attrs.items()}
@@ -189,7 +208,7 @@ class GeometryImageModel(nn.Module):
                         torch.from_numpy(np.asarray(basis, np.float64)),
                         torch.from_numpy(np.asarray(faces, np.int64)),
                         torch.from_numpy(np.asarray(valid, np.uint8)),
-                        basis_names, landmarks, attrs, trainable_basis)
+                        basis_names, landmarks, attrs, trainable_basis, contours)
         except ValueError as e:
             raise ModelFormatError(f"{path}: {e}") from None
         model.path = path
@@ -244,6 +263,23 @@ class GeometryImageModel(nn.Module):
         self._check_set(name)
         return (getattr(self, _buffer_name(name, "uv")),
                 getattr(self, _buffer_name(name, "available")))
+
+    def contour(self, name: str) -> Optional[JawCurves]:
+        """The jaw curves of landmark set ``name``, or None when the file has none (the jaw
+        points are then unavailable, as ``landmarks(name)`` says)."""
+        self._check_set(name)
+        if name not in self._contour_sets:
+            return None
+        return JawCurves(*(getattr(self, _buffer_name(name, "contour_" + k)) for k in JawCurves._fields))
+
+    def available(self, name: str, contour: bool = True) -> torch.Tensor:
+        """``(L,)`` bool: the fixed points of set ``name`` and, with ``contour`` and curves in
+        the model, the contour points."""
+        avail = self.landmarks(name)[1]
+        curves = self.contour(name) if contour else None
+        if curves is None:
+            return avail
+        return avail.clone().index_fill_(0, curves.point, True)
 
     def stacked_basis(self) -> torch.Tensor:
         """``(3 (D + 1) + 1, H W)``: mean, basis and a ones row stacked (the STN's fast path,

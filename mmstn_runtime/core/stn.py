@@ -12,6 +12,7 @@ from torch import nn
 
 import torch.nn.functional as F
 
+from mmstn_runtime.core.contour import with_contour
 from mmstn_runtime.core.geometry import landmark_weights
 from mmstn_runtime.core.grid import check_theta, project_stacked, theta_to_points, theta_to_points2d
 from mmstn_runtime.core.visibility import VISIBILITY_MODES, normals_mask, visibility_mask
@@ -24,7 +25,8 @@ class STNOutput:
 
     Fields: ``texture (B, C, H', W')`` = sampled x mask; ``sampled (B, C, H', W')`` unmasked;
     ``mask (B, 1, H', W')`` in {0, 1}, no gradient; ``points (B, H', W', 2)`` pixels;
-    ``landmarks (B, L, 2)`` pixels (all L points of the set; see ``available``);
+    ``landmarks (B, L, 2)`` pixels (all L points of the set; see ``available``; jaw points
+    follow the pose along their contour curves when the model has them, core/contour.py);
     ``theta (B, 6 + D)``. ``sampled`` and ``points`` are computed (with their gradients) on
     first access: the head's forward and backward pass need neither.
     """
@@ -98,8 +100,8 @@ class MorphableSTN(nn.Module):
 
     @property
     def landmark_available(self) -> torch.Tensor:
-        """``(L,)`` bool: which landmarks the model defines."""
-        return self.model.landmarks(self.landmark_set)[1]
+        """``(L,)`` bool: which landmarks the model defines (the jaw when it has contour curves)."""
+        return self.model.available(self.landmark_set)
 
     def forward(self, images: torch.Tensor, theta: Optional[torch.Tensor] = None) -> STNOutput:
         check_images(images)
@@ -145,6 +147,7 @@ class MorphableSTN(nn.Module):
             index, weight = landmark_weights(uv, Hm, Wm)  # (L, 4)
             corners = project_stacked(theta, stacked[:, index.reshape(-1)])  # (B, 2, 4 L)
             lms = (corners.view(-1, 2, *index.shape) * weight).sum(-1).transpose(1, 2)  # (B, L, 2)
+            lms = with_contour(lms, theta, stacked, m.contour(self.landmark_set))
         else:
             lms = theta.new_zeros(theta.shape[0], 0, 2)
         return STNOutput(texture, mask, lms, theta, make_sampled, make_points)

@@ -8,6 +8,8 @@ Objective per image (the paper's weights by default):
 over the landmarks that have c_l > 0 and that the model defines (``available``).
 The landmark positions are linear in the grid points, so the model is first interpolated
 at the landmark uv (L points instead of H x W) and the projection is applied to those.
+With jaw contour curves in the model (``contour=True``, core/contour.py) the jaw points are
+re-selected on their curves between Levenberg-Marquardt rounds, as eos's contour fitting does.
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ from typing import NamedTuple, Optional, Sequence
 
 import torch
 
+from mmstn_runtime.core.contour import select_nodes
 from mmstn_runtime.core.geometry import axis_angle_to_matrix, landmark_weights, matrix_to_axis_angle
 from mmstn_runtime._threads import intra_op_threads
 from mmstn_runtime.core.losses import PAPER_WEIGHTS
@@ -31,6 +34,7 @@ class FitResult(NamedTuple):
     per_point: torch.Tensor  # (B, L) Euclidean error, NaN where not usable
     usable: torch.Tensor  # (B, L) bool
     cost: torch.Tensor  # (B,) the objective E at theta
+    landmarks: torch.Tensor  # (B, L, 2) fitted landmark positions, px; NaN where the model has none
 
 
 def project_landmarks(theta: torch.Tensor, X0: torch.Tensor, Xb: torch.Tensor) -> torch.Tensor:
@@ -38,14 +42,17 @@ def project_landmarks(theta: torch.Tensor, X0: torch.Tensor, Xb: torch.Tensor) -
 
     Args:
         theta: ``(B, 6 + D)``.
-        X0: ``(L, 3)`` mean landmark positions, mm.
-        Xb: ``(D, L, 3)`` basis at the landmarks.
+        X0: ``(L, 3)`` mean landmark positions, mm, or ``(B, L, 3)`` per image.
+        Xb: ``(D, L, 3)`` basis at the landmarks, or ``(B, D, L, 3)`` per image.
 
     Returns:
         ``(B, L, 2)`` pixels.
     """
     r, t, log_s, alpha = theta[:, :3], theta[:, 3:5], theta[:, 5], theta[:, 6:]
-    X = X0 + torch.einsum("bd,dlc->blc", alpha, Xb)  # (B, L, 3)
+    if Xb.ndim == 4:
+        X = X0 + torch.einsum("bd,bdlc->blc", alpha, Xb)  # (B, L, 3)
+    else:
+        X = X0 + torch.einsum("bd,dlc->blc", alpha, Xb)  # (B, L, 3)
     Y = X @ axis_angle_to_matrix(r).transpose(1, 2)  # (B, L, 3)
     p = torch.stack([Y[..., 0], -Y[..., 1]], -1)  # (B, L, 2)
     return p * torch.exp(log_s)[:, None, None] + t[:, None, :]
@@ -85,8 +92,8 @@ def procrustes_pose(X: torch.Tensor, y: torch.Tensor, w: torch.Tensor):
     return R, t, torch.log(s)
 
 
-def _check_inputs(model, landmarks, confidence, landmark_set):
-    uv, available = model.landmarks(landmark_set)
+def _check_inputs(model, landmarks, confidence, landmark_set, available):
+    uv, _ = model.landmarks(landmark_set)
     L = uv.shape[0]
     if not isinstance(landmarks, torch.Tensor) or landmarks.ndim != 3 or landmarks.shape[1:] != (L, 2):
         shape = tuple(landmarks.shape) if isinstance(landmarks, torch.Tensor) else type(landmarks).__name__
@@ -139,11 +146,21 @@ def model_landmarks(model, landmark_set: str, dtype=torch.float64, device="cpu")
 
 
 class _Problem(NamedTuple):
-    """Landmark problems solved together (N = images x starts)."""
-    X0f: torch.Tensor  # (L * 3,) mean landmarks, flattened
-    Xbf: torch.Tensor  # (D, L * 3) basis at the landmarks, flattened
-    XbT: torch.Tensor  # (D * L, 3)
+    """Landmark problems solved together (N = images x starts); shared landmarks, or with a
+    leading N (``per_problem``) when the contour gives each problem its own jaw points."""
+    X0f: torch.Tensor  # (L * 3,) mean landmarks, flattened; or (N, L * 3)
+    Xbf: torch.Tensor  # (D, L * 3) basis at the landmarks, flattened; or (N, D, L * 3)
+    XbT: torch.Tensor  # (D * L, 3); or (N, D * L, 3)
     prior: float
+
+    @property
+    def per_problem(self) -> bool:
+        return self.X0f.ndim == 2
+
+    def subset(self, keep: torch.Tensor) -> "_Problem":
+        if not self.per_problem:
+            return self
+        return _Problem(self.X0f[keep], self.Xbf[keep], self.XbT[keep], self.prior)
 
 
 # Internal parameter order of the LM step: rotation increment (3), log s, alpha (D), t (2);
@@ -153,8 +170,11 @@ class _Problem(NamedTuple):
 def _residuals(pb: _Problem, y, sw, R, v):
     """Objective, rotated landmarks ``Y (N, L, 3)`` and weighted residuals ``(N, L, 2)``."""
     N, L = sw.shape
-    D = pb.Xbf.shape[0]
-    X = torch.addmm(pb.X0f, v[:, 1:1 + D], pb.Xbf).view(N, L, 3)
+    D = pb.Xbf.shape[-2]
+    if pb.per_problem:
+        X = torch.baddbmm(pb.X0f[:, None], v[:, None, 1:1 + D], pb.Xbf).view(N, L, 3)
+    else:
+        X = torch.addmm(pb.X0f, v[:, 1:1 + D], pb.Xbf).view(N, L, 3)
     Y = X @ R.transpose(1, 2)  # (N, L, 3)
     s = torch.exp(v[:, 0])
     sv = torch.stack([s, -s], -1)[:, None]  # (N, 1, 2)
@@ -172,7 +192,7 @@ def _normal_equations(pb: _Problem, sw, R, v, Y, r, free, prior_diag):
     ``-[Y]x``: d(px)/dd = s (0, Y_z, -Y_y), d(py)/dd = s (Y_z, 0, -Y_x).
     """
     N, L = sw.shape
-    D = pb.Xbf.shape[0]
+    D = pb.Xbf.shape[-2]
     Yx, Yy, Yz = Y.unbind(-1)
     zero = torch.zeros_like(Yx)
     RXb = (pb.XbT @ R.transpose(1, 2)).view(N, D, L, 3)  # (N, D, L, 3)
@@ -194,7 +214,7 @@ def _levenberg_marquardt(pb: _Problem, y, sw, R, v, free, n_iter: int, tol: floa
     Returns ``(R, v, cost, iterations)``.
     """
     N = R.shape[0]
-    D = pb.Xbf.shape[0]
+    D = pb.Xbf.shape[-2]
     P = 6 + D
     dt, dev = R.dtype, R.device
     eye = torch.eye(P, dtype=dt, device=dev)
@@ -237,6 +257,7 @@ def _levenberg_marquardt(pb: _Problem, y, sw, R, v, free, n_iter: int, tol: floa
                 break
             idx, R, v, cost, Y, r, lam, y, sw, floor = (
                 x[keep] for x in (idx, R, v, cost, Y, r, lam, y, sw, floor))
+            pb = pb.subset(keep)
     if idx.numel():
         out_R[idx], out_v[idx], out_cost[idx] = R, v, cost
     return out_R, out_v, out_cost, it
@@ -246,7 +267,7 @@ def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Ten
                   landmark_set: str = "ibug68", landmark_weight: float = PAPER_WEIGHTS["landmark"],
                   prior_weight: float = PAPER_WEIGHTS["prior"], n_iter: int = 100,
                   fit_shape: bool = True, yaw_starts_deg: Sequence[float] = (30.0, -30.0),
-                  tol: float = 1e-6) -> FitResult:
+                  tol: float = 1e-6, contour: bool = True, contour_rounds: int = 5) -> FitResult:
     """Fit theta to 2D landmarks, batched.
 
     Starts: the orthographic Procrustes pose of the mean landmarks, its depth-mirrored twin
@@ -258,16 +279,24 @@ def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Ten
     Computed in float64 on the CPU (the normal equations are (6 + D) x (6 + D)); theta is
     returned in the landmarks' dtype and device.
 
+    Jaw contour (``contour`` and curves in the model, core/contour.py): the first round fits
+    the other points only; then, up to ``contour_rounds`` times, every start's jaw points are
+    chosen on their curves for its current theta (outermost visible node) and LM continues
+    with them fixed, until no choice changes. Cost, errors and ``landmarks`` use the last
+    choice. Without curves (or ``contour=False``) the jaw points are unavailable.
+
     Args:
         model: a GeometryImageModel.
         landmarks: ``(B, L, 2)`` pixels.
         confidence: ``(B, L)`` >= 0, 0 = missing; None = all ones.
         landmark_set: the model's set the landmarks follow.
         landmark_weight, prior_weight: objective weights (paper: 0.8998 and 0.1).
-        n_iter: most LM iterations.
+        n_iter: most LM iterations (per round).
         fit_shape: also fit alpha (else alpha = 0).
         yaw_starts_deg: extra starts.
         tol: relative cost decrease below which a problem has converged.
+        contour: use the model's jaw contour curves when it has them.
+        contour_rounds: most re-selections of the contour points.
 
     Returns:
         :class:`FitResult`.
@@ -275,14 +304,31 @@ def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Ten
     Raises:
         ValueError: NaN in a usable landmark, fewer than 4 usable landmarks, bad shapes.
     """
-    uv, confidence, usable = _check_inputs(model, landmarks, confidence, landmark_set)
+    curves = model.contour(landmark_set) if contour else None
+    available = model.available(landmark_set, contour)
+    uv, confidence, usable = _check_inputs(model, landmarks, confidence, landmark_set, available)
     with intra_op_threads(1):
         return _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight,
-                    prior_weight, n_iter, fit_shape, yaw_starts_deg, tol)
+                    prior_weight, n_iter, fit_shape, yaw_starts_deg, tol, curves,
+                    contour_rounds, available)
+
+
+def _theta(R: torch.Tensor, v: torch.Tensor, D: int) -> torch.Tensor:
+    """theta (N, 6 + D) from the LM state R (N, 3, 3), v = (log s, alpha, t)."""
+    return torch.cat([matrix_to_axis_angle(R), v[:, 1 + D:], v[:, :1], v[:, 1:1 + D]], -1)
+
+
+def _node_arrays(model, nodes: torch.Tensor, dt, dev):
+    """The model at grid nodes ``(N, K)``: ``(X0 (N, K, 3), Xb (N, D, K, 3))`` in ``dt``."""
+    H, W, D = model.height, model.width, model.n_basis
+    k = nodes.reshape(-1).to(model.mean.device)
+    X0 = model.mean.detach().reshape(H * W, 3)[k].to(dev, dt).view(*nodes.shape, 3)
+    Xb = model.basis.detach().reshape(D, H * W, 3)[:, k].to(dev, dt).view(D, *nodes.shape, 3)
+    return X0, Xb.transpose(0, 1)
 
 
 def _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight, prior_weight,
-         n_iter, fit_shape, yaw_starts_deg, tol) -> FitResult:
+         n_iter, fit_shape, yaw_starts_deg, tol, curves, contour_rounds, available) -> FitResult:
     out_dtype, out_dev = landmarks.dtype, landmarks.device
     dt, dev = torch.float64, torch.device("cpu")
     B, L, _ = landmarks.shape
@@ -293,9 +339,20 @@ def _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight, pr
     zero = torch.zeros((), dtype=dt)
     y = torch.where(usable_c[..., None], landmarks.detach().to(dev, dt), zero)
     w = torch.where(usable_c, confidence.detach().to(dev, dt), zero)
+    cols = usable_c.any(0)
+    jaw = None
+    if curves is not None:
+        point = curves.point.to(dev)
+        on = cols[point]
+        if bool(on.any()):
+            position = torch.cumsum(cols.long(), 0) - 1  # landmark -> column among the used
+            jaw = (torch.nonzero(on)[:, 0], position[point[on]])  # curves used, their columns
 
-    # ---- starts
-    R, t, log_s = procrustes_pose(X0, y, w)
+    # ---- starts (from the fixed points only)
+    fixed = usable_c.clone()
+    if jaw is not None:
+        fixed[:, point] = False
+    R, t, log_s = procrustes_pose(X0, y, torch.where(fixed, w, zero))
     flip = torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=dt))
     Rs = [R, flip @ R @ flip]
     for deg in yaw_starts_deg:
@@ -305,7 +362,6 @@ def _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight, pr
     S = len(Rs)
 
     # ---- solve, on the landmarks some image uses
-    cols = usable_c.any(0)
     Lu = int(cols.sum())
     X0u, Xbu = X0[cols], Xb[:, cols]
     pb = _Problem(X0u.reshape(-1), Xbu.reshape(D, Lu * 3), Xbu.reshape(D * Lu, 3),
@@ -316,15 +372,43 @@ def _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight, pr
     v0 = torch.cat([log_s[:, None], torch.zeros(B, D, dtype=dt), t], 1)  # (B, 3 + D)
     yS = y[:, cols].repeat_interleave(S, 0)
     swS = (landmark_weight * w[:, cols]).sqrt().repeat_interleave(S, 0)
-    R, v, cost, _ = _levenberg_marquardt(pb, yS, swS, torch.stack(Rs, 1).reshape(B * S, 3, 3),
-                                         v0.repeat_interleave(S, 0), free, n_iter, tol)
+    R, v = torch.stack(Rs, 1).reshape(B * S, 3, 3), v0.repeat_interleave(S, 0)
+    nodes = None
+    if jaw is None:
+        R, v, cost, _ = _levenberg_marquardt(pb, yS, swS, R, v, free, n_iter, tol)
+    else:
+        inner = swS.clone()
+        inner[:, jaw[1]] = 0
+        R, v, cost, _ = _levenberg_marquardt(pb, yS, inner, R, v, free, n_iter, tol)
+        stacked = model.stacked_basis()
+        sel = curves._replace(point=curves.point[jaw[0]], nodes=curves.nodes[jaw[0]],
+                              neighbours=curves.neighbours[jaw[0]],
+                              outward=curves.outward[jaw[0]], frontal=curves.frontal[jaw[0]])
+        X0n = X0u.expand(B * S, Lu, 3).clone()
+        Xbn = Xbu.expand(B * S, D, Lu, 3).clone()
+        for _ in range(max(1, contour_rounds)):
+            theta_n = _theta(R, v, D).to(stacked.device, stacked.dtype)
+            chosen = select_nodes(theta_n, stacked, sel).to(dev)  # (N, K')
+            if nodes is not None and bool((chosen == nodes).all()):
+                break
+            nodes = chosen
+            X0n[:, jaw[1]], Xbn[:, :, jaw[1]] = _node_arrays(model, nodes, dt, dev)
+            pbn = _Problem(X0n.reshape(B * S, Lu * 3), Xbn.reshape(B * S, D, Lu * 3),
+                           Xbn.reshape(B * S, D * Lu, 3), float(prior_weight))
+            R, v, cost, _ = _levenberg_marquardt(pbn, yS, swS, R, v, free, n_iter, tol)
 
     cost = cost.reshape(B, S)
     best = cost.argmin(1)
     pick = torch.arange(B) * S + best
     v = v[pick]
-    theta = torch.cat([matrix_to_axis_angle(R[pick]), v[:, 1 + D:], v[:, :1], v[:, 1:1 + D]], -1)
-    pred = project_landmarks(theta, X0, Xb)
+    theta = _theta(R[pick], v, D)
+    X0i, Xbi = X0, Xb
+    if nodes is not None:
+        X0i = X0.expand(B, L, 3).clone()
+        Xbi = Xb.expand(B, D, L, 3).clone()
+        cp = sel.point.to(dev)
+        X0i[:, cp], Xbi[:, :, cp] = _node_arrays(model, nodes[pick], dt, dev)
+    pred = project_landmarks(theta, X0i, Xbi)
     sw = (landmark_weight * w).sqrt()
     cost = (sw ** 2 * ((pred - y) ** 2).sum(-1)).sum(1) + prior_weight * (theta[:, 6:] ** 2).sum(1)
     err = torch.linalg.vector_norm(pred - y, dim=-1)  # (B, L)
@@ -333,8 +417,12 @@ def _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight, pr
     mean_err = err_u.sum(1) / n
     rmse = ((err_u ** 2).sum(1) / n).sqrt()
     per_point = torch.where(usable_c, err, torch.full_like(err, float("nan")))
+    defined = (available if nodes is not None else model.available(landmark_set, False))
+    defined = defined.to(dev)[None, :, None]
+    pred = torch.where(defined, pred, torch.full_like(pred, float("nan")))
 
     def out(x):
         return x.to(out_dev, out_dtype)
 
-    return FitResult(out(theta), out(mean_err), out(rmse), out(per_point), usable, out(cost))
+    return FitResult(out(theta), out(mean_err), out(rmse), out(per_point), usable, out(cost),
+                     out(pred))

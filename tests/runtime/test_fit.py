@@ -104,7 +104,7 @@ def _rodrigues(r):
 @pytest.fixture(scope="module")
 def fitted(sfm_model):
     lm = torch.tensor(np.stack([read_pts(f"{FACES}/{p}.pts") for p in PHOTOS]))
-    return lm, fit_landmarks(sfm_model, lm)
+    return lm, fit_landmarks(sfm_model, lm, contour=False)  # the 50 fixed points
 
 
 class TestRealPhotos:
