@@ -102,7 +102,10 @@ class TestFrontal:
         boundary (eos's contour) in the image plane, 3.5 mm in 3D."""
         curves = sfm64.contour("ibug68")
         mean = sfm64.mean.reshape(-1, 3)
-        X = mean[curves.frontal]  # (16, 3) right 1..8, left 17..10
+        at = {int(p): i for i, p in enumerate(curves.point)}
+        order = [at[i] for i in range(8)] + [at[16 - i] for i in range(8)]  # iBUG 1..8, 17..10
+        assert sorted(at) == list(range(8)) + list(range(9, 17))  # every jaw point but the chin
+        X = mean[curves.frontal[order]]  # (16, 3)
         uv, _ = sfm64.landmarks("ibug68")
         H, W = sfm64.height, sfm64.width
         eye = [mean[int(round(uv[i, 1].item() * (H - 1))) * W + int(round(uv[i, 0].item() * (W - 1)))]
@@ -111,8 +114,9 @@ class TestFrontal:
         assert abs(float(X[0, 1] - eye_y)) < 1.5 and abs(float(X[8, 1] - eye_y)) < 1.5
         for side in (X[:8], X[8:]):
             assert (side[1:, 1] < side[:-1, 1]).all()  # downwards
+        assert (X[:8, 0] < -15).all() and (X[8:, 0] > 15).all()  # iBUG 1-8: the subject's right (-x)
         assert torch.allclose(X[:8, 0], -X[8:, 0], atol=1.5) and torch.allclose(X[:8, 1], X[8:, 1], atol=1.5)
-        outer = mean[curves.nodes[:, 0]]  # the boundary end of each curve (eos's contour)
+        outer = mean[curves.nodes[order, 0]]  # the boundary end of each curve (eos's contour)
         assert float((X - outer)[:, :2].norm(dim=-1).max()) < 1.0  # in the image plane
         assert float((X - outer).norm(dim=-1).max()) < 3.5  # in depth: at most a few nodes in
 
