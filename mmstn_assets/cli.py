@@ -212,6 +212,9 @@ def _summary_lines(path, image, problems) -> list[str]:
         f"  schema v{geometry_image.FORMAT_VERSION}: " + ("valid" if not problems else "; ".join(problems)),
         "  landmark sets: " + ", ".join(f"{n} ({int(s.available.sum())}/{len(s.names)} available)" for n, s in image.landmarks.items()),
     ]
+    for name, curves in image.contours.items():
+        lines.append(f"  jaw contour {name}: {len(curves.point)} curves of {int(curves.count.min())}-{int(curves.count.max())} grid nodes "
+                     f"(the runtime picks the outermost visible node per pose)")
     if q:
         m, a = q["mirror_error_mm"], q["cell_area_ratio"]
         lines += [
@@ -246,7 +249,9 @@ def inspect(model, as_json):
         click.echo(json.dumps({
             "path": str(model), "valid": True, "source": image.source, "height": image.height, "width": image.width,
             "n_identity": image.n_identity, "n_expression": image.n_expression, "basis_names": image.basis_names,
-            "landmark_sets": {n: {"count": len(s.names), "available": int(s.available.sum())} for n, s in image.landmarks.items()},
+            "landmark_sets": {n: {"count": len(s.names), "available": int(s.available.sum()),
+                                  **({"contour_curves": len(image.contours[n].point)} if n in image.contours else {})}
+                              for n, s in image.landmarks.items()},
             "quality": image.quality, "provenance": image.provenance,
         }, indent=2, sort_keys=True))
     else:

@@ -62,3 +62,15 @@ def test_bad_contour_file_names_it(tmp_path):
     bad.write_text('{"model_contour": {"right_contour": [1, 2], "left_contour": [3, 400]}}')
     with pytest.raises(AssetError, match="outside 0..99"):
         contour.read_eos_contours(bad, 100)
+
+
+def test_inspect_reports_the_curves(sfm_build):
+    from click.testing import CliRunner
+
+    from mmstn_assets.cli import main
+
+    path, _, _ = sfm_build
+    result = CliRunner().invoke(main, ["inspect", str(path)])
+    assert result.exit_code == 0 and "jaw contour ibug68: 16 curves" in result.output
+    result = CliRunner().invoke(main, ["inspect", str(path), "--json"])
+    assert '"contour_curves": 16' in result.output
