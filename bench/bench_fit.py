@@ -8,6 +8,8 @@ landmarks and model contour; contour fitting on, 5 iterations, all 63 + 6 coeffi
 
 Error: mean Euclidean distance in pixels over the landmarks both define (the 50 iBUG points
 that ibug_to_sfm.txt maps and the geometry image has available), per set, then averaged.
+mmstn fits those 50 fixed points (``contour=False``; the jaw contour is measured on 300-W by
+``bench/bench_fit_300w.py``).
 For eos, the fitted mesh's mapped vertices are projected with the 3x4 affine camera of its
 returned rendering parameters (``eos.fitting.get_3x4_affine_camera_matrix``).
 
@@ -103,17 +105,17 @@ def main(argv=None):
 
     # ---- mmstn: one batch
     lm_t = torch.tensor(lm)
-    fit_landmarks(model, lm_t[:2])  # warm-up
+    fit_landmarks(model, lm_t[:2], contour=False)  # warm-up (the 50 fixed points throughout)
     t_batch = []
     for _ in range(args.repeat):
         t0 = time.perf_counter()
-        res = fit_landmarks(model, lm_t)
+        res = fit_landmarks(model, lm_t, contour=False)
         t_batch.append(time.perf_counter() - t0)
     t_ours = statistics.median(t_batch) / B
     # ---- mmstn: one call per landmark set (single-image latency)
     t0 = time.perf_counter()
     for i in range(B):
-        fit_landmarks(model, lm_t[i:i + 1])
+        fit_landmarks(model, lm_t[i:i + 1], contour=False)
     t_single = (time.perf_counter() - t0) / B
     pred = (res.per_point.numpy())  # (B, 68) error per point
     err_ours = np.array([pred[i][common].mean() for i in range(B)])
