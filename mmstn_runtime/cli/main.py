@@ -47,7 +47,9 @@ def _load_model(path):
               type=click.Choice(["ibug68", "aflw21"]), help="Landmark set of the .pts files.")
 @click.option("--visibility", default="normals", show_default=True,
               type=click.Choice(["normals", "zbuffer", "none"]), help="Mask of the texture.")
-def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibility):
+@click.option("--contour/--no-contour", default=True, show_default=True,
+              help="Fit the jaw points on the model's contour curves (when it has them).")
+def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibility, contour):
     """Fit pose and shape to landmarks; write theta, errors, texture, mask and overlay.
 
     All images are fitted as one batch. Per image STEM: STEM.json, STEM_texture.png,
@@ -89,7 +91,7 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
         pts.append(p)
     lms = torch.tensor(np.stack(pts), dtype=torch.float64)
     try:
-        result = fit_landmarks(model, lms, landmark_set=landmark_set)
+        result = fit_landmarks(model, lms, landmark_set=landmark_set, contour=contour)
     except ValueError as e:
         raise click.ClickException(f"fit: {e}") from None
     try:
