@@ -84,12 +84,38 @@ def frontal_only(model, name="ibug68"):
 
 
 def fit_all(model, truth, contour, chunk):
-    """Fitted 2D landmarks ``(N, 68, 2)`` and seconds."""
-    preds, t0 = [], time.perf_counter()
+    """Fitted 2D landmarks ``(N, 68, 2)``, theta ``(N, 6 + D)`` and seconds."""
+    preds, thetas, t0 = [], [], time.perf_counter()
     for i in range(0, len(truth), chunk):
         res = fit_landmarks(model, truth[i:i + chunk], contour=contour)
         preds.append(res.landmarks)
-    return torch.cat(preds), time.perf_counter() - t0
+        thetas.append(res.theta)
+    return torch.cat(preds), torch.cat(thetas), time.perf_counter() - t0
+
+
+def face_nme(pred, truth, points):
+    """``(N,)`` per-face NME, %."""
+    iod = torch.linalg.vector_norm(truth[:, EYE_CORNERS[0]] - truth[:, EYE_CORNERS[1]], dim=-1)
+    return torch.linalg.vector_norm(pred[:, points] - truth[:, points], dim=-1).mean(1) / iod * 100
+
+
+def yaw_deg(theta):
+    """``(N,)`` yaw of the fitted pose, degrees (rotation about the camera's y axis)."""
+    from mmstn_runtime.core.geometry import axis_angle_to_matrix
+
+    R = axis_angle_to_matrix(theta[:, :3])
+    return torch.rad2deg(torch.atan2(R[:, 0, 2], R[:, 2, 2]))
+
+
+def by_yaw(yaw, columns, bins=(0, 15, 30, 45, 90)):
+    """Lines of mean per-face NME of each column in |yaw| bins."""
+    lines = []
+    for lo, hi in zip(bins[:-1], bins[1:]):
+        sel = (yaw.abs() >= lo) & (yaw.abs() < hi)
+        if sel.any():
+            cells = "  ".join(f"{name} {float(v[sel].mean()):5.2f}" for name, v in columns)
+            lines.append(f"           |yaw| {lo:2d}-{hi:2d} deg ({int(sel.sum()):4d} faces): {cells}")
+    return lines
 
 
 def stn_times(paths, batch, rounds):
@@ -138,6 +164,8 @@ def main(argv=None):
     ap.add_argument("--stn-batch", type=int, default=32)
     ap.add_argument("--rounds", type=int, default=9, help="alternating STN timing rounds (0: skip)")
     ap.add_argument("--no-contour", action="store_true", help="skip the 68-point contour fits")
+    ap.add_argument("--by-yaw", action="store_true",
+                    help="also the NME over all points of marching and fixed jaw by |yaw| of the fit")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     truth, paths = load_faces(args.faces)
@@ -160,16 +188,20 @@ def main(argv=None):
         every = np.flatnonzero(model.available("ibug68").numpy())
         inner = np.intersect1d(every, INNER)
         row = f"{label:>8} | "
+        extra = []
         if not args.no_contour and model.contour("ibug68") is not None:
-            pred, sec = fit_all(model, truth, True, args.chunk)
+            pred, theta, sec = fit_all(model, truth, True, args.chunk)
             row += f"{nme(pred, truth, every):12.2f} {nme(pred, truth, inner):6.2f} {sec:5.1f} | "
-            pred, _ = fit_all(frontal_only(GeometryImageModel.from_file(path)), truth, True, args.chunk)
-            row += f"{nme(pred, truth, every):13.2f} {nme(pred, truth, inner):6.2f} | "
+            fixed, _, _ = fit_all(frontal_only(GeometryImageModel.from_file(path)), truth, True, args.chunk)
+            row += f"{nme(fixed, truth, every):13.2f} {nme(fixed, truth, inner):6.2f} | "
+            if args.by_yaw:
+                extra = by_yaw(yaw_deg(theta), [("marching", face_nme(pred, truth, every)),
+                                                ("fixed jaw", face_nme(fixed, truth, every))])
         else:
             row += f"{'-':>12} {'-':>6} {'-':>5} | {'-':>13} {'-':>6} | "
-        pred, sec = fit_all(model, truth, False, args.chunk)
+        pred, _, sec = fit_all(model, truth, False, args.chunk)
         row += f"{nme(pred, truth, inner):12.2f} {sec:5.1f}"
-        print(row + f"   (all = {len(every)}, inner = {len(inner)} points)", flush=True)
+        print("\n".join([row + f"   (all = {len(every)}, inner = {len(inner)} points)"] + extra), flush=True)
     if args.rounds:
         times, ratios = stn_times(models, args.stn_batch, args.rounds)
         print(f"STN head fwd+bwd, B = {args.stn_batch}, 224², normals, 1 thread, "
