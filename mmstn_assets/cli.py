@@ -213,6 +213,9 @@ def _summary_lines(path, image, problems, checksum="ok") -> list[str]:
         + (", checksum verified" if checksum == "ok" else f", {checksum} (written before checksums)"),
         "  landmark sets: " + ", ".join(f"{n} ({int(s.available.sum())}/{len(s.names)} available)" for n, s in image.landmarks.items()),
     ]
+    for name, curves in image.contours.items():
+        lines.append(f"  jaw contour {name}: {len(curves.point)} curves of {int(curves.count.min())}-{int(curves.count.max())} grid nodes "
+                     f"(the runtime picks the outermost visible node per pose)")
     shown = ("flipped_triangles", "grid_coverage", "valid_fraction", "hole_fraction", "nan_values",
              "mirror_error_mm", "cell_area_ratio")
     if q and all(k in q for k in shown):  # quality is optional (and free-form in foreign files)
@@ -250,7 +253,9 @@ def inspect(model, as_json):
         click.echo(json.dumps({
             "path": str(model), "valid": True, "checksum": checksum, "source": image.source, "height": image.height, "width": image.width,
             "n_identity": image.n_identity, "n_expression": image.n_expression, "basis_names": image.basis_names,
-            "landmark_sets": {n: {"count": len(s.names), "available": int(s.available.sum())} for n, s in image.landmarks.items()},
+            "landmark_sets": {n: {"count": len(s.names), "available": int(s.available.sum()),
+                                  **({"contour_curves": len(image.contours[n].point)} if n in image.contours else {})}
+                              for n, s in image.landmarks.items()},
             "quality": image.quality, "provenance": image.provenance,
         }, indent=2, sort_keys=True))
     else:

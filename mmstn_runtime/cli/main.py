@@ -64,10 +64,12 @@ def _detector_factory(upsample=0, threshold=-0.3):
 @click.option("--all-faces", is_flag=True,
               help="Detect and fit every face (outputs STEM_0, STEM_1, ... by decreasing size; "
                    "implies --detect), not only the largest.")
+@click.option("--contour/--no-contour", default=True, show_default=True,
+              help="Fit the jaw points on the model's contour curves (when it has them).")
 @click.option("--strict", is_flag=True,
               help="Fail on a photo that is unreadable or has no face (default: skip and count).")
 def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibility,
-            always_detect, all_faces, strict):
+            contour, always_detect, all_faces, strict):
     """Fit pose and shape to landmarks; write theta, errors, texture, mask and overlay.
 
     All faces are fitted as one batch. Per face STEM: STEM.json, STEM_texture.png,
@@ -117,7 +119,7 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
                 _check_inside(f.source, f.landmarks, usable, sizes[f.image])
     lms = torch.tensor(np.stack([f.landmarks for f in faces]), dtype=torch.float64)
     try:
-        result = fit_landmarks(model, lms, landmark_set=landmark_set)
+        result = fit_landmarks(model, lms, landmark_set=landmark_set, contour=contour)
     except ValueError as e:
         if str(e).startswith("batch item "):  # name the file instead of the batch position
             index, _, rest = str(e)[len("batch item "):].partition(" ")

@@ -107,7 +107,7 @@ def fitted(sfm_model):
 
     skip_without(*(f"{FACES}/{p}.pts" for p in PHOTOS))
     lm = torch.tensor(np.stack([read_pts(f"{FACES}/{p}.pts") for p in PHOTOS]))
-    return lm, fit_landmarks(sfm_model, lm)
+    return lm, fit_landmarks(sfm_model, lm, contour=False)  # the 50 fixed points
 
 
 class TestRealPhotos:
