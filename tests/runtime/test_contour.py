@@ -177,9 +177,11 @@ class TestFit:
 
 class TestOldFiles:
     def _without_contour(self, src, dst):
+        """A file as written before the contour (and before the datasets checksum)."""
         shutil.copy(src, dst)
         with h5py.File(dst, "a") as f:
             del f["landmarks/ibug68/contour"]
+            del f.attrs["datasets_sha256"]
         return dst
 
     def test_file_without_the_dataset_loads_with_the_jaw_unavailable(self, sfm_model_path, tmp_path):
@@ -201,6 +203,7 @@ class TestOldFiles:
         with h5py.File(path, "a") as f:
             count = f["landmarks/ibug68/contour/count"]
             count[0] = 10_000
+            del f.attrs["datasets_sha256"]  # else the checksum refuses the file first
         with pytest.raises(ModelFormatError) as err:
             GeometryImageModel.from_file(path)
         message = str(err.value)
