@@ -4,7 +4,8 @@ in the sense ``resample(model(alpha)) = resampled_model(alpha)``).
 Used to train on CPU at a coarser grid (e.g. 112 x 112 instead of 224 x 224): mean and basis
 are interpolated bilinearly at ``u = linspace(0, 1, size)`` (``align_corners=True``), ``valid``
 by nearest neighbour, the grid faces rebuilt (two triangles per cell whose corners are valid,
-oriented so the mean's normals point +z) and the landmark uv kept (they are normalised).
+oriented so the mean's normals point +z), the landmark uv kept (they are normalised) and the
+jaw contour curves carried over through their uv.
 """
 from __future__ import annotations
 
@@ -27,6 +28,29 @@ def grid_cell_faces(valid: np.ndarray) -> np.ndarray:
     t1 = np.stack([k, k + W, k + 1], -1)
     t2 = np.stack([k + 1, k + W, k + W + 1], -1)
     return np.concatenate([t1, t2]).astype(np.int64)
+
+
+def _node_uv(nodes: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Grid node indices -> their (u, v) = (col / (W - 1), row / (H - 1))."""
+    row, col = np.divmod(np.asarray(nodes, np.int64), width)
+    return np.stack([col / (width - 1), row / (height - 1)], -1)
+
+
+def _resampled_contours(model: GeometryImageModel) -> dict:
+    """The jaw curves of every landmark set as the uv arrays of the model file, so that the new
+    grid finds its own nodes along them (the curves are defined in uv, not in grid nodes)."""
+    out = {}
+    for name in model.landmark_sets:
+        c = model.contour(name)
+        if c is None:
+            continue
+        H, W = model.height, model.width
+        uv = _node_uv(c.nodes.cpu().numpy(), H, W)  # (K, C, 2)
+        out[name] = {"point": c.point.cpu().numpy(), "uv": uv,
+                     "count": np.full(len(uv), uv.shape[1], np.int64),
+                     "outward": c.outward.detach().cpu().double().numpy(),
+                     "frontal": _node_uv(c.frontal.cpu().numpy(), H, W)}
+    return out
 
 
 def resample_model(model: GeometryImageModel, size) -> GeometryImageModel:
@@ -55,6 +79,7 @@ def resample_model(model: GeometryImageModel, size) -> GeometryImageModel:
         uv, avail = model.landmarks(name)
         landmarks[name] = (uv.detach().cpu().double(), avail.cpu(), model.landmark_names(name))
     out = GeometryImageModel(mean, basis, torch.from_numpy(faces), torch.from_numpy(valid),
-                             model.basis_names, landmarks, dict(model.attrs))
+                             model.basis_names, landmarks, dict(model.attrs),
+                             contours=_resampled_contours(model))
     out.path = getattr(model, "path", None)
     return out.to(device=model.mean.device, dtype=dt)
