@@ -159,9 +159,28 @@ class FaceDataset(Dataset):
                 raise
             return None
 
+    def _sample(self, i: int, pix: np.ndarray, box, points, theta_of) -> dict:
+        """The sample dict: ``pix (S, S, 3)`` uint8, ``points`` maps image px -> crop px,
+        ``theta_of`` a synthetic record's theta to the crop's."""
+        rec = self.records[i]
+        L = self.n_landmarks
+        image = torch.from_numpy(np.ascontiguousarray(pix.transpose(2, 0, 1))).float() / 255.0
+        if rec.landmarks is not None:
+            lms = points(rec.landmarks)
+            conf = np.asarray(rec.confidence, np.float32)
+        else:
+            lms = np.full((L, 2), np.nan)
+            conf = np.zeros(L, np.float32)
+        theta = (theta_of(rec.extra["theta"]) if "theta" in rec.extra
+                 else np.full(self.n_params, np.nan))
+        return {"ok": True, "index": i, "image": image,
+                "landmarks": torch.from_numpy(lms.astype(np.float32)),
+                "confidence": torch.from_numpy(conf), "theta": torch.from_numpy(theta),
+                "box": torch.tensor(box, dtype=torch.float64)}
+
     def _augmented(self, i: int) -> dict:
         rec = self.records[i]
-        S, L = self.size, self.n_landmarks
+        S = self.size
         im = self._cache.get(i) if self._cache is not None else None
         if im is None:
             im = self._load(rec)
@@ -173,26 +192,15 @@ class FaceDataset(Dataset):
         d = draw(self.augment, rng_from_torch())
         M = crop_similarity(box, S, d)
         pix = np.asarray(warp_image(im, M, S), dtype=np.uint8)
-        image = torch.from_numpy(np.ascontiguousarray(pix.transpose(2, 0, 1))).float() / 255.0
-        image = colour_and_occlusion(image, d)
-        if rec.landmarks is not None:
-            lms = warp_points(rec.landmarks, M)
-            conf = np.asarray(rec.confidence, np.float32)
-        else:
-            lms = np.full((L, 2), np.nan)
-            conf = np.zeros(L, np.float32)
-        theta = (warp_theta(rec.extra["theta"], M) if "theta" in rec.extra
-                 else np.full(self.n_params, np.nan))
-        return {"ok": True, "index": i, "image": image,
-                "landmarks": torch.from_numpy(lms.astype(np.float32)),
-                "confidence": torch.from_numpy(conf), "theta": torch.from_numpy(theta),
-                "box": torch.tensor(box, dtype=torch.float64)}
+        out = self._sample(i, pix, box, lambda p: warp_points(p, M), lambda t: warp_theta(t, M))
+        out["image"] = colour_and_occlusion(out["image"], d)
+        return out
 
     def __getitem__(self, i: int) -> dict:
         if self.augment is not None:
             return self._augmented(i)
         rec = self.records[i]
-        S, L = self.size, self.n_landmarks
+        S = self.size
         cached = self._cache.get(i) if self._cache is not None else None
         if cached is None:
             im = self._load(rec)
@@ -204,20 +212,8 @@ class FaceDataset(Dataset):
                 self._cache[i] = (pix, box)
         else:
             pix, box = cached
-        image = torch.from_numpy(np.ascontiguousarray(pix.transpose(2, 0, 1))).float() / 255.0
-        if rec.landmarks is not None:
-            lms = transform_points(rec.landmarks, box, S)
-            conf = np.asarray(rec.confidence, np.float32)
-        else:
-            lms = np.full((L, 2), np.nan)
-            conf = np.zeros(L, np.float32)
-        theta = (transform_theta(rec.extra["theta"], box, S) if "theta" in rec.extra
-                 else np.full(self.n_params, np.nan))
-        return {"ok": True, "index": i, "image": image,
-                "landmarks": torch.from_numpy(lms.astype(np.float32)),
-                "confidence": torch.from_numpy(conf), "theta": torch.from_numpy(theta),
-                "box": torch.tensor(box, dtype=torch.float64)}
-
+        return self._sample(i, pix, box, lambda p: transform_points(p, box, S),
+                            lambda t: transform_theta(t, box, S))
 
 def collate_with_flips(samples: List[dict], scheme: Optional[str], flips: bool = True) -> dict:
     """Stack the readable samples and append their horizontal flips.
