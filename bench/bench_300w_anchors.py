@@ -33,7 +33,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from data_recipes.ibug300w import fetch_300w  # noqa: E402
 from mmstn_runtime.atomic import write_text  # noqa: E402
 from mmstn_runtime.core.model import GeometryImageModel  # noqa: E402
-from mmstn_runtime.fitting.fit import fit_landmarks, model_landmarks, project_landmarks  # noqa: E402
+from mmstn_runtime.fitting.fit import fit_landmarks  # noqa: E402
 from mmstn_runtime.learning.evaluate import write_ced_png  # noqa: E402
 from mmstn_runtime.learning.landmark_metrics import score_landmarks, write_landmark_report  # noqa: E402
 from mmstn_runtime.learning.predictions import ground_truth_records, write_predictions  # noqa: E402
@@ -119,9 +119,9 @@ def run_fit_floor(records, model_path):
     t0 = time.perf_counter()
     res = fit_landmarks(model, gt)
     spent = time.perf_counter() - t0
-    X0, Xb = model_landmarks(model, "ibug68")
-    pred = project_landmarks(res.theta.double(), X0, Xb).numpy()
-    available = model.landmarks("ibug68")[1].numpy().astype(bool)
+    # the fitted points: the fixed ones and, where the model has curves, the jaw chosen on them
+    pred = res.landmarks.double().numpy()
+    available = model.available("ibug68").numpy().astype(bool)
     pred[:, ~available] = np.nan
     return pred, spent / len(records), int(available.sum())
 
