@@ -25,14 +25,15 @@ def test_short_real_run_writes_every_artefact(tmp_path, sfm_build):
         for ext in (".jpg", ".pts"):
             os.symlink(W300 / (s + ext), data / (s + ext))
     cfg = merge_config({
-        "model": {"path": str(sfm_build[0]), "grid_size": 32}, "data": {"input_size": 48, "crop": "landmarks",
+        "model": {"path": str(sfm_build[0]), "grid_size": 56}, "data": {"input_size": 64, "crop": "landmarks",
                                                      "margin": 1.4, "val_fraction": 0.2},
         "augment": {"enabled": True}, "localiser": {"fill": 0.7},
         # per-texel means: 24 steps show the loop working, not the balance of the objective
         # (tested term by term in test_objective.py; at the original's balance the first
         # steps are spent on the image terms)
         "loss": {"normalisation": "mean"},
-        "optim": {"lr": 2e-3, "batch_size": 4, "epochs": 20, "schedule": "constant"},
+        "optim": {"lr": 5e-4, "batch_size": 4, "epochs": 20, "schedule": "constant",
+                  "warmup_steps": 6},
         "log": {"every": 1, "checkpoint_every": 0, "val_every_epochs": 2, "tensorboard": True,
                 "progress": False},
         "run": {"threads": 1, "seed": 0}})
