@@ -184,7 +184,7 @@ def load_for_inference(checkpoint, model_path=None, device=None):
     if want:
         from mmstn_runtime.learning.shipped import model_fingerprint
 
-        if model_fingerprint(model) != want:
+        if model_fingerprint(cfg["model"]["path"]) != want:
             raise CheckpointError(f"{cfg['model']['path']}: not the model {checkpoint} was trained "
                                   f"with (its mean and basis differ)")
     localiser = build_localiser(cfg, model)

@@ -4,7 +4,7 @@ checkpoint becomes such a file.
 A shipped file holds what inference needs and nothing of the run's state: ``localiser`` (the
 state dict, float32), ``config`` (the training config; ``model.path`` is where the model file is
 expected, relative to the repository), ``n_params``, ``input_size``, ``model_fingerprint``
-(sha256 of the model's mean and basis, so a different model file is refused) and ``trained_on``
+(sha256 of the model file's mean and basis, so a different model file is refused) and ``trained_on``
 (a line on the training data and its terms), ``model_build`` (the command that builds the model
 file). It loads with ``torch.load(weights_only=True)``.
 """
@@ -30,11 +30,16 @@ def default_weights() -> Optional[str]:
     return DEFAULT_WEIGHTS if os.path.isfile(DEFAULT_WEIGHTS) else None
 
 
-def model_fingerprint(model) -> str:
-    """sha256 of a GeometryImageModel's mean and basis (float32 bytes, C order)."""
+def model_fingerprint(path) -> str:
+    """sha256 of a model file's ``mean`` and ``basis`` datasets (float32 bytes, C order), read
+    as stored: independent of the training grid's resampling (whose float rounding depends on
+    the thread count)."""
+    import h5py
+
     h = hashlib.sha256()
-    for t in (model.mean, model.basis):
-        h.update(np.ascontiguousarray(t.detach().cpu().float().numpy()).tobytes())
+    with h5py.File(os.fspath(path), "r") as f:
+        for key in ("mean", "basis"):
+            h.update(np.ascontiguousarray(np.asarray(f[key][()], np.float32)).tobytes())
     return h.hexdigest()
 
 
@@ -47,7 +52,8 @@ def export_weights(checkpoint, out, trained_on: str, model_build: str = "") -> s
     state = {k: v.detach().float().clone() if v.is_floating_point() else v.clone()
              for k, v in localiser.state_dict().items()}
     obj = {"localiser": state, "config": cfg, "n_params": stn.model.n_params,
-           "input_size": cfg["data"]["input_size"], "model_fingerprint": model_fingerprint(stn.model),
+           "input_size": cfg["data"]["input_size"],
+           "model_fingerprint": model_fingerprint(cfg["model"]["path"]),
            "trained_on": trained_on, "model_build": model_build, "format": "mmstn-localiser-1"}
     with atomic_path(out) as tmp:
         torch.save(obj, tmp)
