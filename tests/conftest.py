@@ -32,7 +32,10 @@ def pytest_sessionstart(session):
     import os
 
     if os.environ.get("MMSTN_REQUIRE_DATA") == "1":
-        missing = [str(p) for p in required_data_files() if not p.exists()]
+        w300 = SHARED_DATA / "300w"  # the 300-W mirror (its own recipe format: SHA256SUMS)
+        needed = required_data_files() + [w300 / "SHA256SUMS", w300 / "trainset" / "lfpw" / "image_0001.pts",
+                                          w300 / "testset" / "helen"]
+        missing = [str(p) for p in needed if not p.exists()]
         if missing:
             raise pytest.UsageError(f"MMSTN_REQUIRE_DATA=1 but shared data is missing: {', '.join(missing)}")
 

@@ -1,0 +1,59 @@
+"""The localiser shipped in weights/: the default of `mmstn eval` / `normalize`, on real faces."""
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+from click.testing import CliRunner
+
+from mmstn_runtime.cli.main import main as mmstn
+from mmstn_runtime.learning.shipped import DEFAULT_WEIGHTS
+from tests.conftest import SFM_DIR, SHARED_DATA
+
+TEST = SHARED_DATA / "300w" / "testset" / "helen"
+pytestmark = [pytest.mark.skipif(not os.path.isfile(DEFAULT_WEIGHTS), reason="no shipped weights"),
+              pytest.mark.skipif(not TEST.is_dir(),
+                                 reason="../shared/data/300w is not present")]
+
+
+@pytest.fixture(scope="module")
+def model_300w(tmp_path_factory):
+    """The model of the shipped localiser (`make model-300w`), built here."""
+    if not (SFM_DIR / "sfm_shape_3448.bin").is_file():
+        pytest.skip("../shared/data/sfm is not present")
+    from mmstn_assets import geometry_image, pipeline
+
+    path = tmp_path_factory.mktemp("m300w") / "model-10-6.h5"
+    prepared = pipeline.run_prepare("sfm", 10, 6, show_progress=False, folder=SFM_DIR)
+    geometry_image.write_model(path, pipeline.to_geometry_image(prepared, 224))
+    return path
+
+
+def test_eval_without_checkpoint_uses_the_shipped_localiser(tmp_path, model_300w):
+    data = tmp_path / "faces"
+    data.mkdir()
+    stems = sorted(p[:-4] for p in os.listdir(TEST) if p.endswith(".pts"))[:12]
+    for s in stems:
+        for ext in (".jpg", ".pts"):
+            os.symlink(TEST / (s + ext), data / (s + ext))
+    r = CliRunner().invoke(mmstn, ["eval", str(data), "--model", str(model_300w),
+                                   "--out", str(tmp_path / "e"), "--threads", "1"])
+    assert r.exit_code == 0, r.output
+    assert "using the shipped localiser" in r.output
+    m = json.loads((tmp_path / "e" / "metrics.json").read_text())["landmarks_300w"]
+    sub = m["subsets"]["68"]
+    assert sub["n_points"] == 66 and m["n_faces"] == 12
+    # measured on all 554 test faces: 6.14 %; a localiser that does not load gives 20 % and more
+    assert sub["outer_eye"]["mean"] < 0.10, sub["outer_eye"]
+
+
+def test_a_missing_model_file_names_make_model_300w(tmp_path, monkeypatch):
+    import mmstn_runtime.learning.shipped as shipped
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(shipped, "REPO_ROOT", str(tmp_path))
+    (tmp_path / "p").mkdir()
+    r = CliRunner().invoke(mmstn, ["normalize", str(tmp_path / "p"), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 1
+    assert "the model file of" in r.output and "build it with `make model-300w`" in r.output
