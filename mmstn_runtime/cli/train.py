@@ -460,11 +460,27 @@ def average_cmd(inputs, checkpoint, out_path, batch_size, crop, model_path, thre
     click.echo(f"averaged {len(textures)} texture(s) into {out_path}")
 
 
-COMMANDS = [synth_cmd, train_cmd, eval_cmd, normalize_cmd, average_cmd]
+@click.command("report")
+@click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("extra_dirs", nargs=-1, type=click.Path(exists=True, file_okay=False))
+@_one_line_os_errors
+def report_cmd(run_dir, extra_dirs):
+    """Write RUN_DIR/report.html: one self-contained page (images inline) with the run's last
+    validation, curves and config, and the metrics, CED and pictures of EXTRA_DIRS (the output
+    folders of `mmstn eval` / `mmstn normalize` / bench/bench_300w.py).
+
+    Example: mmstn report runs/300w runs/300w/eval-testset
+    """
+    from mmstn_runtime.learning.report import write_report
+
+    click.echo(f"wrote {write_report(run_dir, extra_dirs)}")
+
+
+COMMANDS = [synth_cmd, train_cmd, eval_cmd, normalize_cmd, average_cmd, report_cmd]
 
 
 def register(group: click.Group) -> click.Group:
-    """Add ``synth``, ``train``, ``eval``, ``normalize`` and ``average`` to ``group``."""
+    """Add ``synth``, ``train``, ``eval``, ``normalize``, ``average`` and ``report`` to ``group``."""
     for cmd in COMMANDS:
         group.add_command(cmd)
     return group

@@ -27,7 +27,7 @@ def tiny_run(tmp_path_factory, tiny_synth, tiny_model_path):
     return d / "run"
 
 
-@pytest.mark.parametrize("name", ["synth", "train", "eval", "normalize", "average"])
+@pytest.mark.parametrize("name", ["synth", "train", "eval", "normalize", "average", "report"])
 def test_help(name):
     r = CliRunner().invoke(cli, [name, "--help"])
     assert r.exit_code == 0, r.output
