@@ -84,15 +84,19 @@ def symmetric_disk(n: int = 13, hole: bool = True, curved: bool = True):
     return vertices, np.asarray(faces, dtype=np.int64), mirror
 
 
-@pytest.fixture(scope="session")
-def sfm_build(tmp_path_factory):
-    """(path, GeometryImage, PreparedModel) of the real SFM at 224×224, built once."""
+def build_sfm(path, n_identity: int = 5, n_expression: int = 5, size: int = 224):
+    """Build the real SFM model file at ``path``; returns (path, GeometryImage, PreparedModel)."""
     if not (SFM_DIR / "sfm_shape_3448.bin").is_file():
         pytest.skip("../shared/data/sfm is not present")
     from mmstn_assets import geometry_image, pipeline
 
-    path = tmp_path_factory.mktemp("sfm") / "model.h5"
-    prepared = pipeline.run_prepare("sfm", 5, 5, show_progress=False, folder=SFM_DIR)
-    image = pipeline.to_geometry_image(prepared, 224)
+    prepared = pipeline.run_prepare("sfm", n_identity, n_expression, show_progress=False, folder=SFM_DIR)
+    image = pipeline.to_geometry_image(prepared, size)
     geometry_image.write_model(path, image)
     return path, image, prepared
+
+
+@pytest.fixture(scope="session")
+def sfm_build(tmp_path_factory):
+    """(path, GeometryImage, PreparedModel) of the real SFM at 224×224, 5 + 5, built once."""
+    return build_sfm(tmp_path_factory.mktemp("sfm") / "model.h5")

@@ -9,7 +9,7 @@ from click.testing import CliRunner
 
 from mmstn_runtime.cli.main import main as mmstn
 from mmstn_runtime.learning.shipped import DEFAULT_WEIGHTS
-from tests.conftest import SFM_DIR, SHARED_DATA
+from tests.conftest import SHARED_DATA, build_sfm
 
 TEST = SHARED_DATA / "300w" / "testset" / "helen"
 pytestmark = [pytest.mark.skipif(not os.path.isfile(DEFAULT_WEIGHTS), reason="no shipped weights"),
@@ -20,14 +20,7 @@ pytestmark = [pytest.mark.skipif(not os.path.isfile(DEFAULT_WEIGHTS), reason="no
 @pytest.fixture(scope="module")
 def model_300w(tmp_path_factory):
     """The model of the shipped localiser (`make model-300w`), built here."""
-    if not (SFM_DIR / "sfm_shape_3448.bin").is_file():
-        pytest.skip("../shared/data/sfm is not present")
-    from mmstn_assets import geometry_image, pipeline
-
-    path = tmp_path_factory.mktemp("m300w") / "model-10-6.h5"
-    prepared = pipeline.run_prepare("sfm", 10, 6, show_progress=False, folder=SFM_DIR)
-    geometry_image.write_model(path, pipeline.to_geometry_image(prepared, 224))
-    return path
+    return build_sfm(tmp_path_factory.mktemp("m300w") / "model-10-6.h5", 10, 6)[0]
 
 
 def test_eval_without_checkpoint_uses_the_shipped_localiser(tmp_path, model_300w):
