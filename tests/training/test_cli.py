@@ -40,7 +40,7 @@ def test_register_adds_every_command():
         pass
 
     register(group)
-    assert set(group.commands) == {"synth", "train", "eval", "normalize", "average"}
+    assert set(group.commands) == {"synth", "train", "eval", "normalize", "average", "report"}
     assert len(COMMANDS) == 5
 
 
