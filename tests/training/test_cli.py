@@ -41,7 +41,7 @@ def test_register_adds_every_command():
 
     register(group)
     assert set(group.commands) == {"synth", "train", "eval", "normalize", "average", "report"}
-    assert len(COMMANDS) == 5
+    assert len(COMMANDS) == 6
 
 
 def test_train_unknown_key(tmp_path, tiny_synth):
