@@ -60,14 +60,12 @@ def texture_part(label, ckpt, data, out, threads):
         for k in range(0, len(ds), 32):
             batch = collate_with_flips([ds[i] for i in range(k, min(k + 32, len(ds)))], ds.scheme,
                                        flips=False)
-            f = texture_figures(stn, loc, batch["images"])
+            f = texture_figures(stn, loc, batch["images"])  # one forward for all of it
             for n in figs:
                 figs[n] += f[n].tolist()
-            theta = loc(batch["images"])
-            o = stn(batch["images"], theta)
-            yaws += _yaw_deg(theta[:, :3]).tolist()
-            texs.append(o.texture)
-            masks.append(o.mask)
+            yaws += _yaw_deg(f["theta"][:, :3]).tolist()
+            texs.append(f["texture"])
+            masks.append(f["mask"])
     texs, masks = torch.cat(texs), torch.cat(masks)
     yaw = np.abs(np.array(yaws))
     order = np.argsort(yaw)

@@ -50,10 +50,13 @@ def bilateral_symmetry(texture: torch.Tensor, mask: torch.Tensor) -> torch.Tenso
 def texture_figures(stn, localiser, images: torch.Tensor) -> dict:
     """Both figures for a batch ``images (B, C, H, W)``: runs the localiser and the STN on the
     images and on their horizontal flips. Returns ``{"flip_consistency": (B,),
-    "bilateral_symmetry": (B,)}`` (float64, NaN where undefined)."""
+    "bilateral_symmetry": (B,)}`` (float64, NaN where undefined) and, for callers that need
+    them, the images' own ``theta (B, 6 + D)``, ``texture (B, C, H', W')``, ``mask (B, 1, H', W')``."""
     both = torch.cat([images, images.flip(-1)])
-    out = stn(both, localiser(both))
+    theta = localiser(both)
+    out = stn(both, theta)
     B = images.shape[0]
     t, m = out.texture.double(), out.mask.double()
     return {"flip_consistency": flip_consistency(t[:B], m[:B], t[B:], m[B:]),
-            "bilateral_symmetry": bilateral_symmetry(t[:B], m[:B])}
+            "bilateral_symmetry": bilateral_symmetry(t[:B], m[:B]),
+            "theta": theta[:B], "texture": out.texture[:B], "mask": out.mask[:B]}
