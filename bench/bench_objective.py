@@ -20,10 +20,42 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from mmstn_runtime.core.stn import MorphableSTN  # noqa: E402
+from mmstn_runtime.learning.checkpoint import read_checkpoint  # noqa: E402
 from mmstn_runtime.learning.builders import build_localiser, load_model, make_datasets  # noqa: E402
 from mmstn_runtime.learning.config import load_config  # noqa: E402
 from mmstn_runtime.learning.data import collate_with_flips  # noqa: E402
+from mmstn_runtime.core.losses import siamese_loss, symmetry_loss  # noqa: E402
 from mmstn_runtime.learning.objective import TERM_NAMES, step_losses  # noqa: E402
+from tests.runtime.test_losses import (  # noqa: E402  the numpy transcription of the original
+    _from_matlab, _to_matlab, matlab_siamese_backward, matlab_symmetry_backward)
+
+
+def gradient_ratios(out, B: int, weights: dict) -> dict:
+    """Ours against the original's backward, on one batch's STN output (B images + B flips).
+
+    The weighted symmetry and Siamese terms under "original" are differentiated w.r.t. the
+    0-255 texture and compared with the transcribed MatConvNet backward of ``layer/
+    vl_nnsymmetry.m`` / ``vl_nnsiamese.m`` on the masked texture (the original's mask is
+    "value != 0"). Returns, per term and half (images, flips): ``|ours| / |original|`` and
+    the cosine between the two (-1: the opposite sign, the original's ``repelem`` error).
+    """
+    t = (out.texture * out.mask).detach().double().requires_grad_(True)
+    m = out.mask.detach().double()
+    res = {}
+    for name, loss, ref in (
+            ("symmetry", lambda: weights["symmetry"] * symmetry_loss(t, m),
+             lambda X: matlab_symmetry_backward(X, weights["symmetry"])),
+            ("siamese", lambda: weights["siamese"] * siamese_loss(t[:B], t[B:], m[:B], m[B:]),
+             lambda X: matlab_siamese_backward(X, weights["siamese"]))):
+        t.grad = None
+        loss().backward()
+        ours = t.grad.numpy() / 255.0  # d/dX for X = 255 t
+        orig = _from_matlab(ref(_to_matlab(t)))
+        for half, sl in (("images", slice(0, B)), ("flips", slice(B, 2 * B))):
+            a, b = ours[sl].ravel(), orig[sl].ravel()
+            res[name, half] = (np.linalg.norm(a) / np.linalg.norm(b),
+                               float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b))))
+    return res
 
 
 def main(argv=None) -> int:
@@ -42,7 +74,7 @@ def main(argv=None) -> int:
     train, _ = make_datasets(cfg, a.data, None, model.n_params)
     loc = build_localiser(cfg, model)
     if a.checkpoint:
-        ck = torch.load(a.checkpoint, map_location="cpu", weights_only=False)
+        ck = read_checkpoint(a.checkpoint)  # weights_only=True: no code from the file runs
         loc.load_state_dict(ck["localiser"])
     loc.eval()
     stn = MorphableSTN(model, None, cfg["model"]["landmark_set"], cfg["model"]["visibility"])
@@ -52,6 +84,7 @@ def main(argv=None) -> int:
     collate = functools.partial(collate_with_flips, scheme=train.scheme)
     sums = {n: np.zeros(4) for n in ("original", "mean")}
     texels = 0.0
+    ratios = []
     with torch.no_grad():
         for k in range(a.batches):
             batch = collate([train[int(i)] for i in idx[k * B:(k + 1) * B]])
@@ -62,6 +95,8 @@ def main(argv=None) -> int:
                 sums[norm] += terms.numpy()
             out = stn(batch["images"], loc(batch["images"]))
             texels += float(out.mask.sum()) * out.texture.shape[1]
+            with torch.enable_grad():
+                ratios.append(gradient_ratios(out, batch["n"], cfg["loss"]))
     w = np.array([cfg["loss"][n] for n in TERM_NAMES])
     o, m = sums["original"] / a.batches, sums["mean"] / a.batches
     print(f"config {a.config}, data {a.data}, {'checkpoint ' + a.checkpoint if a.checkpoint else 'untrained localiser'}, "
@@ -74,6 +109,15 @@ def main(argv=None) -> int:
         ratio = o[i] / m[i] if m[i] else float("nan")
         print(f"| {n} | {w[i]:.4g} | {o[i]:.4g} | {w[i] * o[i]:.4g} | {100 * w[i] * o[i] / total:.1f} % | "
               f"{m[i]:.4g} | {ratio:.4g} | {w[i] * ratio:.4g} |")
+    print()
+    print("Gradient w.r.t. the 0-255 texture, ours (\"original\") against the transcribed "
+          "MatConvNet backward, on the same batches (min-max over batches):")
+    print("| term | half | norm ratio ours / original | cosine |")
+    print("|---|---|---|---|")
+    for key in ratios[0]:
+        r = np.array([x[key][0] for x in ratios])
+        c = np.array([x[key][1] for x in ratios])
+        print(f"| {key[0]} | {key[1]} | {r.min():.6f} - {r.max():.6f} | {c.min():+.6f} - {c.max():+.6f} |")
     return 0
 
 

@@ -2,7 +2,10 @@
 from __future__ import annotations
 
 import csv
+import io
 import os
+
+from mmstn_runtime.atomic import write_text
 
 __all__ = ["METRIC_COLUMNS", "truncate_metrics", "append_metrics", "write_curves"]
 
@@ -12,16 +15,20 @@ METRIC_COLUMNS = ["step", "epoch", "wall_s", "lr", "loss", "landmark", "prior", 
 
 
 def truncate_metrics(path, step: int) -> None:
-    """Drop rows after ``step`` (written by a run that was killed after its last checkpoint)."""
+    """Drop rows after ``step`` (written by a run that was killed after its last checkpoint).
+
+    The file is replaced in one rename: a crash while it is rewritten keeps the old one whole.
+    """
     if not os.path.isfile(path):
         return
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     rows = [r for r in rows if int(r["step"]) <= step]
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, METRIC_COLUMNS)
-        w.writeheader()
-        w.writerows(rows)
+    text = io.StringIO(newline="")
+    w = csv.DictWriter(text, METRIC_COLUMNS)
+    w.writeheader()
+    w.writerows(rows)
+    write_text(path, text.getvalue())
 
 
 def append_metrics(path, row: dict) -> None:
