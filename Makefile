@@ -29,7 +29,7 @@ SOURCE_FILES := $(MESH) $(BASIS) $(BFM) $(EXP) $(filter-out paper,$(UV))
 FLATTEN_PARAMS := $(BUILD)/.flatten-$(SOURCE)-$(N_ID)-$(N_EXP)-$(notdir $(MESH))-$(notdir $(BASIS))-$(notdir $(BFM))-$(notdir $(EXP))-$(EXP_SCALE)-$(notdir $(UV))
 REMESH_PARAMS  := $(BUILD)/.remesh-$(SIZE)
 
-.PHONY: venv model model-300w weights test demo bench lint clean
+.PHONY: venv model model-300w model-aflw weights test demo bench lint clean
 
 venv: $(STAMP)
 
@@ -64,6 +64,14 @@ MIRROR ?= $(or $(MMSTN_DATA_MIRROR),../shared/data)
 model-300w: $(MODEL_300W)
 $(MODEL_300W): $(STAMP) $(ASSET_CODE)
 	$(VENV)/bin/mmstn-assets build --source sfm --size 224 --n-identity 10 --n-expression 6 -o $@
+
+# The paper's model (configs/paper-aflw.toml): BFM 2009 + 3DDFA expressions over the paper's
+# BFM_UV.mat embedding, 5 + 5 components, 112 x 112. Needs the licensed files: BFM=... EXP=...
+MODEL_AFLW := $(BUILD)/model-bfm2009-3ddfa-112.h5
+model-aflw: $(MODEL_AFLW)
+$(MODEL_AFLW): $(STAMP) $(ASSET_CODE) $(BFM) $(EXP)
+	@test -n "$(BFM)" -a -n "$(EXP)" || { echo "make model-aflw needs BFM=path/01_MorphableModel.mat EXP=path/Model_Expression.mat (docs/bfm.md)" >&2; exit 2; }
+	$(VENV)/bin/mmstn-assets build --source bfm2009 --bfm $(BFM) --expressions $(EXP) --uv paper --size 112 --n-identity 5 --n-expression 5 -o $@
 
 # Retrain the shipped localiser on 300-W (about 40 min on 2 CPU cores) and export it to weights/.
 weights: $(MODEL_300W)

@@ -13,14 +13,25 @@ from mmstn_runtime.learning.data.readers import DatasetError
 from mmstn_runtime.learning.data.resample import resample_model
 from mmstn_runtime.learning.data.split import split_by_image
 from mmstn_runtime.learning.localiser import Localiser
-from mmstn_runtime.core.model import GeometryImageModel
+from mmstn_runtime.core.model import GeometryImageModel, ModelFormatError
 
 __all__ = ["load_model", "build_localiser", "make_datasets", "make_optimizer", "make_scheduler"]
 
 
 def load_model(cfg, device=None) -> GeometryImageModel:
-    """The model of ``cfg`` on the training grid (``model.grid_size``, 0 = the file's)."""
-    model = GeometryImageModel.from_file(cfg["model"]["path"], device=device)
+    """The model of ``cfg`` on the training grid (``model.grid_size``, 0 = the file's).
+
+    Raises:
+        ModelFormatError: ``model.source`` is set (e.g. "bfm2009") and the file was built
+            from another source (its ``source`` attribute), one line naming both.
+    """
+    path = cfg["model"]["path"]
+    model = GeometryImageModel.from_file(path, device=device)
+    want, have = cfg["model"].get("source", ""), model.attrs.get("source", "")
+    if want and have != want:
+        raise ModelFormatError(f"{path}: built from {have or 'an unnamed source'}, but the config's "
+                               f"model.source asks for {want} (build that model, or set "
+                               f"model.path to it)")
     if cfg["model"]["grid_size"]:
         model = resample_model(model, cfg["model"]["grid_size"])
     model.landmarks(cfg["model"]["landmark_set"])

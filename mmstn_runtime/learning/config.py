@@ -17,7 +17,7 @@ __all__ = ["ConfigError", "DEFAULT_CONFIG", "merge_config", "load_config"]
 
 #: every key a config may set, with its default (the paper's recipe where it has one)
 DEFAULT_CONFIG: Dict[str, dict] = {
-    "model": {"path": "build/model.h5", "landmark_set": "ibug68", "grid_size": 0,
+    "model": {"path": "build/model.h5", "source": "", "landmark_set": "ibug68", "grid_size": 0,
               "visibility": "normals"},
     "data": {"kind": "auto", "input_size": 224, "crop": "auto", "margin": 1.3,
              "val_fraction": 0.1, "cache": False, "num_workers": 0, "strict": False,
@@ -44,6 +44,7 @@ DEFAULT_CONFIG: Dict[str, dict] = {
 
 _CHOICES = {
     ("model", "visibility"): ("normals", "zbuffer", "none"),
+    ("model", "source"): ("", "sfm", "generic", "bfm2009", "bfm2017"),  # "": any (mmstn-assets --source)
     ("loss", "normalisation"): NORMALISATIONS,
     ("data", "kind"): ("auto", "ibug", "aflw", "unlabelled", "synthetic"),
     ("data", "crop"): ("auto", "rect", "landmarks", "none"),

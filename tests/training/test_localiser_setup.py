@@ -140,7 +140,8 @@ def test_paper_sgd_takes_the_original_steps(tiny_model_path):
     5e-4 * paramDecay * w; v = 0.9 v - parDer; w += 1e-10 * paramLR * v; theta weights LR 4,
     bias LR 8 and decay 0), on a batch-summed loss, for three steps."""
     cfg = load_config(CONFIGS / "paper-aflw.toml")
-    cfg["model"]["path"], cfg["data"]["input_size"] = tiny_model_path, 32
+    cfg["model"].update(path=tiny_model_path, source="")  # the fixture stands in for the BFM
+    cfg["data"]["input_size"] = 32
     cfg["localiser"].update(backbone="compact", weights="", init_std=0.1)
     torch.manual_seed(0)
     loc = build_localiser(cfg, load_model(cfg)).double().eval()
@@ -168,3 +169,48 @@ def test_paper_sgd_takes_the_original_steps(tiny_model_path):
         moved, expected = w.detach() - start[k], r.detach() - start[k]
         assert expected.abs().max() > 0, k
         assert torch.allclose(moved, expected, rtol=1e-6, atol=1e-6 * float(expected.abs().max())), k
+
+
+def test_model_source_is_checked(tmp_path, tiny_model_path):
+    """model.source names the source the file must be built from (paper-aflw.toml: bfm2009);
+    another source is one line naming the file and both sources; empty accepts any."""
+    import shutil
+
+    import h5py
+
+    from mmstn_runtime.core.model import ModelFormatError
+
+    assert load_config(CONFIGS / "paper-aflw.toml")["model"]["source"] == "bfm2009"
+    bfm = tmp_path / "bfm.h5"
+    shutil.copy(tiny_model_path, bfm)
+    with h5py.File(bfm, "r+") as f:
+        f.attrs["source"] = "bfm2009"
+    cfg = merge_config({"model": {"path": str(bfm), "source": "bfm2009"}})
+    assert load_model(cfg).attrs["source"] == "bfm2009"
+    for path, have in ((tiny_model_path, "fixture"), (str(bfm), "bfm2009")):
+        cfg = merge_config({"model": {"path": path, "source": "sfm"}})
+        with pytest.raises(ModelFormatError) as e:
+            load_model(cfg)
+        assert str(e.value) == (f"{path}: built from {have}, but the config's model.source asks "
+                                f"for sfm (build that model, or set model.path to it)")
+    load_model(merge_config({"model": {"path": tiny_model_path}}))  # "": any source
+    with pytest.raises(ConfigError, match="model.source must be one of"):
+        merge_config({"model": {"source": "bfm"}})
+
+
+def test_wrong_model_source_at_the_cli(tmp_path, tiny_config, tiny_synth):
+    """``mmstn train`` on a model of another source: one Error line, exit 1, no checkpoint."""
+    from mmstn_runtime.cli.main import main
+
+    cfg = Path(tiny_config)
+    cfg.write_text(cfg.read_text().replace('landmark_set = "ibug68"',
+                                           'landmark_set = "ibug68"\nsource = "bfm2009"', 1))
+    run_dir = tmp_path / "run"
+    result = CliRunner().invoke(main, ["train", str(cfg), "--data", tiny_synth, "--out", str(run_dir),
+                                       "--max-steps", "1"])
+    assert result.exit_code == 1, result.output
+    lines = [line for line in result.output.splitlines() if line.startswith("Error")]
+    assert len(lines) == 1 and lines[0].endswith("built from fixture, but the config's model.source "
+                                                 "asks for bfm2009 (build that model, or set "
+                                                 "model.path to it)"), result.output
+    assert not (run_dir / "checkpoint.pt").exists()
