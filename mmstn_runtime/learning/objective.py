@@ -17,10 +17,27 @@ import torch
 from mmstn_runtime.core.losses import landmark_loss, prior_loss, siamese_loss, symmetry_loss
 from mmstn_runtime.learning.distributed import all_reduce
 
-__all__ = ["step_losses", "TERM_NAMES", "loss_terms"]
+__all__ = ["step_losses", "TERM_NAMES", "loss_terms", "balance_warning"]
 
 #: the order of the per-term values that :func:`step_losses` returns
 TERM_NAMES = ("landmark", "prior", "symmetry", "siamese")
+
+
+def balance_warning(loss_cfg: dict):
+    """A one-line warning when ``"mean"`` normalisation meets image-loss weights of the paper's
+    scale (<= 1e-2), which there leave the Siamese and symmetry terms about 1e-11 of the
+    objective; None otherwise. The weights of the original's balance under "mean" are about
+    1.6e7 (Siamese) and 7.8e6 (symmetry) at a 112 x 112 grid and 32 images + flips
+    (docs/runtime.md; re-measure with bench/bench_objective.py)."""
+    if loss_cfg["normalisation"] != "mean":
+        return None
+    small = [k for k in ("siamese", "symmetry") if 0 < loss_cfg[k] <= 1e-2]
+    if not small:
+        return None
+    return (f"loss.normalisation = \"mean\" with {' and '.join(f'loss.{k} = {loss_cfg[k]:g}' for k in small)}: "
+            f"per-texel means at the paper's weights leave the image terms about 1e-11 of the "
+            f"objective; for the original's balance use about siamese = 1.6e7, symmetry = 7.8e6 "
+            f"(docs/runtime.md), or normalisation = \"original\"")
 
 
 def loss_terms(out, batch, landmark_available: torch.Tensor, loss_cfg: dict) -> Tuple[torch.Tensor, Dict]:

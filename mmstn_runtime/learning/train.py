@@ -33,7 +33,7 @@ from mmstn_runtime.learning.data import ResumableSampler, collate_with_flips
 from mmstn_runtime.learning.data.readers import DatasetError
 from mmstn_runtime.learning.distributed import (all_reduce, dist_info, init_process_group, pick_device,
                                                 sync_batchnorm)
-from mmstn_runtime.learning.objective import step_losses
+from mmstn_runtime.learning.objective import balance_warning, step_losses
 from mmstn_runtime.atomic import atomic_path, write_text
 from mmstn_runtime.learning.report import write_report
 from mmstn_runtime.learning.run_log import append_metrics, truncate_metrics, write_curves
@@ -194,6 +194,9 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
         train_loc = torch.nn.parallel.DistributedDataParallel(
             localiser, device_ids=[device.index] if device.type == "cuda" else None)
     optimizer = make_optimizer(cfg, localiser)
+    warning = balance_warning(cfg["loss"])
+    if warning and rank == 0:
+        log.warning("%s", warning)
     B = cfg["optim"]["batch_size"]
     if B % world:
         raise ConfigError(f"optim.batch_size {B} must be divisible by the {world} processes")

@@ -175,3 +175,23 @@ def test_two_processes_match_one(setup, normalisation):
         assert ddp[name]["loss"] == pytest.approx(sum(w[k] * terms[k] for k in TERM_NAMES), rel=1e-9)
         np.testing.assert_allclose(ddp[name]["terms"], got.numpy(), rtol=1e-9)
         np.testing.assert_allclose(ddp[name]["grad"], grad, rtol=1e-7, atol=1e-9 * np.abs(grad).max())
+
+
+def test_balance_warning_for_mean_at_the_paper_weights():
+    """"mean" with 1e-4 image weights trains on landmark + prior only: warned, naming the
+    keys; "original", or "mean" with weights of the original's balance, is not."""
+    from mmstn_runtime.learning.config import DEFAULT_CONFIG
+    from mmstn_runtime.learning.objective import balance_warning
+
+    lc = dict(DEFAULT_CONFIG["loss"])
+    assert lc["normalisation"] == "original" and balance_warning(lc) is None
+    lc["normalisation"] = "mean"
+    msg = balance_warning(lc)
+    assert msg.startswith('loss.normalisation = "mean" with loss.siamese = 0.0001 and '
+                          'loss.symmetry = 0.0001: ') and "\n" not in msg
+    lc.update(siamese=1.6e7)
+    assert balance_warning(lc).startswith('loss.normalisation = "mean" with loss.symmetry = 0.0001: ')
+    lc.update(symmetry=7.8e6)
+    assert balance_warning(lc) is None
+    lc.update(siamese=0.0, symmetry=0.0)  # image losses switched off on purpose
+    assert balance_warning(lc) is None
