@@ -211,3 +211,38 @@ class TestOldFiles:
         from mmstn_assets import geometry_image
 
         assert any("count" in p for p in geometry_image.validate_file(path))
+
+
+class TestObjective:
+    """The jaw rows reach the training objective (learning/objective.py) through the STN."""
+
+    @staticmethod
+    def _landmark_term(stn, theta, target):
+        from mmstn_runtime.learning.config import DEFAULT_CONFIG
+        from mmstn_runtime.learning.objective import loss_terms
+
+        images = torch.zeros(1, 3, 500, 500, dtype=D64)
+        out = stn(images, theta)
+        batch = {"n": 1, "landmarks": target, "confidence": torch.ones(1, 68, dtype=D64)}
+        terms, _ = loss_terms(out, batch, stn.landmark_available, DEFAULT_CONFIG["loss"])
+        return float(terms[0]), out.landmarks.detach()
+
+    @pytest.mark.parametrize("jaw", [2, 13])
+    def test_a_jaw_point_moves_the_landmark_term(self, sfm64, sfm_model_path, tmp_path, jaw):
+        theta = _poses(sfm64, [30.0], [5.0], seed=4)
+        stn = MorphableSTN(sfm64, landmark_set="ibug68")
+        assert bool(stn.landmark_available[jaw])
+        _, predicted = self._landmark_term(stn, theta, torch.zeros(1, 68, 2, dtype=D64))
+        target = predicted.clone()
+        zero, _ = self._landmark_term(stn, theta, target)
+        target[0, jaw] += torch.tensor([3.0, -4.0], dtype=D64)
+        moved, _ = self._landmark_term(stn, theta, target)
+        assert zero == pytest.approx(0.0, abs=1e-9) and moved == pytest.approx(25.0, rel=1e-9)
+        # the same file without the contour: the jaw row does not count
+        old = GeometryImageModel.from_file(TestOldFiles()._without_contour(sfm_model_path, tmp_path / "old.h5"),
+                                           dtype=D64)
+        stn_old = MorphableSTN(old, landmark_set="ibug68")
+        _, predicted = self._landmark_term(stn_old, theta, torch.zeros(1, 68, 2, dtype=D64))
+        target = torch.nan_to_num(predicted.clone())
+        target[0, jaw] += torch.tensor([3.0, -4.0], dtype=D64)
+        assert self._landmark_term(stn_old, theta, target)[0] == pytest.approx(0.0, abs=1e-9)
