@@ -33,11 +33,22 @@ def default_weights() -> Optional[str]:
 def model_fingerprint(path) -> str:
     """sha256 of a model file's ``mean`` and ``basis`` datasets (float32 bytes, C order), read
     as stored: independent of the training grid's resampling (whose float rounding depends on
-    the thread count)."""
+    the thread count).
+
+    Raises:
+        ModelFormatError: the file holds a link, virtual dataset or external storage
+            (:func:`mmstn_runtime.safe_hdf5.unsafe_object`), checked before anything is read.
+    """
     import h5py
+
+    from mmstn_runtime.core.model import ModelFormatError
+    from mmstn_runtime.safe_hdf5 import unsafe_object
 
     h = hashlib.sha256()
     with h5py.File(os.fspath(path), "r") as f:
+        problem = unsafe_object(f)
+        if problem:
+            raise ModelFormatError(f"{os.fspath(path)}: {problem}")
         for key in ("mean", "basis"):
             h.update(np.ascontiguousarray(np.asarray(f[key][()], np.float32)).tobytes())
     return h.hexdigest()

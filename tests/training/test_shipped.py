@@ -56,3 +56,27 @@ def test_a_missing_model_file_names_the_build_command(exported, tmp_path):
     torch.save(obj, tmp_path / "moved.pt")
     with pytest.raises(CheckpointError, match=r"absent.h5: the model file of .* is missing; build it with `make x`"):
         load_for_inference(tmp_path / "moved.pt")
+
+
+def test_fingerprint_refuses_an_external_link(exported, tmp_path):
+    """The fingerprint reads the model's mean and basis: an external link there is refused
+    before anything is read (one line naming the file and the link)."""
+    import h5py
+    import numpy as np
+
+    from mmstn_runtime.core.model import ModelFormatError
+    from mmstn_runtime.learning.shipped import model_fingerprint
+
+    d, _ = exported
+    elsewhere = tmp_path / "elsewhere.h5"
+    with h5py.File(d / "model.h5", "r") as src, h5py.File(elsewhere, "w") as f:
+        f["basis"] = np.asarray(src["basis"][()])
+    linked = tmp_path / "linked.h5"
+    shutil.copy(d / "model.h5", linked)
+    with h5py.File(linked, "r+") as f:
+        del f["basis"]
+        f["basis"] = h5py.ExternalLink(str(elsewhere), "/basis")
+    with pytest.raises(ModelFormatError) as e:
+        model_fingerprint(linked)
+    assert str(e.value).startswith(f"{linked}: basis is an external link to {elsewhere}:/basis")
+    assert len(model_fingerprint(d / "model.h5")) == 64
