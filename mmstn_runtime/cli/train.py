@@ -117,10 +117,13 @@ threads_option = click.option("--threads", default=0, show_default=True, type=cl
               help="An `mmstn fit` output folder: textures extracted from real photos.")
 @click.option("--photo-fraction", default=0.5, show_default=True, type=click.FloatRange(0, 1),
               help="Share of renders wearing a photo texture (with --photo-textures).")
+@click.option("--contour/--no-contour", default=True, show_default=True,
+              help="Label the jaw by the model's marching contour (a model with jaw curves); "
+                   "--no-contour labels only the fixed points, as before the contour existed.")
 @click.option("--progress/--no-progress", default=True, help="tqdm progress bar.")
 @_one_line_os_errors
 def synth_cmd(model_path, n, out_dir, seed, size, vis_size, render_size, max_yaw, max_pitch,
-              max_roll, photo_textures, photo_fraction, progress):
+              max_roll, photo_textures, photo_fraction, contour, progress):
     """Render synthetic faces of MODEL by ray casting, with exact labels.
 
     Random identity/expression alpha ~ N(0, I), pose, scale, translation, procedural symmetric
@@ -135,7 +138,7 @@ def synth_cmd(model_path, n, out_dir, seed, size, vis_size, render_size, max_yaw
     model = _load_model(model_path)
     st = SynthSettings(size=size, vis_size=vis_size or None, render_size=render_size or None,
                        max_yaw=max_yaw, max_pitch=max_pitch, max_roll=max_roll,
-                       photo_fraction=photo_fraction if photo_textures else 0.0)
+                       photo_fraction=photo_fraction if photo_textures else 0.0, contour=contour)
     try:
         info = synthesize(model, n, out_dir, seed=seed, settings=st, progress=progress,
                           photo_textures=photo_textures)

@@ -11,7 +11,9 @@ not depend on the order or the number of renders):
   barycentric mix of the hit triangle's vertex colours (procedural, bilaterally symmetric
   skin-like albedo on the grid x Lambertian shading), misses by a procedural background;
 - labels: theta = (r, t, log s, alpha) in image pixels, yaw/pitch/roll (degrees), the 2D
-  landmarks of every landmark set of the model with their visibility, and the exact visibility
+  landmarks of every landmark set of the model with their visibility (the jaw points of a model
+  with contour curves, ``settings.contour``: the curve's node that the STN's marching contour
+  chooses at the true theta, so available), and the exact visibility
   of the grid vertices in (u, v) at ``vis_size``: a vertex is visible where its rotated normal
   faces the camera and the first hit of the ray through it is the vertex itself (hit depth
   within ``VIS_DEPTH_MM`` of the vertex depth).
@@ -31,6 +33,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from mmstn_runtime.core.contour import JawCurves, select_nodes
 from mmstn_runtime.core.geometry import matrix_to_axis_angle
 from mmstn_runtime.core.model import GeometryImageModel
 
@@ -52,6 +55,7 @@ class SynthSettings(NamedTuple):
     shift: float = 0.06
     noise: float = 0.02
     photo_fraction: float = 0.0  # share of renders textured with a photo texture (if any are given)
+    contour: bool = True  # label the jaw by the model's marching contour (when the file has one)
 
 
 class Render(NamedTuple):
@@ -249,16 +253,23 @@ class _ModelArrays:
     precomputed (texture fields, the visibility grid)."""
 
     def __init__(self, model: GeometryImageModel, vis_size: Optional[int],
-                 render_size: Optional[int] = None, photo_textures=None):
+                 render_size: Optional[int] = None, photo_textures=None, contour: bool = True):
         from mmstn_runtime.learning.data.resample import grid_cell_faces, resample_model
 
         self.width_mm = model.width_mm()
         self.sets = {}
+        rm = resample_model(model, render_size) if render_size else model
+        # jaw curves on the render grid: (curves, stacked float64) per set, when labelled
+        self.contours = {}
         for name in model.landmark_sets:
             uv, avail = model.landmarks(name)
+            curves = rm.contour(name) if contour else None
+            if curves is not None:
+                avail = avail.clone().index_fill_(0, curves.point.to(avail.device), True)
+                self.contours[name] = (JawCurves(*(c.cpu() for c in curves)),
+                                       rm.stacked_basis().detach().cpu().double())
             self.sets[name] = (uv.cpu().double().numpy(), avail.cpu().numpy())
         uv68 = self.sets["ibug68"][0] if "ibug68" in self.sets else None
-        rm = resample_model(model, render_size) if render_size else model
         self.mean = rm.mean.detach().cpu().double().numpy()  # (H, W, 3)
         self.basis = rm.basis.detach().cpu().double().numpy()  # (D, H, W, 3)
         self.faces = rm.faces.cpu().numpy().astype(np.int64)
@@ -358,15 +369,22 @@ def render_one(arrays: _ModelArrays, rng, settings: SynthSettings,
         nv = _vertex_normals(Yv, A.vis_faces)
     vis = ray_visible(Pv, nv[:, 2] > 0).reshape(A.vis_size, A.vis_size) & A.vis_valid
 
+    r = matrix_to_axis_angle(torch.from_numpy(R)[None])[0].numpy()
+    theta = np.concatenate([r, t, [math.log(s)], alpha])
     lms = {}
     Ng = normals.reshape(A.H, A.W, 3)
     for name, (uv, avail) in A.sets.items():
         Xl = _bilinear(X, uv) @ R.T
         Pl = np.stack([s * Xl[:, 0] + t[0], -s * Xl[:, 1] + t[1], s * Xl[:, 2]], 1)
         front = _bilinear(Ng, uv)[:, 2] > 0
-        lms[name] = (Pl[:, :2].copy(), ray_visible(Pl, front) & avail)
-    r = matrix_to_axis_angle(torch.from_numpy(R)[None])[0].numpy()
-    theta = np.concatenate([r, t, [math.log(s)], alpha])
+        points, visible = Pl[:, :2].copy(), ray_visible(Pl, front) & avail
+        if name in A.contours:  # the jaw: the marching contour's node at this pose (grid vertex)
+            curves, stacked = A.contours[name]
+            nodes = select_nodes(torch.from_numpy(theta)[None], stacked, curves)[0].numpy()
+            k = curves.point.numpy()
+            points[k] = P[nodes, :2]
+            visible[k] = ray_visible(P[nodes], normals[nodes, 2] > 0)
+        lms[name] = (points, visible)
     return Render(image, theta, np.array([yaw, pitch, roll]), vis, lms)
 
 
@@ -393,7 +411,7 @@ def synthesize(model: GeometryImageModel, n: int, out_dir, seed: int = 0,
         raise ValueError(f"size must be >= 8 pixels, got {settings.size}")
     out_dir = os.fspath(out_dir)
     os.makedirs(os.path.join(out_dir, "images"), exist_ok=True)
-    A = _ModelArrays(model, settings.vis_size, settings.render_size, photo_textures)
+    A = _ModelArrays(model, settings.vis_size, settings.render_size, photo_textures, settings.contour)
     names, thetas, poses, vis = [], [], [], []
     lms = {k: ([], []) for k in A.sets}
     t0 = time.perf_counter()

@@ -246,3 +246,53 @@ class TestObjective:
         target = torch.nan_to_num(predicted.clone())
         target[0, jaw] += torch.tensor([3.0, -4.0], dtype=D64)
         assert self._landmark_term(stn_old, theta, target)[0] == pytest.approx(0.0, abs=1e-9)
+
+
+class TestSynthLabels:
+    """``mmstn synth`` labels the jaw of a contour model by the marching contour at the true theta."""
+
+    def test_jaw_labels_are_the_stns_contour(self, sfm_model_path, tmp_path):
+        from mmstn_runtime.learning.data.resample import resample_model
+        from mmstn_runtime.learning.synth import SynthSettings, synthesize
+
+        model = GeometryImageModel.from_file(sfm_model_path)
+        st = SynthSettings(size=64, render_size=64, vis_size=32, max_yaw=60)
+        synthesize(model, 6, tmp_path / "jaw", seed=3, settings=st, progress=False)
+        synthesize(model, 2, tmp_path / "fixed", seed=3, settings=st._replace(contour=False),
+                   progress=False)
+        with h5py.File(tmp_path / "jaw" / "labels.h5", "r") as f:
+            theta = torch.from_numpy(f["theta"][()])
+            points = torch.from_numpy(f["landmarks/ibug68/points"][()])
+            avail = f["landmarks/ibug68/available"][()].astype(bool)
+            visible = f["landmarks/ibug68/visible"][()].astype(bool)
+            yaw = f["pose_deg"][()][:, 0]
+        with h5py.File(tmp_path / "fixed" / "labels.h5", "r") as f:
+            avail_fixed = f["landmarks/ibug68/available"][()].astype(bool)
+            fixed_points = f["landmarks/ibug68/points"][()]
+        jaw = np.r_[0:8, 9:17]
+        assert avail[jaw].all() and not avail_fixed[jaw].any() and int(avail.sum()) == 66
+        # the STN on the render grid, at the stored theta, puts the jaw where the labels are
+        stn = MorphableSTN(resample_model(GeometryImageModel.from_file(sfm_model_path, dtype=D64), 64),
+                           landmark_set="ibug68")
+        out = stn(torch.zeros(len(theta), 3, 64, 64, dtype=D64), theta)
+        err = (out.landmarks[:, jaw] - points[:, jaw]).norm(dim=-1)
+        assert float(err.max()) < 1e-4  # float32 render model; one node off is ~0.5 px
+        # the far-side jaw moves with the pose: the labels differ from the fixed vertices'
+        np.testing.assert_allclose(fixed_points[:, avail_fixed], points[:2][:, avail_fixed].numpy(),
+                                   atol=1e-9)
+        assert np.abs(yaw).max() > 20 and visible[:, jaw].mean() > 0.7
+
+    def test_cli_no_contour(self, sfm_model_path, tmp_path):
+        from click.testing import CliRunner
+
+        from mmstn_runtime.cli.main import main
+
+        counts = {}
+        for flag in ("--contour", "--no-contour"):
+            out = tmp_path / flag.strip("-")
+            res = CliRunner().invoke(main, ["synth", sfm_model_path, "-n", "1", "-o", str(out), "--size", "32",
+                                            "--render-size", "32", "--vis-size", "16", flag, "--no-progress"])
+            assert res.exit_code == 0, res.output
+            with h5py.File(out / "labels.h5", "r") as f:
+                counts[flag] = int(f["landmarks/ibug68/available"][()].sum())
+        assert counts == {"--contour": 66, "--no-contour": 50}
