@@ -93,7 +93,7 @@ def main(argv=None) -> int:
                 c["loss"]["normalisation"] = norm
                 _, terms, _ = step_losses(stn, loc, batch, c, 1)
                 sums[norm] += terms.numpy()
-            out = stn(batch["images"], loc(batch["images"]))
+            out = stn(batch["images"], loc(batch["images"]), batch["image_mask"])
             texels += float(out.mask.sum()) * out.texture.shape[1]
             with torch.enable_grad():
                 ratios.append(gradient_ratios(out, batch["n"], cfg["loss"]))

@@ -103,8 +103,18 @@ class MorphableSTN(nn.Module):
         """``(L,)`` bool: which landmarks the model defines (the jaw when it has contour curves)."""
         return self.model.available(self.landmark_set)
 
-    def forward(self, images: torch.Tensor, theta: Optional[torch.Tensor] = None) -> STNOutput:
+    def forward(self, images: torch.Tensor, theta: Optional[torch.Tensor] = None,
+                image_mask: Optional[torch.Tensor] = None) -> STNOutput:
+        """The texture, mask and landmarks of ``images (B, C, H, W)`` at ``theta`` (the
+        localiser's when None). ``image_mask (B, 1, H, W)``: 1 where a pixel is image content,
+        0 where it is not (the black padding of a crop that reaches past the photo's border);
+        texels whose sample blends with a 0 pixel are masked out. None = every pixel."""
         check_images(images)
+        if image_mask is not None and (image_mask.dim() != 4 or image_mask.shape[1] != 1
+                                       or image_mask.shape[0] != images.shape[0]
+                                       or image_mask.shape[-2:] != images.shape[-2:]):
+            raise ValueError(f"image_mask must be ({images.shape[0]}, 1, {images.shape[-2]}, "
+                             f"{images.shape[-1]}), got {tuple(image_mask.shape)}")
         if theta is None:
             if self.localiser is None:
                 raise ValueError("MorphableSTN has no localiser: pass theta (B, 6 + D)")
@@ -124,7 +134,7 @@ class MorphableSTN(nn.Module):
         offset = -torch.ones_like(factor)
         images = images.to(dt)
         grid = theta_to_points2d(theta, stacked, Hm, Wm, factor, offset)  # (B, H', W', 2)
-        mask = self._mask(theta, grid)  # (B, 1, H', W')
+        mask = self._mask(theta, grid, image_mask)  # (B, 1, H', W')
         # masked-out vertices sample far outside the image, where grid_sample (zeros padding)
         # returns 0 with zero gradient to image and grid: texture = sampled * mask exactly,
         # without a multiply forward and backward. In place on the product's output, which
@@ -153,13 +163,15 @@ class MorphableSTN(nn.Module):
         return STNOutput(texture, mask, lms, theta, make_sampled, make_points)
 
     @torch.no_grad()
-    def _mask(self, theta: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    def _mask(self, theta: torch.Tensor, grid: torch.Tensor,
+              image_mask: Optional[torch.Tensor] = None) -> torch.Tensor:
         """``(B, 1, H', W')``: visible x valid x inside the image, no gradient.
 
         Inside the image: the sample point lies within the pixel centres of the image
         (``|x_n| <= 1`` and ``|y_n| <= 1`` in grid_sample's coordinates), so no texel blends
-        with the zero padding. The original skips texels whose value is 0, which includes those
-        sampled outside the image."""
+        with the zero padding, and, with ``image_mask``, the four pixels it blends are all image
+        content (the bilinear sample of the mask is 1). The original skips texels whose value
+        is 0, which includes those sampled outside the image or in a crop's black padding."""
         m = self.model
         if self.visibility == "normals":
             # the normalised grid is s (x, -y) of the rotated points, scaled by positive
@@ -172,4 +184,8 @@ class MorphableSTN(nn.Module):
             _, rotated = theta_to_points(theta, m.mean, m.basis)
             seen = visibility_mask(rotated, m.faces, m.valid, self.visibility)
         inside = (grid.abs() <= 1.0).all(-1)[:, None]  # (B, 1, H', W')
+        if image_mask is not None:
+            content = F.grid_sample(image_mask.to(grid.dtype), grid, mode="bilinear",
+                                    padding_mode="zeros", align_corners=True)
+            inside = inside & (content >= 1.0 - 1e-6)
         return seen * inside.to(seen.dtype)

@@ -84,7 +84,7 @@ def step_losses(stn, localiser, batch, cfg, world: int):
     lc = cfg["loss"]
     images = batch["images"]
     theta = localiser(images)
-    out = stn(images, theta)
+    out = stn(images, theta, batch.get("image_mask"))  # crops' padding is not image
     terms, counts = loss_terms(out, batch, stn.landmark_available, lc)
     if lc["normalisation"] == "mean":
         total = all_reduce(torch.stack([counts["symmetry"], counts["siamese"]]).double())

@@ -336,3 +336,29 @@ class TestInImageMask:
         assert float(symmetry_loss(t, mm, "mean")) == pytest.approx(
             float((((t - t.flip(-1)) * mm * mm.flip(-1)) ** 2).sum() / (3 * (mm * inside).sum())))
         assert float(siamese_loss(t, t.flip(-1), mm, mm.flip(-1))) > 0
+
+    def test_image_mask_excludes_the_padding(self, model64):
+        """A crop padded on its left 20 columns and top 7 rows (image_mask 0 there): texels whose
+        bilinear sample touches a padding pixel are masked out; the others keep the mask of
+        the unpadded call."""
+        H, W = 64, 64
+        th = torch.zeros(1, model64.n_params, dtype=D64)
+        th[0, 1] = 0.3
+        th[0, 3:5] = torch.tensor([30.0, 31.0])
+        th[0, 5] = math.log(0.3)
+        img = 0.2 + position_image(H, W).repeat(1, 2, 1, 1)[:, :3] / 64.0
+        content = torch.ones(1, 1, H, W, dtype=D64)
+        content[..., :, :20] = 0
+        content[..., :7, :] = 0
+        stn = MorphableSTN(model64, None, "ibug68", "normals")
+        plain = stn(img, th)
+        padded = stn(img * content, th, content)
+        p = plain.points[0]
+        clear = (p[..., 0] >= 20) & (p[..., 1] >= 7)  # all four bilinear pixels are content
+        m0, m1 = plain.mask[0, 0], padded.mask[0, 0]
+        assert 0.2 < float((m0 * ~clear).sum() / m0.sum()) < 0.8
+        assert not bool(m1[~clear].any())
+        assert torch.equal(m1[clear], m0[clear])
+        assert torch.equal(padded.texture[0][:, m1 > 0], plain.texture[0][:, m1 > 0])
+        with pytest.raises(ValueError, match=r"^image_mask must be \(1, 1, 64, 64\), got \(1, 64, 64\)$"):
+            stn(img, th, content[0])

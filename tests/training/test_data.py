@@ -214,3 +214,51 @@ class TestFlip:
         face = (a.image[:, ::-1] != 128).any(-1)
         assert face.mean() > 0.2
         assert np.median(diff[face]) <= 3 and np.mean(diff[face] <= 12) > 0.95
+
+
+class TestPhotoMask:
+    """Crops that reach past the photo: which crop pixels are photo content (image_mask)."""
+
+    def test_plain_crop(self):
+        from mmstn_runtime.learning.data.augment import crop_similarity
+        from mmstn_runtime.learning.data.dataset import photo_mask
+
+        # 40 x 30 photo; box from (-10, -5), side 40, to 40 px: crop px q = photo px + (10, 5)
+        m = photo_mask(crop_similarity((-10.0, -5.0, 40.0), 40), (40, 30), 40)[0].numpy()
+        want = np.zeros((40, 40), np.float32)
+        want[5:35, 10:40] = 1  # rows = y (30 photo rows), columns = x (from 10 on)
+        np.testing.assert_array_equal(m, want)
+
+    def _white_dataset(self, tmp_path, augment=None):
+        from mmstn_runtime.learning.data.augment import AugmentSettings
+
+        path = tmp_path / "white.png"
+        Image.new("RGB", (40, 30), (255, 255, 255)).save(path)
+        # a rectangle near the top-left corner: the crop (margin 1.3) reaches past two borders
+        rec = Record(str(path), None, rect=np.array([0.0, 2.0, 16.0, 16.0]))
+        aug = None if augment is None else AugmentSettings.from_config(
+            {"enabled": True, "brightness": 0.0, "contrast": 0.0, "saturation": 0.0,
+             "grayscale": 0.0, "occlusion": 0.0, **augment})
+        return FaceDataset([rec], size=32, crop="rect", margin=1.6, n_landmarks=68, augment=aug)
+
+    def test_padding_is_masked_in_the_sample_and_the_flip(self, tmp_path):
+        ds = self._white_dataset(tmp_path)
+        s = ds[0]
+        pix = (s["image"] * 255).round()
+        m = s["image_mask"][0]
+        assert 0.2 < float(1 - m.mean()) < 0.8  # some padding, some photo
+        assert bool((pix[:, m == 1] == 255).all())  # photo content is white
+        assert bool((pix[0][m == 0] < 255).all())  # padding (or blended with it) is not
+        b = collate_with_flips([s, s], None)
+        assert b["image_mask"].shape == (4, 1, 32, 32)
+        assert torch.equal(b["image_mask"][2], s["image_mask"].flip(-1))
+
+    def test_augmented_crops_mask_the_padding(self, tmp_path):
+        torch.manual_seed(0)
+        ds = self._white_dataset(tmp_path, {"rotate_deg": 30.0, "scale": 0.2, "translate": 0.1})
+        for _ in range(5):
+            s = ds[0]
+            pix, m = (s["image"] * 255).round()[0], s["image_mask"][0]
+            assert 0.05 < float(1 - m.mean()) < 0.95
+            assert bool((pix[m == 1] >= 254).all())  # inside the photo: white (bilinear edge)
+            assert bool((m[pix == 0] == 0).all())  # pure padding: masked

@@ -71,7 +71,7 @@ def _cfg(model_path, weights, normalisation):
 
 def hand_terms(stn, localiser, batch):
     """The four terms by their formulas in numpy (float64), from the STN output."""
-    out = stn(batch["images"], localiser(batch["images"]))
+    out = stn(batch["images"], localiser(batch["images"]), batch.get("image_mask"))
     t = out.texture.detach().double().numpy()
     m = out.mask.detach().double().numpy()
     lm = out.landmarks.detach().double().numpy()
@@ -195,3 +195,24 @@ def test_balance_warning_for_mean_at_the_paper_weights():
     assert balance_warning(lc) is None
     lc.update(siamese=0.0, symmetry=0.0)  # image losses switched off on purpose
     assert balance_warning(lc) is None
+
+
+@pytest.mark.parametrize("normalisation", ["original", "mean"])
+def test_padding_of_the_crops_is_not_in_the_image_terms(setup, normalisation):
+    """batch["image_mask"] (a crop's padding = 0, mirrored in the flips) reaches the STN's
+    mask: the image terms are those of the texels on photo content only."""
+    path, stn, loc = setup
+    batch = _batch()
+    batch["images"] = batch["images"].double()
+    content = torch.ones(B, 1, SIZE, SIZE, dtype=torch.float64)
+    content[..., :, :15] = 0  # the originals' left 15 columns are padding
+    batch["image_mask"] = torch.cat([content, content.flip(-1)])
+    batch["images"] = batch["images"] * batch["image_mask"]
+    cfg = _cfg(path, WEIGHTS[normalisation], normalisation)
+    _, got, _ = step_losses(stn, loc, batch, cfg, 1)
+    want = hand_terms(stn, loc, batch)[normalisation]
+    np.testing.assert_allclose(got.numpy(), [want[k] for k in TERM_NAMES], rtol=1e-9)
+    unmasked = hand_terms(stn, loc, {k: v for k, v in batch.items() if k != "image_mask"})[normalisation]
+    for k in ("symmetry", "siamese"):
+        assert want[k] < 0.9 * unmasked[k], k  # the padded texels are gone
+    assert want["landmark"] == unmasked["landmark"]

@@ -91,6 +91,21 @@ def crop_image(im: Image.Image, box, size: int) -> Image.Image:
     return im.resize((size, size), Image.BILINEAR, box=(Lx, Ly, Lx + side, Ly + side))
 
 
+def photo_mask(M: np.ndarray, image_size, size: int) -> torch.Tensor:
+    """``(1, size, size)`` float32: 1 where the crop pixel's centre maps inside the photo's
+    pixel centres (``0 <= p <= W - 1``, ``0 <= p <= H - 1``), 0 on the black padding of a crop
+    that reaches past the photo. ``M (2, 3)``: image pixels -> crop pixels (``crop_similarity``),
+    ``image_size = (W, H)``."""
+    W, H = image_size
+    A, b = M[:, :2], M[:, 2]
+    q = np.stack(np.meshgrid(np.arange(size), np.arange(size)), -1).reshape(-1, 2).astype(np.float64)
+    p = (q - b) @ np.linalg.inv(A).T  # crop px -> image px (pixel centres)
+    eps = 1e-9
+    inside = ((p[:, 0] >= -eps) & (p[:, 0] <= W - 1 + eps)
+              & (p[:, 1] >= -eps) & (p[:, 1] <= H - 1 + eps))
+    return torch.from_numpy(inside.reshape(1, size, size).astype(np.float32))
+
+
 def transform_points(points: np.ndarray, box, size: int) -> np.ndarray:
     """Image pixels -> crop pixels: ``(p + 0.5 - L) * size / side - 0.5``; ``points (..., 2)``."""
     Lx, Ly, side = box
@@ -159,9 +174,10 @@ class FaceDataset(Dataset):
                 raise
             return None
 
-    def _sample(self, i: int, pix: np.ndarray, box, points, theta_of) -> dict:
+    def _sample(self, i: int, pix: np.ndarray, box, points, theta_of, mask) -> dict:
         """The sample dict: ``pix (S, S, 3)`` uint8, ``points`` maps image px -> crop px,
-        ``theta_of`` a synthetic record's theta to the crop's."""
+        ``theta_of`` a synthetic record's theta to the crop's, ``mask (1, S, S)`` the
+        :func:`photo_mask` of the crop."""
         rec = self.records[i]
         L = self.n_landmarks
         image = torch.from_numpy(np.ascontiguousarray(pix.transpose(2, 0, 1))).float() / 255.0
@@ -176,7 +192,7 @@ class FaceDataset(Dataset):
         return {"ok": True, "index": i, "image": image,
                 "landmarks": torch.from_numpy(lms.astype(np.float32)),
                 "confidence": torch.from_numpy(conf), "theta": torch.from_numpy(theta),
-                "box": torch.tensor(box, dtype=torch.float64)}
+                "box": torch.tensor(box, dtype=torch.float64), "image_mask": mask}
 
     def _augmented(self, i: int) -> dict:
         rec = self.records[i]
@@ -192,7 +208,8 @@ class FaceDataset(Dataset):
         d = draw(self.augment, rng_from_torch())
         M = crop_similarity(box, S, d)
         pix = np.asarray(warp_image(im, M, S), dtype=np.uint8)
-        out = self._sample(i, pix, box, lambda p: warp_points(p, M), lambda t: warp_theta(t, M))
+        out = self._sample(i, pix, box, lambda p: warp_points(p, M), lambda t: warp_theta(t, M),
+                           photo_mask(M, im.size, S))
         out["image"] = colour_and_occlusion(out["image"], d)
         return out
 
@@ -208,17 +225,19 @@ class FaceDataset(Dataset):
                 return {"ok": False, "index": i, "path": rec.path}
             box = crop_box(rec, im.size, self.crop, self.margin)
             pix = np.asarray(crop_image(im, box, S), dtype=np.uint8)
+            mask = photo_mask(crop_similarity(box, S), im.size, S)
             if self._cache is not None:
-                self._cache[i] = (pix, box)
+                self._cache[i] = (pix, box, mask)
         else:
-            pix, box = cached
+            pix, box, mask = cached
         return self._sample(i, pix, box, lambda p: transform_points(p, box, S),
-                            lambda t: transform_theta(t, box, S))
+                            lambda t: transform_theta(t, box, S), mask)
 
 def collate_with_flips(samples: List[dict], scheme: Optional[str], flips: bool = True) -> dict:
     """Stack the readable samples and append their horizontal flips.
 
-    Returns a dict with ``images (2B, 3, S, S)`` (or B without flips), ``landmarks``,
+    Returns a dict with ``images (2B, 3, S, S)`` (or B without flips), ``image_mask
+    (2B, 1, S, S)`` (1 where a pixel is photo content, 0 on a crop's padding), ``landmarks``,
     ``confidence``, ``theta (B, 6 + D)`` (originals only), ``index (B,)``, ``n`` = B,
     ``n_skipped`` (unreadable images) and ``skipped`` (their paths).
     """
@@ -233,6 +252,7 @@ def collate_with_flips(samples: List[dict], scheme: Optional[str], flips: bool =
              "theta": torch.stack([s["theta"] for s in good]),
              "index": torch.tensor([s["index"] for s in good]),
              "box": torch.stack([s["box"] for s in good])}
+    image_mask = torch.stack([s["image_mask"] for s in good])  # (B, 1, S, S)
     if flips:
         S = images.shape[-1]
         if scheme is not None and lms.shape[1]:
@@ -243,9 +263,10 @@ def collate_with_flips(samples: List[dict], scheme: Optional[str], flips: bool =
         else:
             flms, fconf = lms.clone(), conf.clone()
         images = torch.cat([images, images.flip(-1)])
+        image_mask = torch.cat([image_mask, image_mask.flip(-1)])
         lms = torch.cat([lms, flms])
         conf = torch.cat([conf, fconf])
-    batch.update(images=images, landmarks=lms, confidence=conf)
+    batch.update(images=images, landmarks=lms, confidence=conf, image_mask=image_mask)
     return batch
 
 
