@@ -60,7 +60,7 @@ def texture_part(label, ckpt, data, out, threads):
         for k in range(0, len(ds), 32):
             batch = collate_with_flips([ds[i] for i in range(k, min(k + 32, len(ds)))], ds.scheme,
                                        flips=False)
-            f = texture_figures(stn, loc, batch["images"])  # one forward for all of it
+            f = texture_figures(stn, loc, batch["images"], batch["image_mask"])  # one forward for all of it
             for n in figs:
                 figs[n] += f[n].tolist()
             yaws += _yaw_deg(f["theta"][:, :3]).tolist()

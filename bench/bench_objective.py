@@ -38,6 +38,8 @@ def gradient_ratios(out, B: int, weights: dict) -> dict:
     vl_nnsymmetry.m`` / ``vl_nnsiamese.m`` on the masked texture (the original's mask is
     "value != 0"). Returns, per term and half (images, flips): ``|ours| / |original|`` and
     the cosine between the two (-1: the opposite sign, the original's ``repelem`` error).
+    The Siamese term is the paper's form (``equivariant=False``), whatever the config says:
+    the original has no other.
     """
     t = (out.texture * out.mask).detach().double().requires_grad_(True)
     m = out.mask.detach().double()

@@ -17,24 +17,31 @@ import numpy as np
 
 
 def merge(out, srcs) -> int:
-    os.makedirs(os.path.join(out, "images"), exist_ok=True)
-    data, names, attrs = {}, [], {}
+    data, names, attrs, links = {}, [], {}, []
     for k, src in enumerate(srcs):
         src = os.path.abspath(src)
         with h5py.File(os.path.join(src, "labels.h5"), "r") as f:
             attrs = dict(f.attrs)
             for n in f["images"][()]:
                 n = n.decode() if isinstance(n, bytes) else str(n)
-                dst = os.path.join(out, "images", f"s{k}_{n}")
-                if not os.path.lexists(dst):
-                    os.symlink(os.path.join(src, "images", n), dst)
+                links.append((os.path.join(src, "images", n), os.path.join(out, "images", f"s{k}_{n}")))
                 names.append(f"s{k}_{n}")
 
             def visit(name, obj):
                 if isinstance(obj, h5py.Dataset) and name != "images":
                     data.setdefault(name, []).append(obj[()])
             f.visititems(visit)
-    with h5py.File(os.path.join(out, "labels.h5"), "w") as g:
+    for name, parts in data.items():
+        if name.endswith("available") and any(not np.array_equal(p, parts[0]) for p in parts[1:]):
+            sys.exit(f"merge_synth: {name} differs between {', '.join(srcs)} (renders with "
+                     f"and without --no-contour, or of different models): not merged")
+    os.makedirs(os.path.join(out, "images"), exist_ok=True)
+    for src_image, dst in links:
+        if not os.path.lexists(dst):
+            os.symlink(src_image, dst)
+    target = os.path.join(out, "labels.h5")
+    tmp = target + ".tmp"
+    with h5py.File(tmp, "w") as g:
         for key, v in attrs.items():
             g.attrs[key] = v
         g.attrs["seed"] = -1
@@ -42,6 +49,7 @@ def merge(out, srcs) -> int:
         g["images"] = np.array(names, dtype="S")
         for name, parts in data.items():
             g[name] = parts[0] if name.endswith("available") else np.concatenate(parts)
+    os.replace(tmp, target)
     return len(names)
 
 

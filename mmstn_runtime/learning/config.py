@@ -44,7 +44,9 @@ DEFAULT_CONFIG: Dict[str, dict] = {
 
 _CHOICES = {
     ("model", "visibility"): ("normals", "zbuffer", "none"),
-    ("model", "source"): ("", "sfm", "generic", "bfm2009", "bfm2017"),  # "": any (mmstn-assets --source)
+    # "": any; else the model file's source attribute (mmstn-assets --source, or "matlab" for a
+    # model imported from the original code's model.mat by mmstn-assets import-matlab)
+    ("model", "source"): ("", "sfm", "generic", "bfm2009", "bfm2017", "matlab"),
     ("loss", "normalisation"): NORMALISATIONS,
     ("data", "kind"): ("auto", "ibug", "aflw", "unlabelled", "synthetic"),
     ("data", "crop"): ("auto", "rect", "landmarks", "none"),

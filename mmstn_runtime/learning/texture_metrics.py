@@ -47,14 +47,15 @@ def bilateral_symmetry(texture: torch.Tensor, mask: torch.Tensor) -> torch.Tenso
 
 
 @torch.no_grad()
-def texture_figures(stn, localiser, images: torch.Tensor) -> dict:
+def texture_figures(stn, localiser, images: torch.Tensor, image_mask=None) -> dict:
     """Both figures for a batch ``images (B, C, H, W)``: runs the localiser and the STN on the
-    images and on their horizontal flips. Returns ``{"flip_consistency": (B,),
+    images and on their horizontal flips (``image_mask (B, 1, H, W)``: the crops' photo
+    content, as in training; None = every pixel). Returns ``{"flip_consistency": (B,),
     "bilateral_symmetry": (B,)}`` (float64, NaN where undefined) and, for callers that need
     them, the images' own ``theta (B, 6 + D)``, ``texture (B, C, H', W')``, ``mask (B, 1, H', W')``."""
     both = torch.cat([images, images.flip(-1)])
     theta = localiser(both)
-    out = stn(both, theta)
+    out = stn(both, theta, None if image_mask is None else torch.cat([image_mask, image_mask.flip(-1)]))
     B = images.shape[0]
     t, m = out.texture.double(), out.mask.double()
     return {"flip_consistency": flip_consistency(t[:B], m[:B], t[B:], m[B:]),

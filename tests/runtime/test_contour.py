@@ -277,7 +277,7 @@ class TestSynthLabels:
         out = stn(torch.zeros(len(theta), 3, 64, 64, dtype=D64), theta)
         err = (out.landmarks[:, jaw] - points[:, jaw]).norm(dim=-1)
         assert float(err.max()) < 1e-4  # float32 render model; one node off is ~0.5 px
-        # the far-side jaw moves with the pose: the labels differ from the fixed vertices'
+        # the fixed points are labelled as without the contour
         np.testing.assert_allclose(fixed_points[:, avail_fixed], points[:2][:, avail_fixed].numpy(),
                                    atol=1e-9)
         assert np.abs(yaw).max() > 20 and visible[:, jaw].mean() > 0.7
@@ -296,3 +296,27 @@ class TestSynthLabels:
             with h5py.File(out / "labels.h5", "r") as f:
                 counts[flag] = int(f["landmarks/ibug68/available"][()].sum())
         assert counts == {"--contour": 66, "--no-contour": 50}
+
+    def test_merge_refuses_renders_with_and_without_the_jaw(self, sfm_model_path, tmp_path):
+        """bench/merge_synth.py: one labels.h5 of two folders; folders whose available flags
+        differ (with and without --no-contour) are refused, nothing written."""
+        import importlib.util
+        import pathlib
+
+        from mmstn_runtime.learning.synth import SynthSettings, synthesize
+
+        spec = importlib.util.spec_from_file_location(
+            "merge_synth", pathlib.Path(__file__).resolve().parents[2] / "bench" / "merge_synth.py")
+        merge_synth = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(merge_synth)
+        model = GeometryImageModel.from_file(sfm_model_path)
+        st = SynthSettings(size=32, render_size=32, vis_size=16)
+        for name, seed, contour in (("a", 0, True), ("b", 2, True), ("c", 2, False)):
+            synthesize(model, 2, tmp_path / name, seed=seed, settings=st._replace(contour=contour),
+                       progress=False)
+        assert merge_synth.merge(str(tmp_path / "ab"), [str(tmp_path / "a"), str(tmp_path / "b")]) == 4
+        with h5py.File(tmp_path / "ab" / "labels.h5", "r") as f:
+            assert f["theta"].shape[0] == 4 and int(f["landmarks/ibug68/available"][()].sum()) == 66
+        with pytest.raises(SystemExit, match="available differs"):
+            merge_synth.merge(str(tmp_path / "ac"), [str(tmp_path / "a"), str(tmp_path / "c")])
+        assert not (tmp_path / "ac").exists()

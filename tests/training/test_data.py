@@ -253,6 +253,27 @@ class TestPhotoMask:
         assert b["image_mask"].shape == (4, 1, 32, 32)
         assert torch.equal(b["image_mask"][2], s["image_mask"].flip(-1))
 
+    def test_shrinking_plain_crop_masks_what_the_resize_blends(self, tmp_path):
+        """A 400-px box reduced to 100 px (antialiased): the pixels the reduction blends with
+        the padding are not photo content, though their centres map inside the photo."""
+        from mmstn_runtime.learning.data.augment import crop_similarity
+        from mmstn_runtime.learning.data.dataset import photo_mask
+
+        path = tmp_path / "big.png"
+        Image.new("RGB", (200, 150), (255, 255, 255)).save(path)
+        rec = Record(str(path), None, rect=np.array([-50.3, -40.7, 400.0, 400.0]))
+        ds = FaceDataset([rec], size=100, crop="rect", margin=1.0, n_landmarks=68, cache=True)
+        for _ in range(2):  # the read, then the cache
+            s = ds[0]
+            pix, m = (s["image"] * 255).round()[0], s["image_mask"][0]
+            assert bool((pix[m == 1] == 255).all())
+            assert bool((m[pix < 255] == 0).all())
+        centres = photo_mask(crop_similarity((-50.3, -40.7, 400.0), 100), (200, 150), 100)[0]
+        assert 0 < int((centres - m).sum()) < 200  # one blended band along the two borders
+        inside = Record(str(path), None, rect=np.array([20.0, 10.0, 100.0, 100.0]))
+        s = FaceDataset([inside], size=50, crop="rect", margin=1.0, n_landmarks=68)[0]
+        assert bool((s["image_mask"] == 1).all())
+
     def test_augmented_crops_mask_the_padding(self, tmp_path):
         torch.manual_seed(0)
         ds = self._white_dataset(tmp_path, {"rotate_deg": 30.0, "scale": 0.2, "translate": 0.1})

@@ -106,6 +106,26 @@ def photo_mask(M: np.ndarray, image_size, size: int) -> torch.Tensor:
     return torch.from_numpy(inside.reshape(1, size, size).astype(np.float32))
 
 
+def resized_photo_mask(image_size, box, size: int) -> Optional[np.ndarray]:
+    """The photo-content mask of :func:`crop_image`'s crop, ``(size, size)`` bool, or None when
+    the box lies inside the photo (all content). The crop's own resampler is run on a white
+    image, so a crop pixel that the antialiased reduction blends with the padding is not
+    content (the pixel-centre test of :func:`photo_mask` would keep it)."""
+    Lx, Ly, side = box
+    W, H = image_size
+    if Lx >= 0 and Ly >= 0 and Lx + side <= W and Ly + side <= H:
+        return None
+    white = crop_image(Image.new("L", (int(W), int(H)), 255), box, size)
+    return np.asarray(white) == 255
+
+
+def _mask_tensor(content: Optional[np.ndarray], size: int) -> torch.Tensor:
+    """``(1, size, size)`` float32 from a bool mask (None = all ones)."""
+    if content is None:
+        return torch.ones(1, size, size)
+    return torch.from_numpy(content[None].astype(np.float32))
+
+
 def transform_points(points: np.ndarray, box, size: int) -> np.ndarray:
     """Image pixels -> crop pixels: ``(p + 0.5 - L) * size / side - 0.5``; ``points (..., 2)``."""
     Lx, Ly, side = box
@@ -209,7 +229,7 @@ class FaceDataset(Dataset):
         M = crop_similarity(box, S, d)
         pix = np.asarray(warp_image(im, M, S), dtype=np.uint8)
         out = self._sample(i, pix, box, lambda p: warp_points(p, M), lambda t: warp_theta(t, M),
-                           photo_mask(M, im.size, S))
+                           photo_mask(M, im.size, S))  # exact: the affine warp does not blend the border
         out["image"] = colour_and_occlusion(out["image"], d)
         return out
 
@@ -225,13 +245,13 @@ class FaceDataset(Dataset):
                 return {"ok": False, "index": i, "path": rec.path}
             box = crop_box(rec, im.size, self.crop, self.margin)
             pix = np.asarray(crop_image(im, box, S), dtype=np.uint8)
-            mask = photo_mask(crop_similarity(box, S), im.size, S)
+            content = resized_photo_mask(im.size, box, S)
             if self._cache is not None:
-                self._cache[i] = (pix, box, mask)
+                self._cache[i] = (pix, box, content)
         else:
-            pix, box, mask = cached
+            pix, box, content = cached
         return self._sample(i, pix, box, lambda p: transform_points(p, box, S),
-                            lambda t: transform_theta(t, box, S), mask)
+                            lambda t: transform_theta(t, box, S), _mask_tensor(content, S))
 
 def collate_with_flips(samples: List[dict], scheme: Optional[str], flips: bool = True) -> dict:
     """Stack the readable samples and append their horizontal flips.
