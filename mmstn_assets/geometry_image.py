@@ -12,10 +12,10 @@ import json
 import h5py
 import numpy as np
 
-from .atomic import atomic_path
+from mmstn_runtime.atomic import atomic_path
 from .contour import ContourCurves
 from .errors import AssetError
-from .safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, unsafe_object
+from mmstn_runtime.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, unsafe_object
 
 FORMAT = "mmstn-geometry-image"
 FORMAT_VERSION = 1

@@ -15,9 +15,9 @@ import json
 import h5py
 import numpy as np
 
-from .atomic import atomic_path
+from mmstn_runtime.atomic import atomic_path
 from .errors import AssetError
-from .safe_hdf5 import unsafe_object
+from mmstn_runtime.safe_hdf5 import unsafe_object
 from .prepare import PreparedLandmarks, PreparedModel
 
 FORMAT = "mmstn-embedding"

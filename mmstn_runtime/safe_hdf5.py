@@ -4,9 +4,8 @@ A model or label file may only hold its own data: an external link, a soft link,
 dataset or a dataset with external raw storage could make a reader open any local file (or
 block on a FIFO), so :func:`unsafe_object` names the first such object before anything is
 read. :func:`datasets_sha256` hashes every dataset of a file generically (a dataset added
-later is covered without naming it). The same two functions live in
-``mmstn_assets.safe_hdf5`` (the runtime may not import the asset package); a test checks they
-agree.
+later is covered without naming it). mmstn_assets uses these same functions (this module
+imports neither torch nor anything of mmstn_assets).
 """
 from __future__ import annotations
 

@@ -3,6 +3,7 @@ both readers (mmstn_assets.geometry_image and mmstn_runtime.core.model) refuse t
 a one-line error."""
 from __future__ import annotations
 
+import inspect
 import os
 import subprocess
 import sys
@@ -14,7 +15,6 @@ import pytest
 from click.testing import CliRunner
 
 from mmstn_assets import geometry_image
-from mmstn_assets import safe_hdf5 as assets_safe
 from mmstn_assets.cli import main as assets_cli
 from mmstn_runtime import safe_hdf5 as runtime_safe
 from mmstn_runtime.cli.main import main as mmstn
@@ -169,7 +169,7 @@ def test_a_fresh_file_verifies_and_both_packages_agree(tmp_path):
     assert result.exit_code == 0 and "valid, checksum verified" in result.output, result.output
     with h5py.File(model) as f:
         stored = f.attrs["datasets_sha256"]
-        assert assets_safe.datasets_sha256(f) == runtime_safe.datasets_sha256(f) == stored
+        assert geometry_image.datasets_sha256(f) == runtime_safe.datasets_sha256(f) == stored
     GeometryImageModel.from_file(model)
 
 
@@ -214,13 +214,14 @@ def test_the_other_hdf5_readers_refuse_links_out_of_the_file(reader, tmp_path):
         read()
 
 
-def test_the_two_safe_hdf5_copies_are_the_same_code():
-    """The runtime may not import mmstn_assets, so the module exists twice; only the
-    docstring may differ."""
-    import inspect
+def test_the_asset_readers_use_the_runtime_safe_hdf5():
+    """One copy of the link/VDS/external checks and the checksum: every asset module that
+    reads or writes HDF5 uses mmstn_runtime.safe_hdf5's functions (torch-free)."""
+    from mmstn_assets import matlab, stage_file
+    from mmstn_assets.sources import bfm2017
 
-    def body(module):
-        text = inspect.getsource(module)
-        return text[text.index('"""', 3) + 3:]
-
-    assert body(assets_safe) == body(runtime_safe)
+    assert geometry_image.unsafe_object is runtime_safe.unsafe_object
+    assert geometry_image.datasets_sha256 is runtime_safe.datasets_sha256
+    assert stage_file.unsafe_object is runtime_safe.unsafe_object
+    for module in (matlab, bfm2017):  # imported where used
+        assert "from mmstn_runtime.safe_hdf5 import unsafe_object" in inspect.getsource(module)
