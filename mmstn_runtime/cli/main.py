@@ -113,7 +113,7 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
             except ImageReadError as e:
                 raise click.ClickException(str(e)) from None
             sizes[path] = (d.image.size[1] * d.scale, d.image.size[0] * d.scale)
-        usable = model.landmarks(landmark_set)[1].numpy()
+        usable = available.numpy()
         for f in faces:
             if f.source != "detected" and f.image in sizes:
                 _check_inside(f.source, f.landmarks, usable, sizes[f.image])
@@ -124,13 +124,13 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
         if str(e).startswith("batch item "):  # name the file instead of the batch position
             index, _, rest = str(e)[len("batch item "):].partition(" ")
             if index.rstrip(":").isdigit():
-                raise click.ClickException(f"{landmark_files[int(index.rstrip(':'))]}: "
+                raise click.ClickException(f"{_face_name(faces[int(index.rstrip(':'))])}: "
                                            f"{rest.lstrip(': ')}") from None
         raise click.ClickException(f"fit: {e}") from None
     finite = torch.isfinite(result.theta).all(1) & torch.isfinite(result.mean_error)
     if not bool(finite.all()):
         i = int(torch.nonzero(~finite)[0])
-        raise click.ClickException(f"{landmark_files[i]}: the fit did not converge (NaN or inf "
+        raise click.ClickException(f"{_face_name(faces[i])}: the fit did not converge (NaN or inf "
                                    "in theta); nothing was written")
     try:
         written = _write_fits(out_dir, faces, model_path, model, landmark_set, visibility,
@@ -147,6 +147,11 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
         raise click.ClickException(f"no face fitted ({len(problems)} photo(s) skipped)")
     click.echo(_summary([(f, float(result.mean_error[i])) for i, (f, msg) in enumerate(written)
                          if not msg], out_dir, problems))
+
+
+def _face_name(face) -> str:
+    """What an error names for a face: its .pts file, or the photo of a detected face."""
+    return face.image + " (detected face)" if face.source == "detected" else face.source
 
 
 def _check_inside(pts_path, points, available, image_hw) -> None:

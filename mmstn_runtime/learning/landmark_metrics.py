@@ -29,6 +29,7 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from mmstn_runtime.atomic import write_text
+from mmstn_runtime.learning.data.schemes import OUTER_EYE_CORNERS
 
 __all__ = ["SUBSETS", "NORMALISERS", "FAILURE_THRESHOLDS", "AUC_LIMIT", "normalisers",
            "point_errors", "score_landmarks", "auc_ced", "summary_rows", "scores_json",
@@ -40,7 +41,7 @@ NORMALISERS = ("outer_eye", "pupil", "box")
 FAILURE_THRESHOLDS = (0.08, 0.10)
 AUC_LIMIT = 0.08
 
-_OUTER_EYE = (36, 45)  # 1-based 37 and 46
+_OUTER_EYE = OUTER_EYE_CORNERS["ibug68"]  # 1-based 37 and 46
 _EYE_RIGHT = np.arange(36, 42)  # 1-based 37-42 (the subject's right eye, image left)
 _EYE_LEFT = np.arange(42, 48)  # 1-based 43-48
 

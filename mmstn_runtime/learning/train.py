@@ -34,7 +34,7 @@ from mmstn_runtime.learning.data.readers import DatasetError
 from mmstn_runtime.learning.distributed import (all_reduce, dist_info, init_process_group, pick_device,
                                                 sync_batchnorm)
 from mmstn_runtime.learning.objective import balance_warning, step_losses
-from mmstn_runtime.atomic import atomic_path, write_text
+from mmstn_runtime.atomic import write_text
 from mmstn_runtime.learning.report import write_report
 from mmstn_runtime.learning.run_log import append_metrics, truncate_metrics, write_curves
 from mmstn_runtime.core.stn import MorphableSTN
@@ -104,8 +104,6 @@ def check_run_folder(out_dir, resume: bool, overwrite: bool) -> None:
 
 
 def _remove_previous_outputs(out_dir) -> None:
-    import shutil
-
     for name in RUN_OUTPUTS:
         path = os.path.join(out_dir, name)
         if os.path.isdir(path) and not os.path.islink(path):
@@ -274,7 +272,7 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
             dist.all_gather_object(gathered, rng)
             rng = gathered
         if rank == 0:
-            save_checkpoint(ckpt_path, {
+            obj = {
                 "localiser": localiser.state_dict(), "optimizer": optimizer.state_dict(),
                 "scheduler": scheduler.state_dict(), "step": state["step"],
                 "epoch": state["epoch"], "batch_in_epoch": state["batch_in_epoch"],
@@ -284,10 +282,10 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
                 "rng": rng, "last_val": state["last_val"], "world_size": world,
                 "n_params": model.n_params, "input_size": cfg["data"]["input_size"],
                 "wall_s": state["wall0"] + time.perf_counter() - t_start,
-                "best_val": state["best_val"]})
+                "best_val": state["best_val"]}
+            save_checkpoint(ckpt_path, obj)
             if state.pop("new_best", False):  # the checkpoint with the best validation NME
-                with atomic_path(best_path) as tmp:
-                    shutil.copyfile(ckpt_path, tmp)
+                save_checkpoint(best_path, obj)  # the same bytes, written and fsynced alike
 
     def write_row(val_figures=None):
         if rank != 0:
