@@ -1,6 +1,8 @@
 """Landmarks that cannot define a face are bad input, not a 0.00 px fit."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -38,6 +40,8 @@ def test_a_small_but_genuine_face_still_fits(model64):
     lms = torch.tensor(_face_points(model64, size=8.0), dtype=torch.float64)[None]
     res = fit_landmarks(model64, lms)
     assert float(res.mean_error[0]) < 1.0 and float(res.theta[0, 5]) > -10
+    # the scale is the face's: 8 px over the model's width (a 60 px face is 2.0 higher in log s)
+    assert abs(float(res.theta[0, 5]) - math.log(8.0 / model64.width_mm())) < 0.15
 
 
 @pytest.mark.parametrize("case, message", [

@@ -74,3 +74,11 @@ def test_flip_consistency_uses_both_masks():
     assert float(flip_consistency(a, ma, b, mb)) > 0.3
     mb[..., 0] = 0
     assert float(flip_consistency(a, ma, b, mb)) == pytest.approx(0.0, abs=1e-12)
+    # the image's own mask counts too: masking column 5 of the image (the same physical texel)
+    # instead of the flip's column 0 hides the difference as well
+    mb[..., 0] = 1
+    ma[..., 5] = 0
+    assert float(flip_consistency(a, ma, b, mb)) == pytest.approx(0.0, abs=1e-12)
+    ma[..., 5] = 1
+    ma[..., 4] = 0  # another column: the difference stays
+    assert float(flip_consistency(a, ma, b, mb)) > 0.3
