@@ -89,6 +89,11 @@ def _faces_of(path, decoded, crop, L, scheme, get_detector):
             for i, f in enumerate(faces)]
 
 
+#: the decoded photos kept for the faces waiting in a batch: a batch is sampled early when they
+#: reach this many pixels (about 190 MB as 8-bit RGB), so each photo is decoded once
+HELD_PIXELS = 64_000_000
+
+
 @torch.no_grad()  # not inference_mode: the model caches tensors (stacked_basis) reused by training
 def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
                      batch_size: int = 16, crop: str = "auto", margin: Optional[float] = None,
@@ -143,11 +148,12 @@ def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
     if out_dir is not None:
         os.makedirs(out_dir, exist_ok=True)
     results, problems, pending, stems = [], [], [], {}
+    held = {}  # path -> its decoded photo, for the pending faces (each photo decoded once)
     photo_cache = {}
 
     def photo(path):
         if photo_cache.get("path") != path:
-            d = read_image(path, "RGB", WORK_PIXELS)
+            d = held[path]
             photo_cache.update(path=path, tensor=image_to_tensor(d.image).to(device, dtype), scale=d.scale)
         return photo_cache["tensor"], photo_cache["scale"]
 
@@ -175,6 +181,8 @@ def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
             if out_dir is not None:
                 _write_result(out_dir, res, stn.landmark_set, D)
         pending.clear()
+        held.clear()
+        photo_cache.clear()
 
     it = paths
     if progress:
@@ -216,9 +224,12 @@ def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
                 box = crop_box(rec, decoded.image.size, "landmarks", margin)
             pix = np.asarray(crop_image(decoded.image, box, S), dtype=np.uint8)
             image = torch.from_numpy(np.ascontiguousarray(pix.transpose(2, 0, 1))).float() / 255.0
+            held[path] = decoded
             pending.append({"path": path, "stem": base + suffix, "image": image, "box": box,
                             "detection": detection})
-            if len(pending) >= batch_size:
+            # a full batch, or photos held up to HELD_PIXELS (as 8-bit RGB: 3 bytes a pixel)
+            if len(pending) >= batch_size or sum(d.image.size[0] * d.image.size[1]
+                                                 for d in held.values()) >= HELD_PIXELS:
                 flush()
     flush()
     if out_dir is not None and sheet and results:

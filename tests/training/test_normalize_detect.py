@@ -83,3 +83,36 @@ def test_normalize_large_photo_is_reduced_consistently(checkpoint, tmp_path, mon
     np.testing.assert_allclose(half[0]["box"], full[0]["box"], atol=1.0)
     np.testing.assert_allclose(half[0]["theta"][3:6], full[0]["theta"][3:6], rtol=0.02, atol=2.0)
     assert np.abs(half[0]["landmarks"] - full[0]["landmarks"]).max() < 4.0  # px of a 1280 px photo
+
+
+@needs_faces
+def test_normalize_decodes_each_photo_once(checkpoint, tmp_path, monkeypatch):
+    """Three photos with .pts, two faces a batch: each photo is read once (the batch keeps its
+    decoded photos), and the results equal those of one face a batch; a held-pixel budget
+    below one photo samples every face on its own, with the same results."""
+    import mmstn_runtime.io as mio
+    from mmstn_runtime.learning import normalize
+    from mmstn_runtime.learning.checkpoint import load_for_inference
+
+    stn, loc, cfg = load_for_inference(checkpoint, None)
+    paths = []
+    for name in ("takeo", "einstein", "image_0010"):
+        src = next(FACES.glob(f"{name}.*[!s]"))  # the photo, not the .pts
+        Image.open(src).convert("RGB").save(tmp_path / f"{name}.png")
+        (tmp_path / f"{name}.pts").write_text((FACES / f"{name}.pts").read_text())
+        paths.append(str(tmp_path / f"{name}.png"))
+    reads = []
+    real = mio.read_image
+    monkeypatch.setattr(mio, "read_image", lambda p, *a, **k: reads.append(p) or real(p, *a, **k))
+    batched, _ = normalize.normalize_photos(stn, loc, cfg, paths, batch_size=2)
+    assert sorted(reads) == sorted(paths)
+    one, _ = normalize.normalize_photos(stn, loc, cfg, paths, batch_size=1)
+    monkeypatch.setattr(normalize, "HELD_PIXELS", 1)
+    budget, _ = normalize.normalize_photos(stn, loc, cfg, paths, batch_size=3)
+    assert len(batched) == len(one) == len(budget) == 3
+    for a, b, c in zip(batched, one, budget):
+        assert a["path"] == b["path"] == c["path"]
+        for key in ("theta", "landmarks"):
+            np.testing.assert_allclose(a[key], b[key], rtol=1e-5, atol=1e-4)
+            np.testing.assert_allclose(c[key], b[key], rtol=1e-5, atol=1e-4)
+        assert float((a["texture"] - b["texture"]).abs().max()) < 1e-4
