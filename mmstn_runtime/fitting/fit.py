@@ -401,9 +401,7 @@ def _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight, pr
         inner[:, jaw[1]] = 0
         R, v, cost, _ = _levenberg_marquardt(pb, yS, inner, R, v, free, n_iter, tol)
         stacked = model.stacked_basis()
-        sel = curves._replace(point=curves.point[jaw[0]], nodes=curves.nodes[jaw[0]],
-                              neighbours=curves.neighbours[jaw[0]],
-                              outward=curves.outward[jaw[0]], frontal=curves.frontal[jaw[0]])
+        sel = type(curves)(*(field[jaw[0]] for field in curves))  # the curves the images use
         X0n = X0u.expand(B * S, Lu, 3).clone()
         Xbn = Xbu.expand(B * S, D, Lu, 3).clone()
         for _ in range(max(1, contour_rounds)):
