@@ -194,20 +194,19 @@ class FaceDataset(Dataset):
                 raise
             return None
 
-    def _sample(self, i: int, pix: np.ndarray, box, points, theta_of, mask) -> dict:
-        """The sample dict: ``pix (S, S, 3)`` uint8, ``points`` maps image px -> crop px,
-        ``theta_of`` a synthetic record's theta to the crop's, ``mask (1, S, S)`` the
-        :func:`photo_mask` of the crop."""
+    def _sample(self, i: int, pix: np.ndarray, box, M: np.ndarray, mask) -> dict:
+        """The sample dict: ``pix (S, S, 3)`` uint8, ``M (2, 3)`` image px -> crop px (labels
+        and a synthetic record's theta follow it), ``mask (1, S, S)`` the crop's photo content."""
         rec = self.records[i]
         L = self.n_landmarks
         image = torch.from_numpy(np.ascontiguousarray(pix.transpose(2, 0, 1))).float() / 255.0
         if rec.landmarks is not None:
-            lms = points(rec.landmarks)
+            lms = warp_points(rec.landmarks, M)
             conf = np.asarray(rec.confidence, np.float32)
         else:
             lms = np.full((L, 2), np.nan)
             conf = np.zeros(L, np.float32)
-        theta = (theta_of(rec.extra["theta"]) if "theta" in rec.extra
+        theta = (warp_theta(rec.extra["theta"], M) if "theta" in rec.extra
                  else np.full(self.n_params, np.nan))
         return {"ok": True, "index": i, "image": image,
                 "landmarks": torch.from_numpy(lms.astype(np.float32)),
@@ -228,8 +227,7 @@ class FaceDataset(Dataset):
         d = draw(self.augment, rng_from_torch())
         M = crop_similarity(box, S, d)
         pix = np.asarray(warp_image(im, M, S), dtype=np.uint8)
-        out = self._sample(i, pix, box, lambda p: warp_points(p, M), lambda t: warp_theta(t, M),
-                           photo_mask(M, im.size, S))  # exact: the affine warp does not blend the border
+        out = self._sample(i, pix, box, M, photo_mask(M, im.size, S))  # exact: the affine warp does not blend the border
         out["image"] = colour_and_occlusion(out["image"], d)
         return out
 
@@ -250,8 +248,7 @@ class FaceDataset(Dataset):
                 self._cache[i] = (pix, box, content)
         else:
             pix, box, content = cached
-        return self._sample(i, pix, box, lambda p: transform_points(p, box, S),
-                            lambda t: transform_theta(t, box, S), _mask_tensor(content, S))
+        return self._sample(i, pix, box, crop_similarity(box, S), _mask_tensor(content, S))
 
 def collate_with_flips(samples: List[dict], scheme: Optional[str], flips: bool = True) -> dict:
     """Stack the readable samples and append their horizontal flips.
