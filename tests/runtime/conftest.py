@@ -1,4 +1,3 @@
-import os
 
 import pytest
 import torch
@@ -46,18 +45,11 @@ def small64(small_model_path):
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 
 
-SFM_DIR = os.path.normpath(os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "data", "sfm"))
-
-
 @pytest.fixture(scope="session")
-def sfm_model_path(tmp_path_factory):
-    """The real Surrey Face Model at 224 x 224, D = 5 + 5, built once per session (~1 s)."""
-    if not os.path.isfile(os.path.join(SFM_DIR, "sfm_shape_3448.bin")):
-        pytest.skip(f"needs the SFM files in {SFM_DIR}")
-    from mmstn_assets import pipeline
-    path = tmp_path_factory.mktemp("sfm") / "sfm224.h5"
-    pipeline.build("sfm", path, 224, 5, 5, show_progress=False, folder=SFM_DIR)
-    return str(path)
+def sfm_model_path(sfm_build):
+    """The real Surrey Face Model at 224 x 224, D = 5 + 5: the session's one SFM build
+    (tests/conftest.py ``sfm_build``), never modified (tests copy it first)."""
+    return str(sfm_build[0])
 
 
 @pytest.fixture(scope="session")
