@@ -39,7 +39,10 @@ PHOTOS = ["image_0010.png", "einstein.jpg", "breakingbad.jpg", "takeo.ppm"]
 
 
 def nme(points, gt):
-    return float(np.linalg.norm(points - gt, axis=1).mean() / np.linalg.norm(gt[36] - gt[45]))
+    """One face's NME (fraction): landmark_metrics' point errors / outer-eye-corner distance."""
+    from mmstn_runtime.learning.landmark_metrics import normalisers, point_errors
+
+    return float(point_errors(points[None], gt[None]).mean() / normalisers(gt[None])["outer_eye"][0])
 
 
 def bench_300w(detector, root, limit=None):

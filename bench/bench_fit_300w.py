@@ -47,7 +47,6 @@ from mmstn_runtime.io import read_pts  # noqa: E402
 HERE = os.path.dirname(os.path.abspath(__file__))
 SHARED = os.path.normpath(os.path.join(HERE, "..", "..", "shared", "data"))
 INNER = np.arange(17, 68)  # iBUG 18..68, 0-based
-EYE_CORNERS = (36, 45)  # iBUG 37 and 46, 0-based
 
 
 def load_faces(root):
@@ -69,9 +68,7 @@ def build_model(n_id, n_exp, folder):
 
 def nme(pred, truth, points):
     """Mean over faces of the mean error over ``points`` / eye-corner distance, in %."""
-    iod = torch.linalg.vector_norm(truth[:, EYE_CORNERS[0]] - truth[:, EYE_CORNERS[1]], dim=-1)
-    err = torch.linalg.vector_norm(pred[:, points] - truth[:, points], dim=-1).mean(1)
-    return float((err / iod).mean() * 100)
+    return float(face_nme(pred, truth, points).mean())
 
 
 def frontal_only(model, name="ibug68"):
@@ -94,9 +91,12 @@ def fit_all(model, truth, contour, chunk):
 
 
 def face_nme(pred, truth, points):
-    """``(N,)`` per-face NME, %."""
-    iod = torch.linalg.vector_norm(truth[:, EYE_CORNERS[0]] - truth[:, EYE_CORNERS[1]], dim=-1)
-    return torch.linalg.vector_norm(pred[:, points] - truth[:, points], dim=-1).mean(1) / iod * 100
+    """``(N,)`` per-face NME, %: ``landmark_metrics``' point errors over ``points`` divided by
+    its outer-eye-corner distance."""
+    from mmstn_runtime.learning.landmark_metrics import normalisers, point_errors
+
+    err = point_errors(pred.numpy(), truth.numpy())[:, points].mean(1)
+    return torch.from_numpy(err / normalisers(truth.numpy())["outer_eye"] * 100)
 
 
 def yaw_deg(theta):
