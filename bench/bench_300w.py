@@ -30,7 +30,7 @@ from mmstn_runtime.atomic import save_pil, write_text  # noqa: E402
 from mmstn_runtime.learning.checkpoint import load_for_inference  # noqa: E402
 from mmstn_runtime.learning.data import FaceDataset, collate_with_flips, open_records  # noqa: E402
 from mmstn_runtime.learning.normalize import (average_textures, contact_sheet,  # noqa: E402
-                                              normalize_images)
+                                              normalize_images, tensor_to_pil)
 from mmstn_runtime.learning.texture_metrics import texture_figures  # noqa: E402
 
 
@@ -39,13 +39,6 @@ def _yaw_deg(r: torch.Tensor) -> torch.Tensor:
 
     e = Rotation.from_rotvec(r.double().numpy()).as_euler("YXZ", degrees=True)
     return torch.from_numpy(e[:, 0])
-
-
-def _to_image(x: torch.Tensor):
-    from PIL import Image
-
-    a = (x.clamp(0, 1) * 255).round().byte().permute(1, 2, 0).numpy()
-    return Image.fromarray(a)
 
 
 def texture_part(label, ckpt, data, out, threads):
@@ -75,7 +68,7 @@ def texture_part(label, ckpt, data, out, threads):
     avg_p, _ = average_textures(list(texs[profile]), list(masks[profile]))
     from PIL import Image
 
-    a, b = _to_image(avg_f), _to_image(avg_p)
+    a, b = tensor_to_pil(avg_f), tensor_to_pil(avg_p)
     pair = Image.new("RGB", (a.width * 2 + 8, a.height), (255, 255, 255))
     pair.paste(a, (0, 0))
     pair.paste(b, (a.width + 8, 0))

@@ -26,7 +26,7 @@ from mmstn_runtime.learning.data.readers import IMAGE_EXTENSIONS
 from mmstn_runtime.io import read_pts
 
 __all__ = ["collect_images", "normalize_images", "normalize_photos", "NORMALIZE_CROPS", "average_textures", "contact_sheet",
-           "theta_to_image"]
+           "theta_to_image", "tensor_to_pil"]
 
 
 def collect_images(inputs: Sequence[str]) -> List[str]:
@@ -61,7 +61,8 @@ def _pts_beside(path: str, n_landmarks: int):
     return None
 
 
-def _to_pil(x: torch.Tensor) -> Image.Image:
+def tensor_to_pil(x: torch.Tensor) -> Image.Image:
+    """``(C, H, W)`` in [0, 1] (C = 3, or 1 for a mask) -> an 8-bit PIL image."""
     a = (x.detach().cpu().clamp(0, 1).numpy().transpose(1, 2, 0) * 255 + 0.5).astype(np.uint8)
     return Image.fromarray(a[..., 0] if a.shape[-1] == 1 else a)
 
@@ -174,7 +175,7 @@ def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
                    "box": [(box[0]) * k, (box[1]) * k, box[2] * k],
                    "landmarks": (lms + 0.5) * k - 0.5, "available": available,
                    "texture": out.texture[0].cpu(), "mask": out.mask[0].cpu(),
-                   "crop": _to_pil(f["image"]),
+                   "crop": tensor_to_pil(f["image"]),
                    "crop_landmarks": (lms + 0.5 - np.array(box[:2])) * S / box[2] - 0.5,
                    "detection": f["detection"]}
             results.append(res)
@@ -239,8 +240,8 @@ def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
 
 def _write_result(out_dir, res, landmark_set, D):
     stem = res["stem"]
-    save_pil(_to_pil(res["texture"]), os.path.join(out_dir, f"{stem}_texture.png"))
-    save_pil(_to_pil(res["mask"]), os.path.join(out_dir, f"{stem}_mask.png"))
+    save_pil(tensor_to_pil(res["texture"]), os.path.join(out_dir, f"{stem}_texture.png"))
+    save_pil(tensor_to_pil(res["mask"]), os.path.join(out_dir, f"{stem}_mask.png"))
     t = res["theta"].tolist()
     box = res["box"]
     doc = {"image": os.path.abspath(res["path"]), "landmark_set": landmark_set,
@@ -276,7 +277,7 @@ def contact_sheet(results: List[dict], cell: int = 160, columns: int = 4) -> Ima
             if a:
                 x, y = (x + 0.5) * k - 0.5, (y + 0.5) * k - 0.5
                 draw.ellipse([x - 1.5, y - 1.5, x + 1.5, y + 1.5], fill=(0, 255, 0))
-        tex = _to_pil(r["texture"]).convert("RGB").resize((cell, cell), Image.BILINEAR)
+        tex = tensor_to_pil(r["texture"]).convert("RGB").resize((cell, cell), Image.BILINEAR)
         x0, y0 = (i % cols) * 2 * cell, (i // cols) * cell
         sheet.paste(crop, (x0, y0))
         sheet.paste(tex, (x0 + cell, y0))
