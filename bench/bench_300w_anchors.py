@@ -61,7 +61,7 @@ def _image(path) -> np.ndarray:
 
 def _gt_box(landmarks):
     """Centre (2,) and size (2,) of the ground-truth landmarks' box, 0-based px."""
-    g = landmarks - 1.0  # dlib: 0-based pixel centres
+    g = landmarks  # 0-based pixel centres (read_pts), as dlib's
     lo, hi = g.min(0), g.max(0)
     return (lo + hi) / 2, hi - lo
 
@@ -86,7 +86,7 @@ def calibrate_detector_box(train_records):
 
 
 def run_dlib(records, calibration=None):
-    """``(pred (N, 68, 2) 1-based px, seconds per face)``: the predictor on the GT box (the
+    """``(pred (N, 68, 2) 0-based px, seconds per face)``: the predictor on the GT box (the
     landmarks' bounding box), or with ``calibration`` on that box moved and squared the way
     dlib's detector boxes faces."""
     import dlib
@@ -107,7 +107,7 @@ def run_dlib(records, calibration=None):
         t0 = time.perf_counter()
         shape = predictor(img, rect)
         spent += time.perf_counter() - t0
-        out.append([(shape.part(i).x + 1.0, shape.part(i).y + 1.0) for i in range(68)])
+        out.append([(float(shape.part(i).x), float(shape.part(i).y)) for i in range(68)])
     return np.asarray(out, dtype=np.float64), spent / len(records)
 
 

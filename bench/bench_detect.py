@@ -6,7 +6,7 @@ photo -> texture path (`mmstn fit` from detected landmarks) on the four shared p
   landmarks (the best-overlapping box is the face's detection);
 - NME of the 68 detected points against the manual ones, normalised by the outer-eye-corner
   distance (points 37 and 46), over the detected faces; the manual files are 1-based
-  (subtracted before comparing, as the runtime's pixels are 0-based); the mean offset
+  (``read_pts`` subtracts the 1: the runtime's pixels are 0-based); the mean offset
   (dx, dy) of the detected points is printed to show that convention holds;
 - time per image (1 intra-op thread): decoding, detection (``detector.run``), landmarks (the
   shape predictor on every detected box), median and mean.
@@ -51,7 +51,7 @@ def bench_300w(detector, root, limit=None):
     paths = list_images(root)[:limit]
     found, errors, offsets, t_dec, t_det, t_lm = 0, [], [], [], [], []
     for p in paths:
-        gt = read_pts(os.path.splitext(p)[0] + ".pts") - 1.0
+        gt = read_pts(os.path.splitext(p)[0] + ".pts")
         t0 = time.perf_counter()
         img = np.asarray(read_image(p).image)
         t1 = time.perf_counter()
@@ -92,7 +92,7 @@ def bench_photos(detector, model_path, sheet):
     rows = []
     for name in PHOTOS:
         path = os.path.join(SHARED, "faces", name)
-        gt = read_pts(os.path.splitext(path)[0] + ".pts") - 1.0  # 1-based files
+        gt = read_pts(os.path.splitext(path)[0] + ".pts")  # 0-based (read_pts)
         faces = detector.detect_file(path)
         ious = [box_iou(f.box, landmark_box(gt)) for f in faces]
         face = faces[int(np.argmax(ious))]  # the annotated one (breakingbad has three)

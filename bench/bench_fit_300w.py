@@ -1,7 +1,7 @@
 """``fit_landmarks`` to the manual 68-point landmarks of the 300-W training faces: the fitting floor.
 
 Faces: the 2,012 ``.pts`` of ``../shared/data/300w/trainset`` (lfpw, helen, afw). The files are
-1-based (top-left pixel centre = (1, 1)); 1 is subtracted for the runtime's 0-based convention.
+1-based (top-left pixel centre = (1, 1)); ``read_pts`` subtracts the 1 (the runtime's 0-based convention).
 Each model is fitted to every face (batches of ``--chunk``) with the default objective
 (0.8998 Σ |p - y|² + 0.1 |alpha|²); NME = mean point error / outer-eye-corner distance of the
 ground truth (iBUG points 37 and 46, 1-based), averaged over the faces, in %.
@@ -54,7 +54,7 @@ def load_faces(root):
     paths = sorted(glob.glob(os.path.join(root, "**", "*.pts"), recursive=True))
     if not paths:
         raise SystemExit(f"Error: {root}: no .pts files")
-    return torch.from_numpy(np.stack([read_pts(p) for p in paths]) - 1.0), paths
+    return torch.from_numpy(np.stack([read_pts(p) for p in paths])), paths
 
 
 def build_model(n_id, n_exp, folder):

@@ -81,13 +81,14 @@ def write_text(path, text: str) -> None:
         temporary.write_text(text, encoding="utf-8")
 
 
-def save_pil(picture, path) -> None:
-    """Save a PIL image to ``path`` atomically, in the format of its extension (PNG by default)."""
+def save_pil(picture, path, **params) -> None:
+    """Save a PIL image to ``path`` atomically, in the format of its extension (PNG by default);
+    ``params`` go to ``Image.save`` (e.g. ``quality`` for JPEG)."""
     from PIL import Image
 
     image_format = Image.registered_extensions().get(os.path.splitext(str(path))[1].lower(), "PNG")
     with atomic_path(path) as temporary:
-        picture.save(temporary, format=image_format)
+        picture.save(temporary, format=image_format, **params)
 
 
 def save_figure(figure, path, **kwargs) -> None:

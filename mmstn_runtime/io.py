@@ -1,7 +1,9 @@
 """Reading landmark files and images: the one image decoder of the runtime.
 
 ``read_pts(path) -> (L, 2) float64`` pixels (iBUG .pts: ``version: 1``, ``n_points: N``,
-``{``, N lines ``x y``, ``}``); ``read_image(path) -> DecodedImage`` (an upright 8-bit PIL
+``{``, N lines ``x y``, ``}``), 0-based: the files are 1-based (the 300-W / iBUG annotators'
+convention, top-left pixel centre = (1, 1)), so 1 is subtracted on reading and added back by
+``write_pts``, and everything in between (crops, flips, fits, predictions) is 0-based; ``read_image(path) -> DecodedImage`` (an upright 8-bit PIL
 image and the factor it was reduced by); ``load_image(path) -> (1, C, H, W)`` float32 in [0, 1].
 
 Every command that reads a photo (fit, detect, normalize, train, eval) goes through
@@ -49,7 +51,12 @@ class ImageReadError(ValueError):
 
 
 def read_pts(path) -> np.ndarray:
-    """Read an iBUG ``.pts`` file as ``(n_points, 2)`` float64 pixel coordinates.
+    """Read an iBUG ``.pts`` file as ``(n_points, 2)`` float64 **0-based** pixel coordinates.
+
+    The file's values are 1-based (the iBUG / 300-W convention: the centre of the top-left
+    pixel is (1, 1)); the result is the file's values minus 1, so that pixel centres are
+    integers from 0 (the runtime's convention, docs/conventions.md). :func:`write_pts` adds the 1
+    back: ``write_pts(p, read_pts(f))`` writes ``f``'s values.
 
     Raises:
         ValueError: a malformed file; the message names the file and the line.
@@ -90,18 +97,19 @@ def read_pts(path) -> np.ndarray:
         try:
             if len(parts) != 2:
                 raise ValueError
-            pts[j] = [float(parts[0]), float(parts[1])]
+            pts[j] = [float(parts[0]) - 1.0, float(parts[1]) - 1.0]
         except ValueError:
             raise ValueError(f"{path}: point {j + 1} must be 'x y', got {ln!r}") from None
     return pts
 
 
 def write_pts(path, points) -> None:
-    """Write ``points (N, 2)`` as an iBUG ``.pts`` file."""
+    """Write ``points (N, 2)`` (0-based px) as an iBUG ``.pts`` file (1-based: the values + 1,
+    the inverse of :func:`read_pts`); NaN points are written as ``nan nan``."""
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 2:
         raise ValueError(f"points must be (N, 2), got {points.shape}")
-    lines = [f"{x:.6f} {y:.6f}" for x, y in points]
+    lines = [f"{x:.6f} {y:.6f}" for x, y in points + 1.0]
     with atomic_path(path) as temporary:
         temporary.write_text(f"version: 1\nn_points: {len(points)}\n{{\n" + "\n".join(lines) + "\n}\n", encoding="utf-8")
 

@@ -56,7 +56,7 @@ def _official_copy(root: Path) -> dict:
         for n in names:
             x, y = faces[n][0] - 1  # 0-based pixel of point 1
             a[int(y), int(x)] = 255
-            write_pts(root / os.path.dirname(photo) / f"{n}.pts", faces[n])
+            write_pts(root / os.path.dirname(photo) / f"{n}.pts", faces[n] - 1)  # file: faces[n]
         Image.fromarray(a).save(root / photo)
     return faces
 
@@ -91,10 +91,10 @@ def test_official_layout_two_faces_in_one_photo(tmp_path):
                         + "\n".join(f"{x - 20:.3f} {y - 10:.3f}" for x, y in faces["group_1"])
                         + "\n}\n")
     np.testing.assert_allclose(read_pts(out / "trainset/afw/group_1.pts"), read_pts(expected), atol=1e-9)
-    assert tuple(read_pts(expected)[0]) == (11.0, 11.0)
+    assert tuple(read_pts(expected)[0]) == (10.0, 10.0)  # the file's 1-based (11, 11)
     for name in ("trainset/afw/group_1", "trainset/afw/group_2", "testset/lfpw/solo"):
         a = np.asarray(Image.open(out / f"{name}.jpg").convert("L"), float)
-        p = read_pts(out / f"{name}.pts")[0] - 1  # 0-based pixel of point 1 in the crop
+        p = read_pts(out / f"{name}.pts")[0]  # 0-based pixel of point 1 in the crop
         row, col = np.unravel_index(np.argmax(a), a.shape)
         assert (col, row) == (round(p[0]), round(p[1])), name
     # the reader takes the crops as one face per image
@@ -107,8 +107,8 @@ def test_reader_reads_the_official_layout(tmp_path):
     recs = read_ibug_folder(tmp_path / "afw")
     assert [(os.path.basename(r.path), r.extra.get("face")) for r in recs] == \
         [("group.png", 1), ("group.png", 2)]
-    np.testing.assert_allclose(recs[0].landmarks, faces["group_1"], atol=1e-6)
-    np.testing.assert_allclose(recs[1].landmarks, faces["group_2"], atol=1e-6)
+    np.testing.assert_allclose(recs[0].landmarks, faces["group_1"] - 1, atol=1e-6)  # 0-based
+    np.testing.assert_allclose(recs[1].landmarks, faces["group_2"] - 1, atol=1e-6)
     # NAME_1.pts beside its own image NAME_1.jpg belongs to that image, not to NAME.jpg
     shutil.copy(tmp_path / "afw" / "group.png", tmp_path / "afw" / "group_1.png")
     recs = read_ibug_folder(tmp_path / "afw")
@@ -124,7 +124,7 @@ def test_hand_made_file_at_half_scale(tmp_path):
     src.mkdir(parents=True)
     pts = _face_points(401, 401, 320, 320, 7)
     Image.fromarray(np.zeros((1000, 1000, 3), np.uint8)).save(src / "h.png")
-    write_pts(src / "h.pts", pts)
+    write_pts(src / "h.pts", pts - 1)  # the file holds pts (1-based)
     prepare_from_official(tmp_path / "o", tmp_path / "c", progress=False)
     got = read_pts(tmp_path / "c/testset/helen/h.pts")
     assert Image.open(tmp_path / "c/testset/helen/h.jpg").size == (320, 320)
@@ -143,11 +143,11 @@ def test_downscaled_crop_maps_points_with_pixel_centres(tmp_path):
     x, y = (pts[0] - 1).astype(int)
     a[y - 3:y + 4, x - 3:x + 4] = 255  # 7 x 7 blob centred on point 1
     Image.fromarray(a).save(src / "big.png")
-    write_pts(src / "big.pts", pts)
+    write_pts(src / "big.pts", pts - 1)  # pts are the file's 1-based values
     prepare_from_official(tmp_path / "o", tmp_path / "c", progress=False)
     im = np.asarray(Image.open(tmp_path / "c/trainset/afw/big.jpg").convert("L"), float)
     assert max(im.shape) == 320
-    p = read_pts(tmp_path / "c/trainset/afw/big.pts")[0] - 1  # 0-based
+    p = read_pts(tmp_path / "c/trainset/afw/big.pts")[0]  # 0-based
     r0, c0 = int(round(p[1])), int(round(p[0]))
     win = im[r0 - 6:r0 + 7, c0 - 6:c0 + 7]
     win = np.clip(win - 20, 0, None)

@@ -65,11 +65,15 @@ def _detector_factory(upsample=0, threshold=-0.3):
               help="Detect and fit every face (outputs STEM_0, STEM_1, ... by decreasing size; "
                    "implies --detect), not only the largest.")
 @click.option("--contour/--no-contour", default=True, show_default=True,
-              help="Fit the jaw points on the model's contour curves (when it has them).")
+              help="Fit the jaw points (when the model has contour curves); --no-contour fits "
+                   "without them.")
+@click.option("--jaw", default="contour", show_default=True, type=click.Choice(["contour", "3d"]),
+              help="Jaw convention of the landmarks: contour = the visible silhouette (300-W, "
+                   "dlib), 3d = fixed 3D points, hidden or not (AFLW2000-3D, 300W-LP).")
 @click.option("--strict", is_flag=True,
               help="Fail on a photo that is unreadable or has no face (default: skip and count).")
 def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibility,
-            contour, always_detect, all_faces, strict):
+            contour, jaw, always_detect, all_faces, strict):
     """Fit pose and shape to landmarks; write theta, errors, texture, mask and overlay.
 
     All faces are fitted as one batch. Per face STEM: STEM.json, STEM_texture.png,
@@ -91,7 +95,7 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
     if landmark_set not in model.landmark_sets:
         raise click.ClickException(f"{model_path}: has no landmark set {landmark_set!r} "
                                    f"(it has: {', '.join(model.landmark_sets) or 'none'})")
-    uv, available = model.landmarks(landmark_set)
+    uv, available = model.landmarks(landmark_set, jaw)
     try:
         faces, problems = gather_faces(images, landmark_files, n_landmarks=uv.shape[0],
                                        landmark_set=landmark_set,
@@ -119,7 +123,7 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
                 _check_inside(f.source, f.landmarks, usable, sizes[f.image])
     lms = torch.tensor(np.stack([f.landmarks for f in faces]), dtype=torch.float64)
     try:
-        result = fit_landmarks(model, lms, landmark_set=landmark_set, contour=contour)
+        result = fit_landmarks(model, lms, landmark_set=landmark_set, contour=contour, jaw=jaw)
     except ValueError as e:
         if str(e).startswith("batch item "):  # name the file instead of the batch position
             index, _, rest = str(e)[len("batch item "):].partition(" ")
@@ -134,7 +138,7 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
                                    "in theta); nothing was written")
     try:
         written = _write_fits(out_dir, faces, model_path, model, landmark_set, visibility,
-                              result, strict)
+                              result, strict, jaw)
     except OSError as e:
         raise click.ClickException(f"{e.filename or out_dir}: {e.strerror or e}") from None
     except ValueError as e:  # an image unreadable at output time, with --strict
@@ -252,7 +256,8 @@ def _photo_for(path, cache):
     return cache["photo"], cache["scale"]
 
 
-def _write_fits(out_dir, faces, model_path, model, landmark_set, visibility, result, strict):
+def _write_fits(out_dir, faces, model_path, model, landmark_set, visibility, result, strict,
+                jaw="contour"):
     """Per face: <stem>.json, _texture.png, _mask.png, _overlay.png (each written atomically).
 
     A photo decoded reduced by k (more than WORK_PIXELS pixels) is sampled with theta in its
@@ -264,7 +269,7 @@ def _write_fits(out_dir, faces, model_path, model, landmark_set, visibility, res
     from tqdm import tqdm
 
     os.makedirs(out_dir, exist_ok=True)
-    stn = MorphableSTN(model, landmark_set=landmark_set, visibility=visibility)
+    stn = MorphableSTN(model, landmark_set=landmark_set, visibility=visibility, jaw=jaw)
     D = model.n_basis
     cache, written = {}, []
     for i, face in enumerate(tqdm(faces, desc="writing", unit="face", disable=None)):
@@ -339,10 +344,12 @@ def _overlay(path, photo, points, valid, given, fitted, usable, max_lines: int =
 
 
 def _register_training_commands() -> None:
-    """synth, train, eval, normalize, average (mmstn_runtime.cli.train)."""
+    """synth, train, eval, normalize, average (mmstn_runtime.cli.train), profile (.profile)."""
+    from mmstn_runtime.cli.profile import profile_cmd
     from mmstn_runtime.cli.train import register
 
     register(main)
+    main.add_command(profile_cmd)
 
 
 _register_training_commands()

@@ -49,14 +49,14 @@ def _resolve_checkpoint(checkpoint):
     return found
 
 
-def _load_checkpoint(checkpoint, model_path):
+def _load_checkpoint(checkpoint, model_path, jaw=None):
     import pickle
 
     checkpoint = _resolve_checkpoint(checkpoint)
     from mmstn_runtime.core.model import ModelFormatError
     from mmstn_runtime.learning.checkpoint import CheckpointError, load_for_inference
     try:
-        return load_for_inference(checkpoint, model_path)
+        return load_for_inference(checkpoint, model_path, jaw=jaw)
     except (ModelFormatError, CheckpointError) as e:
         raise _fail(e) from None
     except (ValueError, OSError, KeyError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
@@ -93,6 +93,10 @@ checkpoint_option = click.option("--checkpoint", "checkpoint", default=None,
 model_option = click.option("--model", "model_path", default=None,
                             type=click.Path(exists=True, dir_okay=False),
                             help="Model file (default: the one in the checkpoint's config).")
+jaw_option = click.option(
+    "--jaw", default=None, type=click.Choice(["contour", "3d"]),
+    help="Jaw convention of the landmarks: contour = the visible silhouette (300-W), 3d = fixed "
+         "3D points, hidden or not (AFLW2000-3D, 300W-LP). Default: the config's model.jaw (contour).")
 threads_option = click.option("--threads", default=0, show_default=True, type=click.IntRange(min=0),
                               help="torch CPU threads (0 = torch's default).")
 
@@ -150,9 +154,11 @@ def synth_cmd(model_path, n, out_dir, seed, size, vis_size, render_size, max_yaw
 
 @click.command("train")
 @click.argument("config", type=click.Path(exists=True, dir_okay=False))
-@click.option("--data", "data", required=True, type=click.Path(exists=True),
-              help="Dataset: folder (synthetic, iBUG, unlabelled; with train/ and val/ inside, "
-                   "or split by data.val_fraction) or an AFLW .sqlite file.")
+@click.option("--data", "data", required=True, multiple=True, type=click.Path(exists=True),
+              help="Dataset: folder (synthetic, profiled, iBUG, unlabelled; with train/ and val/ "
+                   "inside, or split by data.val_fraction) or an AFLW .sqlite file. Repeatable: "
+                   "the datasets are joined and split by photo together (profiled faces go "
+                   "with their source photo, to training only).")
 @click.option("--val", "val", default=None, type=click.Path(exists=True),
               help="Validation dataset (default: see --data).")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
@@ -165,8 +171,9 @@ def synth_cmd(model_path, n, out_dir, seed, size, vis_size, render_size, max_yaw
                    "curves and TensorBoard log).")
 @click.option("--strict", is_flag=True, help="Fail on an unreadable image instead of skipping it.")
 @click.option("--progress/--no-progress", default=None, help="tqdm progress bar (default: config).")
+@jaw_option
 @_one_line_os_errors
-def train_cmd(config, data, val, out_dir, max_steps, resume, overwrite, strict, progress):
+def train_cmd(config, data, val, out_dir, max_steps, resume, overwrite, strict, progress, jaw):
     """Train the localiser with the paper's losses (landmark, prior, Siamese, symmetry).
 
     Runs on one process, or on N with torchrun (gloo on CPU, NCCL on GPU):
@@ -187,6 +194,9 @@ def train_cmd(config, data, val, out_dir, max_steps, resume, overwrite, strict, 
         cfg = load_config(config)
         if strict:
             cfg["data"]["strict"] = True
+        if jaw is not None:
+            cfg["model"]["jaw"] = jaw
+        data = data[0] if len(data) == 1 else list(data)
         result = main(cfg, data, out_dir, max_steps=max_steps or None, resume=resume, val=val,
                       progress=progress, overwrite=overwrite)
     except (ConfigError, DatasetError, ModelFormatError, ImportError, KeyError) as e:
@@ -220,11 +230,12 @@ def train_cmd(config, data, val, out_dir, max_steps, resume, overwrite, strict, 
 @click.option("--margin", default=None, type=float, help="Crop side / face extent.")
 @click.option("--batch-size", default=16, show_default=True, type=click.IntRange(min=1))
 @click.option("--label", default=None, help="Name of the curve in ced.png (default: DATASET).")
+@jaw_option
 @model_option
 @threads_option
 @_one_line_os_errors
 def eval_cmd(checkpoint, predictions, dataset, out_dir, kind, crop, margin, batch_size, label,
-             model_path, threads):
+             jaw, model_path, threads):
     """Landmark error (mean, median, per landmark), NME and a CED curve of a checkpoint, or of
     a folder of predictions (--predictions).
 
@@ -263,7 +274,7 @@ def eval_cmd(checkpoint, predictions, dataset, out_dir, kind, crop, margin, batc
         click.echo(f"wrote {out_dir}/metrics.json, per_landmark.csv, ced.png")
         return
     _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, label,
-                     model_path, threads)
+                     model_path, threads, jaw)
 
 
 def _echo_rows(rows):
@@ -273,7 +284,7 @@ def _echo_rows(rows):
 
 
 def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, label,
-                     model_path, threads):
+                     model_path, threads, jaw=None):
     import functools
 
     from torch.utils.data import DataLoader
@@ -285,9 +296,9 @@ def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_siz
     from mmstn_runtime.learning.predictions import write_predictions
 
     _threads(threads)
-    stn, localiser, cfg = _load_checkpoint(checkpoint, model_path)
+    stn, localiser, cfg = _load_checkpoint(checkpoint, model_path, jaw)
     try:
-        kind, recs = open_records(dataset, kind, None, cfg["model"]["landmark_set"])
+        kind, recs = open_records(dataset, kind, None, cfg["model"]["landmark_set"], jaw=stn.jaw)
     except DatasetError as e:
         raise _fail(e) from None
     if not recs:
@@ -378,10 +389,11 @@ crop_option = click.option(
 @crop_option
 @click.option("--margin", default=None, type=float, help="Crop side / landmark extent.")
 @click.option("--strict", is_flag=True, help="Fail on a photo that is unreadable or has no face.")
+@jaw_option
 @model_option
 @threads_option
 @_one_line_os_errors
-def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, strict, model_path, threads):
+def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, strict, jaw, model_path, threads):
     """Pose-normalised textures of photos: per face STEM_texture.png, STEM_mask.png,
     STEM.json (theta, landmarks) and a contact_sheet.png. Detected faces are STEM_0,
     STEM_1, ... (largest first), cropped from their 68 points as the localiser was trained.
@@ -394,7 +406,7 @@ def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, strict,
     from mmstn_runtime.learning.normalize import collect_images, normalize_photos
 
     _threads(threads)
-    stn, localiser, cfg = _load_checkpoint(checkpoint, model_path)
+    stn, localiser, cfg = _load_checkpoint(checkpoint, model_path, jaw)
     paths = collect_images(inputs)
     if not paths:
         raise click.ClickException("no images found in " + ", ".join(inputs))

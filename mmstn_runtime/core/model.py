@@ -20,7 +20,20 @@ from torch import nn
 from mmstn_runtime.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, unsafe_object
 from mmstn_runtime.core.contour import JawCurves, contour_tensors, read_contour_group
 
-__all__ = ["ModelFormatError", "GeometryImageModel", "FORMAT_NAME", "FORMAT_MAJOR"]
+__all__ = ["ModelFormatError", "GeometryImageModel", "FORMAT_NAME", "FORMAT_MAJOR", "JAW_CONVENTIONS",
+           "check_jaw"]
+
+#: how the jaw points of a set with contour curves are placed (docs/conventions.md, "Jaw"):
+#: ``contour`` = the visible silhouette (300-W's annotation; the marching contour, pose
+#: dependent), ``3d`` = fixed surface points, the frontal contour's nodes, projected whether
+#: visible or not (AFLW2000-3D's and 300W-LP's ``pt3d``)
+JAW_CONVENTIONS = ("contour", "3d")
+
+
+def check_jaw(jaw: str) -> str:
+    if jaw not in JAW_CONVENTIONS:
+        raise ValueError(f"jaw must be one of {', '.join(JAW_CONVENTIONS)}, got {jaw!r}")
+    return jaw
 
 FORMAT_NAME = "mmstn-geometry-image"
 FORMAT_MAJOR = 1
@@ -273,11 +286,28 @@ class GeometryImageModel(nn.Module):
             have = ", ".join(self._landmark_sets) or "none"
             raise KeyError(f"landmark set {name!r} is not in the model (it has: {have})")
 
-    def landmarks(self, name: str) -> Tuple[torch.Tensor, torch.Tensor]:
-        """Landmark set ``name``: ``(uv (L, 2), available (L,) bool)``."""
+    def landmarks(self, name: str, jaw: Optional[str] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Landmark set ``name``: ``(uv (L, 2), available (L,) bool)``.
+
+        ``jaw="3d"`` (a set with contour curves): the curves' points at their frontal nodes
+        (the contour of the mean at the frontal pose, ``contour/frontal`` in the file), marked
+        available: fixed surface points, the 3D-landmark convention. Otherwise (None,
+        "contour") the file's fixed points, the jaw unavailable (it follows the pose,
+        :meth:`contour`).
+        """
         self._check_set(name)
-        return (getattr(self, _buffer_name(name, "uv")),
-                getattr(self, _buffer_name(name, "available")))
+        uv = getattr(self, _buffer_name(name, "uv"))
+        avail = getattr(self, _buffer_name(name, "available"))
+        if jaw is None or check_jaw(jaw) == "contour":
+            return uv, avail
+        curves = self.contour(name)
+        if curves is None:
+            return uv, avail
+        node = curves.frontal.to(uv.device)
+        W, H = self.width, self.height
+        frontal_uv = torch.stack([(node % W).to(uv.dtype) / (W - 1), (node // W).to(uv.dtype) / (H - 1)], 1)
+        point = curves.point.to(uv.device)
+        return uv.index_copy(0, point, frontal_uv), avail.clone().index_fill_(0, point, True)
 
     def contour(self, name: str) -> Optional[JawCurves]:
         """The jaw curves of landmark set ``name``, or None when the file has none (the jaw

@@ -14,6 +14,7 @@ import torch.nn.functional as F
 
 from mmstn_runtime.core.contour import with_contour
 from mmstn_runtime.core.geometry import landmark_weights
+from mmstn_runtime.core.model import check_jaw
 from mmstn_runtime.core.grid import check_theta, project_stacked, theta_to_points, theta_to_points2d
 from mmstn_runtime.core.visibility import VISIBILITY_MODES, normals_mask, visibility_mask
 
@@ -83,11 +84,16 @@ class MorphableSTN(nn.Module):
         landmark_set: the model's landmark set used for ``STNOutput.landmarks``.
         visibility: "normals" (the paper's back-face test), "zbuffer" (self-occlusion as well)
             or "none".
+        jaw: "contour" (the jaw points follow the visible silhouette along the model's curves,
+            as 300-W annotates) or "3d" (fixed surface points, the frontal contour's nodes, as
+            AFLW2000-3D annotates); see :data:`~mmstn_runtime.core.model.JAW_CONVENTIONS`.
     """
 
     def __init__(self, model, localiser: Optional[nn.Module] = None,
-                 landmark_set: Optional[str] = "ibug68", visibility: str = "normals"):
+                 landmark_set: Optional[str] = "ibug68", visibility: str = "normals",
+                 jaw: str = "contour"):
         super().__init__()
+        check_jaw(jaw)
         if visibility not in VISIBILITY_MODES:
             raise ValueError(f"visibility must be one of {', '.join(VISIBILITY_MODES)}, "
                              f"got {visibility!r}")
@@ -97,6 +103,7 @@ class MorphableSTN(nn.Module):
         self.localiser = localiser
         self.landmark_set = landmark_set
         self.visibility = visibility
+        self.jaw = jaw
 
     @property
     def landmark_available(self) -> torch.Tensor:
@@ -153,11 +160,12 @@ class MorphableSTN(nn.Module):
             return theta_to_points2d(theta, stacked, Hm, Wm)  # (B, H', W', 2) px
 
         if self.landmark_set is not None:
-            uv, _ = m.landmarks(self.landmark_set)
+            uv, _ = m.landmarks(self.landmark_set, self.jaw)
             index, weight = landmark_weights(uv, Hm, Wm)  # (L, 4)
             corners = project_stacked(theta, stacked[:, index.reshape(-1)])  # (B, 2, 4 L)
             lms = (corners.view(-1, 2, *index.shape) * weight).sum(-1).transpose(1, 2)  # (B, L, 2)
-            lms = with_contour(lms, theta, stacked, m.contour(self.landmark_set))
+            if self.jaw == "contour":
+                lms = with_contour(lms, theta, stacked, m.contour(self.landmark_set))
         else:
             lms = theta.new_zeros(theta.shape[0], 0, 2)
         return STNOutput(texture, mask, lms, theta, make_sampled, make_points)

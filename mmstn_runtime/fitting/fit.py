@@ -22,6 +22,7 @@ from mmstn_runtime.core.contour import select_nodes
 from mmstn_runtime.core.geometry import axis_angle_to_matrix, landmark_weights, matrix_to_axis_angle
 from mmstn_runtime._threads import intra_op_threads
 from mmstn_runtime.core.losses import PAPER_WEIGHTS
+from mmstn_runtime.core.model import check_jaw
 from mmstn_runtime.core.tolerances import MIN_LANDMARKS, MIN_SPREAD_PX
 
 __all__ = ["FitResult", "fit_landmarks", "procrustes_pose", "project_landmarks", "model_landmarks"]
@@ -142,17 +143,19 @@ def _check_spread(landmarks, usable) -> None:
                          f"{hi:.3g} x {lo:.3g} px, need at least {MIN_SPREAD_PX} px across)")
 
 
-def model_landmarks(model, landmark_set: str, dtype=torch.float64, device="cpu"):
+def model_landmarks(model, landmark_set: str, dtype=torch.float64, device="cpu", jaw=None):
     """The model interpolated at a landmark set's uv (bilinear, as :func:`landmarks_2d`).
 
     Only the four grid corners of each landmark are converted to ``dtype`` (the weights are
     computed in ``dtype`` too), so this is the float64 interpolation of the stored values
     without converting the whole basis.
 
+    ``jaw="3d"``: the jaw points at their fixed frontal nodes (``model.landmarks(set, jaw)``).
+
     Returns:
         ``(X0 (L, 3), Xb (D, L, 3))`` mm, in ``dtype`` on ``device``.
     """
-    uv, _ = model.landmarks(landmark_set)
+    uv, _ = model.landmarks(landmark_set, jaw)
     H, W = model.height, model.width
     index, weight = landmark_weights(uv.detach().to(device, dtype), H, W)  # (L, 4)
     k = index.reshape(-1).to(model.mean.device)
@@ -287,7 +290,8 @@ def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Ten
                   landmark_set: str = "ibug68", landmark_weight: float = PAPER_WEIGHTS["landmark"],
                   prior_weight: float = PAPER_WEIGHTS["prior"], n_iter: int = 100,
                   fit_shape: bool = True, yaw_starts_deg: Sequence[float] = (30.0, -30.0),
-                  tol: float = 1e-6, contour: bool = True, contour_rounds: int = 5) -> FitResult:
+                  tol: float = 1e-6, contour: bool = True, contour_rounds: int = 5,
+                  jaw: str = "contour") -> FitResult:
     """Fit theta to 2D landmarks, batched.
 
     Starts: the orthographic Procrustes pose of the mean landmarks, its depth-mirrored twin
@@ -304,6 +308,8 @@ def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Ten
     chosen on their curves for its current theta (outermost visible node) and LM continues
     with them fixed, until no choice changes. Cost, errors and ``landmarks`` use the last
     choice. Without curves (or ``contour=False``) the jaw points are unavailable.
+    ``jaw="3d"``: the landmarks follow the 3D convention (AFLW2000-3D): the jaw points are
+    fixed surface points (the frontal contour's nodes), fitted as any other point, hidden or not.
 
     Args:
         model: a GeometryImageModel.
@@ -317,6 +323,7 @@ def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Ten
         tol: relative cost decrease below which a problem has converged.
         contour: use the model's jaw contour curves when it has them.
         contour_rounds: most re-selections of the contour points.
+        jaw: "contour" or "3d" (see above; ``contour=False`` drops the jaw in both).
 
     Returns:
         :class:`FitResult`.
@@ -324,13 +331,18 @@ def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Ten
     Raises:
         ValueError: NaN in a usable landmark, fewer than 4 usable landmarks, bad shapes.
     """
-    curves = model.contour(landmark_set) if contour else None
-    available = model.available(landmark_set, contour)
+    check_jaw(jaw)
+    if jaw == "3d" and contour:
+        curves, available = None, model.landmarks(landmark_set, "3d")[1]
+    else:
+        curves = model.contour(landmark_set) if contour else None
+        available = model.available(landmark_set, contour)
+        jaw = "contour"
     uv, confidence, usable = _check_inputs(model, landmarks, confidence, landmark_set, available)
     with intra_op_threads(1):
         return _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight,
                     prior_weight, n_iter, fit_shape, yaw_starts_deg, tol, curves,
-                    contour_rounds, available)
+                    contour_rounds, available, jaw_convention=jaw)
 
 
 def _theta(R: torch.Tensor, v: torch.Tensor, D: int) -> torch.Tensor:
@@ -348,13 +360,14 @@ def _node_arrays(model, nodes: torch.Tensor, dt, dev):
 
 
 def _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight, prior_weight,
-         n_iter, fit_shape, yaw_starts_deg, tol, curves, contour_rounds, available) -> FitResult:
+         n_iter, fit_shape, yaw_starts_deg, tol, curves, contour_rounds, available,
+         jaw_convention="contour") -> FitResult:
     out_dtype, out_dev = landmarks.dtype, landmarks.device
     dt, dev = torch.float64, torch.device("cpu")
     B, L, _ = landmarks.shape
     D = model.n_basis
     P = 6 + D
-    X0, Xb = model_landmarks(model, landmark_set, dt, dev)
+    X0, Xb = model_landmarks(model, landmark_set, dt, dev, jaw_convention)
     usable_c = usable.to(dev)
     zero = torch.zeros((), dtype=dt)
     y = torch.where(usable_c[..., None], landmarks.detach().to(dev, dt), zero)
@@ -435,7 +448,7 @@ def _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight, pr
     mean_err = err_u.sum(1) / n
     rmse = ((err_u ** 2).sum(1) / n).sqrt()
     per_point = torch.where(usable_c, err, torch.full_like(err, float("nan")))
-    defined = (available if nodes is not None else model.available(landmark_set, False))
+    defined = (available if nodes is not None or jaw_convention == "3d" else model.available(landmark_set, False))
     defined = defined.to(dev)[None, :, None]
     pred = torch.where(defined, pred, torch.full_like(pred, float("nan")))
 

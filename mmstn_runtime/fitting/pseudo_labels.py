@@ -3,7 +3,7 @@
 Per detected face k of photo STEM (k = 0, 1, ... by decreasing box area): ``STEM_k.png``, the
 face cut as the 300-W crops are (a square of twice the longer side of the landmarks' bounding
 box, centred on it, clipped at the photo's border; not resized), and ``STEM_k.pts``, its 68
-points in the crop, **1-based** like the 300-W files (``x_pts = x + 1``), so that ``mmstn train
+points in the crop, written by ``write_pts`` **1-based** like the 300-W files (``x_pts = x + 1``), so that ``mmstn train
 --data`` and ``mmstn eval`` read the folder as they read 300-W. ``detections.json`` holds, per
 photo, every face's box, detector score and 68 points in the (0-based, upright, full
 resolution) pixels of the photo, and the photos with no face or unreadable.
@@ -78,7 +78,7 @@ def write_pseudo_labels(detector, paths: Sequence[str], out_dir, strict: bool = 
             name = f"{stem}_{k}"
             box = face_crop_box(f.landmarks, decoded.image.size)
             save_pil(decoded.image.crop(box), os.path.join(out_dir, f"{name}.png"))
-            write_pts(os.path.join(out_dir, f"{name}.pts"), f.landmarks - np.array(box[:2]) + 1.0)
+            write_pts(os.path.join(out_dir, f"{name}.pts"), f.landmarks - np.array(box[:2]))
             full = f.scaled(decoded.scale)
             entry["faces"].append({"name": name, "score": f.score,
                                    "box": [float(v) for v in full.box],
@@ -91,8 +91,9 @@ def write_pseudo_labels(detector, paths: Sequence[str], out_dir, strict: bool = 
 
 
 def crop_to_photo(points, crop: dict) -> np.ndarray:
-    """Points ``(L, 2)`` of a ``STEM_k.pts`` (1-based crop px) -> 0-based full-resolution photo px."""
-    p = np.asarray(points, np.float64) - 1.0 + np.array([crop["left"], crop["top"]])
+    """Points ``(L, 2)`` of a ``STEM_k.pts`` as ``read_pts`` gives them (0-based crop px) ->
+    0-based full-resolution photo px."""
+    p = np.asarray(points, np.float64) + np.array([crop["left"], crop["top"]])
     return to_full_resolution(p, crop["scale"])
 
 

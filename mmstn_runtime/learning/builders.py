@@ -51,23 +51,31 @@ def build_localiser(cfg, model) -> Localiser:
 
 def _records(path, cfg):
     kind, recs = open_records(path, cfg["data"]["kind"], cfg["data"]["image_root"] or None,
-                              cfg["model"]["landmark_set"])
+                              cfg["model"]["landmark_set"], jaw=cfg["model"].get("jaw", "contour"))
     return recs
 
 
 def make_datasets(cfg, data, val=None, n_params: int = 16):
     """(train, val) FaceDatasets: ``data/train`` + ``data/val`` when both exist, else ``data``
     split by ``data.val_fraction`` of its photos (:func:`split_by_image`, seeded by
-    ``run.seed``; all faces of a photo on one side), or ``val`` when given."""
+    ``run.seed``; all faces of a photo on one side), or ``val`` when given.
+
+    ``data`` may be a list of datasets (e.g. 300-W and its profiled faces, ``mmstn profile``):
+    their records are joined (the first's photos first, so the split of the first is the one it
+    has alone) and split together by photo; a face made from another (``extra["source"]``)
+    goes with its source photo, and only to training: validation keeps the real photos."""
     dc = cfg["data"]
-    if val is None and os.path.isdir(os.path.join(data, "train")) \
-            and os.path.exists(os.path.join(data, "val")):
-        data, val = os.path.join(data, "train"), os.path.join(data, "val")
-    train_recs = _records(data, cfg)
+    paths = [os.fspath(data)] if isinstance(data, (str, os.PathLike)) else [os.fspath(d) for d in data]
+    if val is None and len(paths) == 1 and os.path.isdir(os.path.join(paths[0], "train")) \
+            and os.path.exists(os.path.join(paths[0], "val")):
+        paths, val = [os.path.join(paths[0], "train")], os.path.join(paths[0], "val")
+    train_recs = [r for p in paths for r in _records(p, cfg)]
+    data = paths[0]
     if val is not None:
         val_recs = _records(val, cfg)
     else:  # by photo: faces of one photo stay on one side
         train_recs, val_recs = split_by_image(train_recs, dc["val_fraction"], cfg["run"]["seed"])
+        val_recs = [r for r in val_recs if "source" not in r.extra]
     if not train_recs:
         raise DatasetError(f"{data}: no training images")
     kw = dict(size=dc["input_size"], crop=dc["crop"], margin=dc["margin"], n_params=n_params,

@@ -157,11 +157,13 @@ def _set_cuda_state(s: dict) -> None:
         torch.cuda.set_rng_state_all(s["cuda"])
 
 
-def load_for_inference(checkpoint, model_path=None, device=None):
+def load_for_inference(checkpoint, model_path=None, device=None, jaw=None):
     """``(stn, localiser, cfg)`` from a checkpoint (the localiser in eval mode).
 
     ``model_path`` overrides the config's ``model.path`` (the model file must be the one the
-    localiser was trained with, at the same grid size)."""
+    localiser was trained with, at the same grid size). ``jaw`` ("contour", "3d") is the jaw
+    convention of the STN's landmarks (default: the config's ``model.jaw``, else contour); the
+    same theta gives either."""
     ck = read_checkpoint(checkpoint)
     if "localiser" not in ck or "config" not in ck:
         raise CheckpointError(f"{checkpoint}: not an mmstn training checkpoint")
@@ -190,7 +192,10 @@ def load_for_inference(checkpoint, model_path=None, device=None):
     localiser = build_localiser(cfg, model)
     load_localiser_state(localiser, ck["localiser"], checkpoint)
     localiser.to(device).eval()
-    stn = MorphableSTN(model, localiser, cfg["model"]["landmark_set"], cfg["model"]["visibility"])
+    if jaw is not None:
+        cfg["model"]["jaw"] = jaw
+    stn = MorphableSTN(model, localiser, cfg["model"]["landmark_set"], cfg["model"]["visibility"],
+                       jaw=cfg["model"].get("jaw", "contour"))
     return stn, localiser, cfg
 
 

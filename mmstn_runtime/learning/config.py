@@ -18,7 +18,7 @@ __all__ = ["ConfigError", "DEFAULT_CONFIG", "merge_config", "load_config"]
 #: every key a config may set, with its default (the paper's recipe where it has one)
 DEFAULT_CONFIG: Dict[str, dict] = {
     "model": {"path": "build/model.h5", "source": "", "landmark_set": "ibug68", "grid_size": 0,
-              "visibility": "normals"},
+              "visibility": "normals", "jaw": "contour"},
     "data": {"kind": "auto", "input_size": 224, "crop": "auto", "margin": 1.3,
              "val_fraction": 0.1, "cache": False, "num_workers": 0, "strict": False,
              "image_root": ""},
@@ -44,6 +44,9 @@ DEFAULT_CONFIG: Dict[str, dict] = {
 
 _CHOICES = {
     ("model", "visibility"): ("normals", "zbuffer", "none"),
+    # the jaw convention of the labels (core/model.py JAW_CONVENTIONS): the visible silhouette
+    # (300-W) or fixed 3D points (AFLW2000-3D, 300W-LP's pt3d)
+    ("model", "jaw"): ("contour", "3d"),
     # "": any; else the model file's source attribute (mmstn-assets --source, or "matlab" for a
     # model imported from the original code's model.mat by mmstn-assets import-matlab)
     ("model", "source"): ("", "sfm", "generic", "bfm2009", "bfm2017", "matlab"),

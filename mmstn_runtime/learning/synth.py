@@ -19,7 +19,8 @@ not depend on the order or the number of renders):
   within ``VIS_DEPTH_MM`` of the vertex depth).
 
 Output folder: ``images/NNNNNN.png`` and ``labels.h5`` (datasets ``images``, ``theta (N, 6+D)``,
-``pose_deg (N, 3)``, ``visibility (N, Hv, Wv)`` uint8, ``landmarks/<set>/points (N, L, 2)``,
+``pose_deg (N, 3)``, ``visibility (N, Hv, Wv)`` uint8, ``landmarks/<set>/points (N, L, 2)`` (jaw on the silhouette), ``points_3d`` (jaw at the frontal
+contour's fixed nodes, the 3D convention),
 ``visible (N, L)``, ``available (L,)``; attributes ``seed``, ``size``, ``model``, ...).
 """
 from __future__ import annotations
@@ -38,7 +39,8 @@ from mmstn_runtime.core.geometry import matrix_to_axis_angle
 from mmstn_runtime.core.model import GeometryImageModel
 
 __all__ = ["SynthSettings", "Render", "euler_matrix", "matrix_to_euler", "skin_texture",
-           "background", "render_one", "synthesize", "VIS_DEPTH_MM"]
+           "background", "render_one", "synthesize", "VIS_DEPTH_MM", "project_mesh", "cast_rays",
+           "ray_unoccluded", "rasterise"]
 
 #: depth slack of the vertex visibility ray test, mm (the grid edge of the SFM model is ~0.7 mm)
 VIS_DEPTH_MM = 1.5
@@ -63,7 +65,8 @@ class Render(NamedTuple):
     theta: np.ndarray  # (6 + D,)
     pose_deg: np.ndarray  # (3,) yaw, pitch, roll
     visibility: np.ndarray  # (Hv, Wv) bool
-    landmarks: dict  # set -> (points (L, 2), visible (L,))
+    landmarks: dict  # set -> (points (L, 2), visible (L,)); the jaw on the silhouette
+    landmarks_3d: Optional[dict] = None  # set -> points (L, 2): the jaw at the frontal nodes (3D convention)
 
 
 def euler_matrix(yaw, pitch, roll) -> np.ndarray:
@@ -259,6 +262,8 @@ class _ModelArrays:
         self.width_mm = model.width_mm()
         self.sets = {}
         rm = resample_model(model, render_size) if render_size else model
+        self.grid_model = rm  # the torch model on the render grid
+        self.dtype = rm.mean.dtype
         # jaw curves on the render grid: (curves, stacked float64) per set, when labelled
         self.contours = {}
         for name in model.landmark_sets:
@@ -294,6 +299,61 @@ class _ModelArrays:
         self.vis_faces = vf if fn[:, 2].sum() >= 0 else vf[:, [0, 2, 1]]
 
 
+def project_mesh(X: np.ndarray, R: np.ndarray, s: float, t) -> tuple:
+    """The DESIGN projection of model points ``X (N, 3)`` mm: ``(Y (N, 3) rotated mm,
+    P (N, 3))`` with ``P = (s Y_x + t_x, -s Y_y + t_y, s Y_z)`` (image px, depth towards the
+    camera)."""
+    Y = X.reshape(-1, 3) @ R.T
+    return Y, np.stack([s * Y[:, 0] + t[0], -s * Y[:, 1] + t[1], s * Y[:, 2]], 1)
+
+
+def cast_rays(mesh, points: np.ndarray):
+    """First hits of orthographic rays along -z through image points ``(N, 2)`` px:
+    ``(locations (M, 3), ray index (M,), triangle (M,))`` (trimesh + embreex)."""
+    n = len(points)
+    if n == 0:
+        return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    ztop = mesh.vertices[:, 2].max() + 10.0
+    origins = np.stack([points[:, 0], points[:, 1], np.full(n, ztop)], 1).astype(np.float64)
+    dirs = np.tile([0.0, 0.0, -1.0], (n, 1))
+    return mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
+
+
+def ray_unoccluded(mesh, points: np.ndarray, slack: float) -> np.ndarray:
+    """``(N,)`` bool: the first hit of the ray through each point ``(N, 3)`` (image px + depth)
+    lies within ``slack`` (depth units) of the point itself, i.e. nothing is in front of it."""
+    hz = np.full(len(points), -np.inf)
+    hl, hr, _ = cast_rays(mesh, points[:, :2])
+    hz[hr] = hl[:, 2]
+    return hz <= points[:, 2] + slack
+
+
+def rasterise(P: np.ndarray, faces: np.ndarray, colour: np.ndarray, height: int, width: int,
+              box=None):
+    """Ray cast the mesh ``P (N, 3)`` (image px + depth, :func:`project_mesh`) with vertex
+    colours ``colour (N, C)`` through every pixel centre of an ``(height, width)`` image
+    (only those inside ``box = (x0, y0, x1, y1)`` when given): ``(mesh, image (H, W, C)
+    float64, hit (H, W) bool)``; each hit is the barycentric mix of its triangle's colours."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(P, faces, process=False, validate=False)
+    x0, y0, x1, y1 = (0, 0, width - 1, height - 1) if box is None else box
+    x0, y0 = max(int(math.floor(x0)), 0), max(int(math.floor(y0)), 0)
+    x1, y1 = min(int(math.ceil(x1)), width - 1), min(int(math.ceil(y1)), height - 1)
+    img = np.zeros((height, width, colour.shape[1]))
+    hit = np.zeros((height, width), bool)
+    if x1 < x0 or y1 < y0:
+        return mesh, img, hit
+    py, px = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+    loc, ray, tri = cast_rays(mesh, np.stack([px.ravel(), py.ravel()], 1).astype(np.float64))
+    if len(ray):
+        bary = trimesh.triangles.points_to_barycentric(mesh.triangles[tri], loc)
+        rows, cols = py.ravel()[ray], px.ravel()[ray]
+        img[rows, cols] = (np.clip(bary, 0, 1)[..., None] * colour[faces[tri]]).sum(1)
+        hit[rows, cols] = True
+    return mesh, img, hit
+
+
 def render_one(arrays: _ModelArrays, rng, settings: SynthSettings,
                fixed: Optional[dict] = None) -> Render:
     """One synthetic face (see the module docstring).
@@ -302,8 +362,6 @@ def render_one(arrays: _ModelArrays, rng, settings: SynthSettings,
     ``alpha (D,)``, ``yaw``, ``pitch``, ``roll`` (degrees), ``s`` (px / mm), ``t (2,)`` px,
     ``light (3,)`` (unit, rotated frame), ``background (S, S, 3)`` in [0, 1].
     """
-    import trimesh
-
     S = settings.size
     A = arrays
     alpha = rng.standard_normal(A.D)
@@ -333,33 +391,19 @@ def render_one(arrays: _ModelArrays, rng, settings: SynthSettings,
         bg = np.asarray(fixed.get("background", bg), np.float64)
 
     X = A.mean + np.tensordot(alpha, A.basis, axes=1)  # (H, W, 3)
-    Y = X.reshape(-1, 3) @ R.T  # rotated, mm
-    P = np.stack([s * Y[:, 0] + t[0], -s * Y[:, 1] + t[1], s * Y[:, 2]], 1)  # image frame
-    mesh = trimesh.Trimesh(P, A.faces, process=False, validate=False)
-    ztop = P[:, 2].max() + 10.0
-    # --- the image: one orthographic ray per pixel centre, along -z
-    py, px = np.mgrid[0:S, 0:S]
-    origins = np.stack([px.ravel(), py.ravel(), np.full(S * S, ztop)], 1).astype(np.float64)
-    dirs = np.tile([0.0, 0.0, -1.0], (S * S, 1))
-    loc, ray, tri = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
+    Y, P = project_mesh(X, R, s, t)  # rotated mm; image frame
     normals = _vertex_normals(Y, A.faces)  # rotated frame; +z towards the camera
     shade = ambient + (1 - ambient) * np.clip(normals @ light, 0, None)
     colour = np.clip(albedo * shade[:, None], 0, 1)
-    img = bg.reshape(-1, 3).copy()
-    if len(ray):
-        bary = trimesh.triangles.points_to_barycentric(mesh.triangles[tri], loc)
-        img[ray] = (np.clip(bary, 0, 1)[..., None] * colour[A.faces[tri]]).sum(1)
-    img = img.reshape(S, S, 3) + noise * noise_img
+    # --- the image: one orthographic ray per pixel centre, along -z
+    mesh, face_img, hit = rasterise(P, A.faces, colour, S, S)
+    img = np.where(hit[..., None], face_img, bg)
+    img = img + noise * noise_img
     image = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
 
     # --- exact visibility of the vertices of the visibility grid
     def ray_visible(pts_img, front):
-        o = np.stack([pts_img[:, 0], pts_img[:, 1], np.full(len(pts_img), ztop)], 1)
-        d = np.tile([0.0, 0.0, -1.0], (len(pts_img), 1))
-        hz = np.full(len(pts_img), -np.inf)
-        hl, hr, _ = mesh.ray.intersects_location(o, d, multiple_hits=False)
-        hz[hr] = hl[:, 2]
-        return front & (hz <= pts_img[:, 2] + VIS_DEPTH_MM * s)
+        return front & ray_unoccluded(mesh, pts_img, VIS_DEPTH_MM * s)
 
     if A.vis_is_render:
         Yv, Pv, nv = Y, P, normals
@@ -371,7 +415,7 @@ def render_one(arrays: _ModelArrays, rng, settings: SynthSettings,
 
     r = matrix_to_axis_angle(torch.from_numpy(R)[None])[0].numpy()
     theta = np.concatenate([r, t, [math.log(s)], alpha])
-    lms = {}
+    lms, lms_3d = {}, {}
     Ng = normals.reshape(A.H, A.W, 3)
     for name, (uv, avail) in A.sets.items():
         Xl = _bilinear(X, uv) @ R.T
@@ -382,10 +426,15 @@ def render_one(arrays: _ModelArrays, rng, settings: SynthSettings,
             curves, stacked = A.contours[name]
             nodes = select_nodes(torch.from_numpy(theta)[None], stacked, curves)[0].numpy()
             k = curves.point.numpy()
+            points_3d = points.copy()
+            points_3d[k] = P[curves.frontal.numpy(), :2]  # fixed surface points, hidden or not
             points[k] = P[nodes, :2]
             visible[k] = ray_visible(P[nodes], normals[nodes, 2] > 0)
+        else:
+            points_3d = points.copy()
         lms[name] = (points, visible)
-    return Render(image, theta, np.array([yaw, pitch, roll]), vis, lms)
+        lms_3d[name] = points_3d
+    return Render(image, theta, np.array([yaw, pitch, roll]), vis, lms, lms_3d)
 
 
 def synthesize(model: GeometryImageModel, n: int, out_dir, seed: int = 0,
@@ -413,7 +462,7 @@ def synthesize(model: GeometryImageModel, n: int, out_dir, seed: int = 0,
     os.makedirs(os.path.join(out_dir, "images"), exist_ok=True)
     A = _ModelArrays(model, settings.vis_size, settings.render_size, photo_textures, settings.contour)
     names, thetas, poses, vis = [], [], [], []
-    lms = {k: ([], []) for k in A.sets}
+    lms = {k: ([], [], []) for k in A.sets}
     t0 = time.perf_counter()
     for i in tqdm(range(start, start + n), desc="synth", unit="img", disable=not progress):
         rng = np.random.default_rng([seed, i])
@@ -427,6 +476,7 @@ def synthesize(model: GeometryImageModel, n: int, out_dir, seed: int = 0,
         for k, (p, v) in r.landmarks.items():
             lms[k][0].append(p)
             lms[k][1].append(v)
+            lms[k][2].append(r.landmarks_3d[k])
     seconds = time.perf_counter() - t0
     tmp = os.path.join(out_dir, "labels.h5.tmp")
     with h5py.File(tmp, "w", track_order=False) as f:
@@ -436,9 +486,10 @@ def synthesize(model: GeometryImageModel, n: int, out_dir, seed: int = 0,
         f.create_dataset("pose_deg", data=np.stack(poses), **kw)
         f.create_dataset("visibility", data=np.stack(vis).astype(np.uint8), compression="gzip",
                          chunks=(1, A.vis_size, A.vis_size), **kw)
-        for k, (p, v) in lms.items():
+        for k, (p, v, p3) in lms.items():
             g = f.create_group(f"landmarks/{k}")
             g.create_dataset("points", data=np.stack(p), **kw)
+            g.create_dataset("points_3d", data=np.stack(p3), **kw)
             g.create_dataset("visible", data=np.stack(v).astype(np.uint8), **kw)
             g.create_dataset("available", data=A.sets[k][1].astype(np.uint8), **kw)
         f.attrs["format"] = "mmstn-synthetic"

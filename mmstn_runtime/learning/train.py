@@ -144,6 +144,11 @@ def _restore(ck: dict, ckpt_path: str, localiser, optimizer, cfg, state, max_ste
     return scheduler, horizon
 
 
+def _label(data) -> str:
+    """A dataset path, or several joined, for a message."""
+    return os.fspath(data) if isinstance(data, (str, os.PathLike)) else " + ".join(map(os.fspath, data))
+
+
 def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool = False,
          val=None, progress: Optional[bool] = None, overwrite: bool = False) -> dict:
     """Train; returns the last validation figures (rank 0) and the run summary.
@@ -179,13 +184,14 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
     best_path = os.path.join(out_dir, "best.pt")
 
     model = load_model(cfg, device)
-    train_ds, val_ds = make_datasets(cfg, os.fspath(data), val, model.n_params)
+    train_ds, val_ds = make_datasets(cfg, data, val, model.n_params)
     if train_ds.scheme is not None and len(model.landmarks(cfg["model"]["landmark_set"])[0]) \
             != train_ds.n_landmarks:
-        raise DatasetError(f"{data}: landmarks are {train_ds.scheme} ({train_ds.n_landmarks} "
+        raise DatasetError(f"{_label(data)}: landmarks are {train_ds.scheme} ({train_ds.n_landmarks} "
                            f"points) but model.landmark_set is {cfg['model']['landmark_set']!r}")
     localiser = build_localiser(cfg, model).to(device)
-    stn = MorphableSTN(model, None, cfg["model"]["landmark_set"], cfg["model"]["visibility"])
+    stn = MorphableSTN(model, None, cfg["model"]["landmark_set"], cfg["model"]["visibility"],
+                       jaw=cfg["model"]["jaw"])
     train_loc = localiser
     if distributed:
         sync_batchnorm(localiser, device)
@@ -202,7 +208,7 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
     sampler = ResumableSampler(train_ds, world, rank, shuffle=True, seed=seed, drop_last=True)
     steps_per_epoch = len(sampler.base) // local_B
     if steps_per_epoch < 1:
-        raise DatasetError(f"{data}: {len(train_ds)} training images are fewer than one batch "
+        raise DatasetError(f"{_label(data)}: {len(train_ds)} training images are fewer than one batch "
                            f"of {B}")
     horizon = cfg["optim"]["epochs"] * steps_per_epoch
     if cfg["optim"]["max_steps"]:

@@ -29,7 +29,7 @@ def detector():
 
 def _manual(name):
     from mmstn_runtime.io import read_pts
-    return read_pts(FACES / (os.path.splitext(name)[0] + ".pts")) - 1.0  # 1-based files
+    return read_pts(FACES / (os.path.splitext(name)[0] + ".pts"))  # 0-based (read_pts)
 
 
 def _matching_face(faces, gt):

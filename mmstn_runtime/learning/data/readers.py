@@ -204,11 +204,15 @@ def read_aflw_sqlite(path, image_root=None) -> List[Record]:
     return records
 
 
-def read_synthetic(root, landmark_set: Optional[str] = None) -> List[Record]:
-    """Renders of ``mmstn synth`` (``root/labels.h5`` + ``root/images/``).
+def read_synthetic(root, landmark_set: Optional[str] = None, jaw: str = "contour") -> List[Record]:
+    """Renders of ``mmstn synth`` and faces of ``mmstn profile`` (``root/labels.h5`` +
+    ``root/images/``).
 
     ``extra`` holds ``theta (6 + D,)``, ``pose_deg (3,)`` = yaw, pitch, roll and the render
-    index (for the stored visibility).
+    index (for the stored visibility); a profiled face also ``source`` (the image it was made
+    from) and ``source_face``. ``jaw="3d"``: the landmarks of the 3D convention
+    (``landmarks/<set>/points_3d``: the jaw at fixed surface points) instead of ``points``
+    (the jaw on the visible silhouette).
     """
     import h5py
 
@@ -235,19 +239,35 @@ def read_synthetic(root, landmark_set: Optional[str] = None) -> List[Record]:
         if landmark_set not in sets:
             raise DatasetError(f"{path}: has no landmark set {landmark_set!r} (it has {', '.join(sets)})")
         g = f["landmarks"][landmark_set]
-        lms = g["points"][()]
+        key = "points_3d" if jaw == "3d" else "points"
+        if key not in g:
+            raise DatasetError(f"{path}: has no {landmark_set} landmarks of the 3D jaw convention "
+                               f"(points_3d; rendered before it existed): use jaw contour")
+        lms = g[key][()]
         avail = g["available"][()].astype(np.float32)
+        sources = [s.decode() if isinstance(s, bytes) else str(s) for s in f["source"][()]] \
+            if "source" in f else None
+        source_faces = f["source_face"][()] if "source_face" in f else None
+        rects = f["rect"][()] if "rect" in f else None
     records = []
     for i, name in enumerate(names):
+        extra = {"theta": theta[i], "pose_deg": pose[i], "synthetic_index": i, "labels": path}
+        if sources is not None:
+            extra["source"] = os.path.normpath(os.path.join(root, sources[i]))
+            if source_faces is not None and int(source_faces[i]) > 0:
+                extra["source_face"] = int(source_faces[i])
+        rect = None if rects is None else rects[i].astype(np.float64)
         records.append(Record(os.path.join(root, "images", name), landmark_set,
-                              lms[i].astype(np.float64), avail.copy(), None,
-                              {"theta": theta[i], "pose_deg": pose[i], "synthetic_index": i,
-                               "labels": path}))
+                              lms[i].astype(np.float64), avail.copy(), rect, extra))
     return records
 
 
-def open_records(path, kind: str = "auto", image_root=None, landmark_set: Optional[str] = None):
+def open_records(path, kind: str = "auto", image_root=None, landmark_set: Optional[str] = None,
+                 jaw: str = "contour"):
     """Records of a dataset at ``path``; ``kind`` = auto, ibug, aflw, unlabelled, synthetic.
+
+    ``jaw``: the jaw convention wanted (synthetic and profiled folders hold both; iBUG folders
+    hold the one they were annotated in: 300-W the contour, AFLW2000-3D the 3D points).
 
     ``auto``: a file ending in .sqlite/.db is AFLW; a folder with labels.h5 is synthetic; a
     folder with any .pts file is iBUG; any other folder is unlabelled.
@@ -269,7 +289,7 @@ def open_records(path, kind: str = "auto", image_root=None, landmark_set: Option
     if kind == "aflw":
         return kind, read_aflw_sqlite(path, image_root)
     if kind == "synthetic":
-        return kind, read_synthetic(path, landmark_set)
+        return kind, read_synthetic(path, landmark_set, jaw)
     if kind == "ibug":
         return kind, read_ibug_folder(path)
     if kind == "unlabelled":

@@ -19,8 +19,14 @@ __all__ = ["image_key", "split_by_image"]
 
 
 def image_key(record: Record) -> str:
-    """The photo a record's face comes from (a path without extension)."""
-    folder, name = os.path.split(record.path)
+    """The photo a record's face comes from (a real path without extension). A face made from
+    another (``mmstn profile``: ``extra["source"]``, the source face's image, and
+    ``extra["source_face"]``) belongs to its source's photo."""
+    if "source" in record.extra:
+        face = record.extra.get("source_face")
+        return image_key(Record(record.extra["source"], None,
+                                extra={} if face is None else {"face": face}))
+    folder, name = os.path.split(os.path.realpath(record.path))
     stem = os.path.splitext(name)[0]
     if "face" not in record.extra:
         m = FACE_SUFFIX.match(stem)
