@@ -267,14 +267,38 @@ def eval_cmd(checkpoint, predictions, dataset, out_dir, kind, crop, margin, batc
             raise _fail(e) from None
         gt = np.stack([r.landmarks for r in recs])
         scores = score_landmarks(pred, gt)
-        write_landmark_report(out_dir, scores, stems, label,
-                              extra={"dataset": os.path.abspath(dataset),
-                                     "predictions": os.path.abspath(predictions)})
-        _echo_rows([("faces", str(len(recs)))] + summary_rows(scores))
+        yaw_rows, yaw_figures = _yaw_figures(dataset, stems, scores, out_dir, label)
+        extra = {"dataset": os.path.abspath(dataset), "predictions": os.path.abspath(predictions)}
+        if yaw_figures is not None:
+            extra["by_yaw_68_box"] = yaw_figures
+        write_landmark_report(out_dir, scores, stems, label, extra=extra)
+        _echo_rows([("faces", str(len(recs)))] + summary_rows(scores) + yaw_rows)
         click.echo(f"wrote {out_dir}/metrics.json, per_landmark.csv, ced.png")
         return
     _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, label,
                      model_path, threads, jaw)
+
+
+def _yaw_figures(dataset, stems, scores, out_dir, label):
+    """With ``DATASET/yaw.json`` (AFLW2000-3D): ``(rows, figures)`` of the per-|yaw|-bin and
+    balanced NME (68 points / sqrt(w h) of the box), and ``ced_yaw.png`` in ``out_dir``;
+    else ``([], None)``."""
+    from mmstn_runtime.learning.landmark_metrics import (read_yaw_file, write_yaw_ced_png,
+                                                         yaw_bin_rows, yaw_bin_scores)
+
+    try:
+        yaw_of = read_yaw_file(dataset)
+    except ValueError as e:
+        raise _fail(e) from None
+    if yaw_of is None:
+        return [], None
+    yaw = np.array([yaw_of.get(os.path.splitext(os.path.basename(s))[0], np.nan) for s in stems])
+    nme = scores["per_face"]["68_box"]
+    figures = yaw_bin_scores(nme, yaw)
+    figures["n_without_yaw"] = int(np.isnan(yaw).sum())
+    os.makedirs(out_dir, exist_ok=True)
+    write_yaw_ced_png(os.path.join(out_dir, "ced_yaw.png"), nme, yaw, label)
+    return yaw_bin_rows(figures), figures
 
 
 def _echo_rows(rows):
@@ -343,8 +367,12 @@ def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_siz
         stems = [names_all[i] for i in annotated]
         gt = np.stack([np.where(r.confidence[:, None] > 0, r.landmarks, np.nan) for r in recs_a])
         scores = score_landmarks(pred, gt)
+        yaw_rows, yaw_figures = _yaw_figures(dataset, stems, scores, out_dir, label)
+        if yaw_figures is not None:
+            extra["by_yaw_68_box"] = yaw_figures
+        extra["jaw"] = stn.jaw
         write_landmark_report(out_dir, scores, stems, label, names, extra)
-        rows += summary_rows(scores)
+        rows += summary_rows(scores) + yaw_rows
         written = "metrics.json, per_landmark.csv, ced.png, predictions/"
     else:
         per = [f"{i},{n},{'' if not np.isfinite(e) else f'{e:.4f}'}"

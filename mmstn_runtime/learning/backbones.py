@@ -25,16 +25,18 @@ import torch
 from torch import nn
 
 __all__ = ["VGG", "ResNet", "BasicBlock", "Bottleneck", "vgg16", "resnet18", "resnet50",
+           "MobileNetV2", "mobilenet_v2",
            "build_backbone", "load_backbone_weights", "WeightsError", "BACKBONE_FEATURES",
            "CLASSIFIER_KEYS"]
 
 #: feature width of each backbone as a localiser backbone (before the head)
-BACKBONE_FEATURES = {"vgg16": 4096, "resnet18": 512, "resnet50": 2048}
+BACKBONE_FEATURES = {"vgg16": 4096, "resnet18": 512, "resnet50": 2048, "mobilenet_v2": 1280}
 
 #: the classification layer of each network: present in a torchvision state dict (1000
 #: ImageNet classes; 2622 identities for VGG-Face), not part of the localiser backbone
 CLASSIFIER_KEYS = {"vgg16": ("classifier.6.weight", "classifier.6.bias"),
-                   "resnet18": ("fc.weight", "fc.bias"), "resnet50": ("fc.weight", "fc.bias")}
+                   "resnet18": ("fc.weight", "fc.bias"), "resnet50": ("fc.weight", "fc.bias"),
+                   "mobilenet_v2": ("classifier.1.weight", "classifier.1.bias")}
 
 #: VGG-16 ("configuration D"): conv widths, "M" = 2 x 2 max pooling
 VGG16_LAYOUT = (64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512, "M",
@@ -213,8 +215,79 @@ def resnet50(num_classes: Optional[int] = 1000) -> ResNet:
     return ResNet(Bottleneck, (3, 4, 6, 3), num_classes)
 
 
+class _ConvBNReLU6(nn.Sequential):
+    def __init__(self, cin: int, cout: int, kernel: int = 3, stride: int = 1, groups: int = 1):
+        super().__init__(nn.Conv2d(cin, cout, kernel, stride, (kernel - 1) // 2, groups=groups, bias=False),
+                         nn.BatchNorm2d(cout), nn.ReLU6(inplace=True))
+
+
+class InvertedResidual(nn.Module):
+    """MobileNetV2's block as torchvision's: 1 x 1 expansion (unless t = 1), 3 x 3 depthwise
+    conv with the stride, 1 x 1 linear projection; the identity added when shapes agree."""
+
+    def __init__(self, cin: int, cout: int, stride: int, expand: int):
+        super().__init__()
+        hidden = cin * expand
+        self.use_res_connect = stride == 1 and cin == cout
+        layers: List[nn.Module] = [] if expand == 1 else [_ConvBNReLU6(cin, hidden, 1)]
+        layers += [_ConvBNReLU6(hidden, hidden, stride=stride, groups=hidden),
+                   nn.Conv2d(hidden, cout, 1, bias=False), nn.BatchNorm2d(cout)]
+        self.conv = nn.Sequential(*layers)
+        self.out_channels = cout
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.conv(x) if self.use_res_connect else self.conv(x)
+
+
+#: MobileNetV2 (width 1.0): (expansion t, channels c, repeats n, first stride s)
+MOBILENET_V2_LAYOUT = ((1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 3, 2), (6, 64, 4, 2),
+                       (6, 96, 3, 1), (6, 160, 3, 2), (6, 320, 1, 1))
+
+
+class MobileNetV2(nn.Module):
+    """MobileNetV2 as ``torchvision.models.mobilenet_v2`` (width 1.0, its names: ``features.N``,
+    ``classifier.1``): a 3 x 3 / 2 stem of 32, the 17 inverted residual blocks of
+    :data:`MOBILENET_V2_LAYOUT`, a 1 x 1 conv to 1280, global average pooling, then dropout and
+    ``classifier.1`` (Linear to ``num_classes``) unless ``num_classes`` is None (the output is
+    then the 1280 pooled features). 3.5M parameters with 1000 classes, 2.2M without."""
+
+    def __init__(self, num_classes: Optional[int] = 1000, dropout: float = 0.2):
+        super().__init__()
+        layers: List[nn.Module] = [_ConvBNReLU6(3, 32, stride=2)]
+        c = 32
+        for t, out, n, s in MOBILENET_V2_LAYOUT:
+            for i in range(n):
+                layers.append(InvertedResidual(c, out, s if i == 0 else 1, t))
+                c = out
+        layers.append(_ConvBNReLU6(c, 1280, 1))
+        self.features = nn.Sequential(*layers)
+        self.classifier = (nn.Sequential(nn.Dropout(dropout), nn.Linear(1280, num_classes))
+                           if num_classes is not None else None)
+        self.out_features = 1280 if num_classes is None else num_classes
+        for m in self.modules():  # torchvision's initialisation
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out")
+            elif isinstance(m, nn.BatchNorm2d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+            elif isinstance(m, nn.Linear):
+                nn.init.normal_(m.weight, 0, 0.01)
+                nn.init.zeros_(m.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, 3, H, W)`` -> ``(B, out_features)``."""
+        x = torch.flatten(nn.functional.adaptive_avg_pool2d(self.features(x), 1), 1)
+        return x if self.classifier is None else self.classifier(x)
+
+
+def mobilenet_v2(num_classes: Optional[int] = 1000) -> MobileNetV2:
+    """MobileNetV2 (3,504,872 parameters with its 1000-class layer, as torchvision's)."""
+    return MobileNetV2(num_classes)
+
+
 _CONSTRUCTORS: Dict[str, Callable[..., nn.Module]] = {"vgg16": vgg16, "resnet18": resnet18,
-                                                      "resnet50": resnet50}
+                                                      "resnet50": resnet50,
+                                                      "mobilenet_v2": mobilenet_v2}
 
 
 def build_backbone(name: str, weights: Optional[str] = None) -> nn.Module:

@@ -13,7 +13,10 @@ both: every figure is a ratio of distances); ``usable (N, 68)`` bool, the points
 - AUC of the CED up to 0.08: integral of the cumulative error distribution from 0 to 0.08
   divided by 0.08 (1 = every face exact, 0 = every face at or above 0.08); computed exactly as
   ``mean(max(0, 0.08 - NME)) / 0.08``;
-- per landmark: mean error in px and / outer-eye distance.
+- per landmark: mean error in px and / outer-eye distance;
+- the mean signed offset (x, y) of the predictions, per face the mean of ``pred - gt`` over its
+  usable points / its outer-eye distance, then over faces (``mean_offset_outer_eye``): a
+  systematic shift (a pixel-convention error shows here; 0 for an unbiased predictor).
 
 A point the predictor cannot place (``usable`` False for every face, e.g. the jaw of a model
 without contour landmarks) is left out of every figure of its subset and listed in
@@ -33,7 +36,12 @@ from mmstn_runtime.learning.data.schemes import OUTER_EYE_CORNERS
 
 __all__ = ["SUBSETS", "NORMALISERS", "FAILURE_THRESHOLDS", "AUC_LIMIT", "normalisers",
            "point_errors", "score_landmarks", "auc_ced", "summary_rows", "scores_json",
-           "write_landmark_report"]
+           "write_landmark_report", "YAW_BINS", "read_yaw_file", "yaw_bin_scores",
+           "yaw_bin_rows", "write_yaw_ced_png"]
+
+#: the AFLW2000-3D protocol's |yaw| bins, degrees ([lo, hi); the last one closed, with any
+#: face above 90 degrees in it)
+YAW_BINS = ((0.0, 30.0), (30.0, 60.0), (60.0, math.inf))
 
 #: subset name -> 0-based indices of its iBUG-68 points
 SUBSETS: Dict[str, np.ndarray] = {"68": np.arange(68), "51": np.arange(17, 68)}
@@ -116,6 +124,11 @@ def score_landmarks(pred: np.ndarray, gt: np.ndarray, usable: Optional[np.ndarra
             fig[f"auc_{AUC_LIMIT:.2f}"] = auc_ced(fin)
             sub[norm] = fig
         out["subsets"][sname] = sub
+    d = np.where(np.isfinite(err)[..., None], np.asarray(pred, np.float64) - np.asarray(gt, np.float64), np.nan)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        per_face_offset = np.nanmean(d, axis=1) / norms["outer_eye"][:, None]  # (N, 2)
+    ok = np.isfinite(per_face_offset).all(1)
+    out["mean_offset_outer_eye"] = per_face_offset[ok].mean(0) if ok.any() else np.full(2, np.nan)
     cnt = np.isfinite(err).sum(0)
     with np.errstate(invalid="ignore"):
         out["per_landmark_px"] = np.where(cnt > 0, np.nansum(err, 0) / np.maximum(cnt, 1), np.nan)
@@ -136,6 +149,8 @@ def summary_rows(scores: dict):
                          f"failure@8 % {100 * f['failure_0.08']:.1f} %, "
                          f"failure@10 % {100 * f['failure_0.10']:.1f} %, "
                          f"AUC@8 % {f['auc_0.08']:.3f}"))
+    dx, dy = scores.get("mean_offset_outer_eye", (math.nan, math.nan))
+    rows.append(("mean offset / outer_eye", f"x {100 * dx:+.2f} %, y {100 * dy:+.2f} %"))
     return rows
 
 
@@ -169,6 +184,7 @@ def scores_json(scores: dict, stems: Optional[Sequence[str]] = None) -> dict:
             "normalisers": {"outer_eye": "distance of points 37 and 46 (1-based)",
                             "pupil": "distance of the centres of points 37-42 and 43-48",
                             "box": "sqrt(w h) of the ground-truth landmarks' bounding box"},
+            "mean_offset_outer_eye": [_finite_or_none(v) for v in scores["mean_offset_outer_eye"]],
             "per_landmark_px": [_finite_or_none(v) for v in scores["per_landmark_px"]],
             "per_landmark_nme": [_finite_or_none(v) for v in scores["per_landmark_nme"]],
             "per_face": per_face}
@@ -195,4 +211,52 @@ def write_landmark_report(out_dir, scores: dict, stems: Sequence[str], label: st
     write_ced_png(os.path.join(out_dir, "ced.png"),
                   {f"{label}, {n_pts} pts": scores["per_face"]["68_outer_eye"]},
                   max_nme=0.10, xlabel="NME (% of the outer-eye-corner distance)",
+                  mark=AUC_LIMIT)
+
+
+def read_yaw_file(dataset) -> Optional[Dict[str, float]]:
+    """``{stem: |yaw| degrees}`` of ``DATASET/yaw.json`` (the AFLW2000-3D folder's), or None."""
+    path = os.path.join(os.fspath(dataset), "yaw.json")
+    if not os.path.isfile(path):
+        return None
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = json.load(f)
+        return {str(k): abs(float(v)) for k, v in data.items()}
+    except (ValueError, TypeError, AttributeError):
+        raise ValueError(f"{path}: not a JSON object of stem -> yaw in degrees") from None
+
+
+def yaw_bin_scores(nme: np.ndarray, yaw_deg: np.ndarray) -> dict:
+    """The AFLW2000-3D figures: mean NME per |yaw| bin of :data:`YAW_BINS` and their mean
+    ("balanced"); ``nme, yaw_deg (N,)`` (NaN yaw or NME: left out)."""
+    nme, yaw = np.asarray(nme, np.float64), np.abs(np.asarray(yaw_deg, np.float64))
+    bins = []
+    for lo, hi in YAW_BINS:
+        sel = (yaw >= lo) & (yaw < hi) & np.isfinite(nme)
+        bins.append({"lo": lo, "hi": hi if math.isfinite(hi) else None, "n_faces": int(sel.sum()),
+                     "mean": float(nme[sel].mean()) if sel.any() else math.nan})
+    means = [b["mean"] for b in bins]
+    return {"bins": bins, "balanced": float(np.mean(means)) if all(map(math.isfinite, means)) else math.nan}
+
+
+def yaw_bin_rows(figures: dict, label: str = "NME 68 / box"):
+    """``[(label, text)]`` of :func:`yaw_bin_scores`, in percent."""
+    parts = [f"[{b['lo']:.0f}, {b['hi']:.0f})" if b["hi"] is not None else f"[{b['lo']:.0f}, 90]"
+             for b in figures["bins"]]
+    text = ", ".join(f"{p} {100 * b['mean']:.2f} % ({b['n_faces']})" for p, b in zip(parts, figures["bins"]))
+    return [(f"{label} by |yaw|", text), (f"{label}, balanced", f"{100 * figures['balanced']:.2f} %")]
+
+
+def write_yaw_ced_png(path, nme: np.ndarray, yaw_deg: np.ndarray, label: str) -> None:
+    """The CED of ``nme`` per |yaw| bin (one curve each, NME by sqrt(w h) of the box)."""
+    from mmstn_runtime.learning.evaluate import write_ced_png
+
+    yaw = np.abs(np.asarray(yaw_deg, np.float64))
+    curves = {}
+    for lo, hi in YAW_BINS:
+        sel = (yaw >= lo) & (yaw < hi)
+        name = f"{label} |yaw| [{lo:.0f}, {hi:.0f})" if math.isfinite(hi) else f"{label} |yaw| [{lo:.0f}, 90]"
+        curves[name] = np.asarray(nme, np.float64)[sel]
+    write_ced_png(path, curves, max_nme=0.20, xlabel="NME (% of sqrt(w h) of the ground-truth box)",
                   mark=AUC_LIMIT)

@@ -22,7 +22,7 @@ from mmstn_runtime.learning.backbones import build_backbone
 __all__ = ["Localiser", "InputNormalisation", "compact_backbone", "theta_bias", "BACKBONES",
            "COMPACT_POOLS", "CHANNEL_ORDERS", "INPUT_RANGES", "KNOWN_INPUT_NORMALISATIONS"]
 
-BACKBONES = ("compact", "vgg16", "resnet18", "resnet50")
+BACKBONES = ("compact", "vgg16", "resnet18", "resnet50", "mobilenet_v2")
 
 #: channel order the backbone's weights expect ("bgr": Caffe-converted weights)
 CHANNEL_ORDERS = ("rgb", "bgr")

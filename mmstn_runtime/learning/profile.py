@@ -24,7 +24,9 @@ Per source face and view:
   B = the border's distance): no hole and no seam marks where the face was;
 - **labels** (0-based image px): the points away from the jaw (iBUG 9, 18-68) are the
   annotations carried by the surface: the ray through each annotated point at the fitted pose
-  gives its surface point (barycentric, model frame), projected at the new pose, hidden or not;
+  gives its surface point (barycentric, model frame), projected at the new pose, hidden or not
+  (an annotation off the surface, whose ray misses: the model's own point where it defines one,
+  else NaN, which the reader gives confidence 0);
   the 16 jaw points are the model's, in both conventions (``points``: the marching contour on
   the grid, the visible silhouette, as 300-W annotates; ``points_3d``: the frontal contour's
   fixed nodes, as AFLW2000-3D annotates); theta' as above; the grid's vertex visibility.
@@ -50,12 +52,12 @@ import torch
 from mmstn_runtime.core.contour import select_nodes
 from mmstn_runtime.core.geometry import axis_angle_to_matrix, matrix_to_axis_angle
 from mmstn_runtime.core.stn import MorphableSTN
-from mmstn_runtime.learning.synth import (VIS_DEPTH_MM, _ModelArrays, _vertex_normals, cast_rays,
+from mmstn_runtime.learning.synth import (VIS_DEPTH_MM, _bilinear, _ModelArrays, _vertex_normals, cast_rays,
                                           euler_matrix, matrix_to_euler, project_mesh, rasterise,
                                           ray_unoccluded)
 
 __all__ = ["ProfileSettings", "ProfiledView", "SourceFace", "fill_texture", "outline_radius",
-           "radial_warp", "profile_face", "draw_views", "write_profiles", "PROFILE_FORMAT"]
+           "radial_warp", "profile_face", "draw_views", "write_profiles", "PROFILE_FORMAT", "fitted_yaw"]
 
 PROFILE_FORMAT = "mmstn-profiled"
 #: a fitted face within this yaw of frontal (degrees) is turned to either side
@@ -196,7 +198,7 @@ def profile_face(A: _ModelArrays, stn: MorphableSTN, photo: np.ndarray, source: 
     alpha = source.theta[6:]
     R_fit = axis_angle_to_matrix(th[:, :3])[0].numpy()
     s, t = math.exp(float(source.theta[5])), np.asarray(source.theta[3:5], np.float64)
-    yaw0, pitch0, roll0 = np.degrees(matrix_to_euler(torch.from_numpy(R_fit)).numpy())
+    yaw0, pitch0, roll0 = (math.degrees(float(a)) for a in matrix_to_euler(torch.from_numpy(R_fit)))
     X = (A.mean + np.tensordot(alpha, A.basis, axes=1)).reshape(-1, 3)  # render grid, mm
     keep = A.valid.reshape(-1)
     _, P_fit = project_mesh(X, R_fit, s, t)
@@ -237,6 +239,14 @@ def profile_face(A: _ModelArrays, stn: MorphableSTN, photo: np.ndarray, source: 
         visible = np.zeros(len(source.landmarks), bool)
         points[carried[ok]] = Pc[ok, :2]
         visible[carried[ok]] = ray_unoccluded(mesh, Pc[ok], slack)
+        # an annotation off the model's surface (its ray missed): the model's own point
+        miss = carried[~ok]
+        uv, defined = A.sets[JAW_SET]
+        miss = miss[defined[miss]]
+        if len(miss):
+            Pm = _bilinear(P.reshape(A.H, A.W, 3), uv[miss])
+            points[miss] = Pm[:, :2]
+            visible[miss] = ray_unoccluded(mesh, Pm, slack)
         theta_t = torch.from_numpy(theta)[None]
         nodes = select_nodes(theta_t, stacked, curves)[0].numpy()
         points_3d = points.copy()
@@ -267,7 +277,7 @@ def _targets(rng, settings: ProfileSettings, yaw0: float) -> List[tuple]:
 def fitted_yaw(theta: np.ndarray) -> float:
     """Yaw (degrees, :func:`~mmstn_runtime.learning.synth.matrix_to_euler`) of a theta."""
     R = axis_angle_to_matrix(torch.as_tensor(theta[:3], dtype=torch.float64)[None])[0]
-    return float(np.degrees(matrix_to_euler(R)[0]))
+    return math.degrees(float(matrix_to_euler(R)[0]))
 
 
 def _box_rect(points: np.ndarray) -> np.ndarray:

@@ -226,3 +226,21 @@ class TestWeights:
         assert msg.endswith("no such file")
         (tmp_path / "junk.pth").write_bytes(b"not a torch file")
         assert "not a torch state dict" in _error(B.build_backbone("resnet18"), tmp_path / "junk.pth", "resnet18")
+
+
+def test_mobilenet_v2_is_torchvisions_layout():
+    """Parameter count and key names / shapes of torchvision.models.mobilenet_v2 (width 1.0):
+    3,504,872 parameters; a block's depthwise conv groups equal its channels."""
+    net = B.mobilenet_v2()
+    shapes = {k: tuple(v.shape) for k, v in net.state_dict().items()}
+    assert sum(p.numel() for p in net.parameters()) == 3_504_872
+    assert shapes["features.0.0.weight"] == (32, 3, 3, 3)
+    assert shapes["features.1.conv.0.0.weight"] == (32, 1, 3, 3)  # t = 1: no expansion
+    assert shapes["features.2.conv.0.0.weight"] == (96, 16, 1, 1)  # t = 6
+    assert shapes["features.2.conv.1.0.weight"] == (96, 1, 3, 3)
+    assert shapes["features.17.conv.2.weight"] == (320, 960, 1, 1)
+    assert shapes["features.18.0.weight"] == (1280, 320, 1, 1)
+    assert shapes["classifier.1.weight"] == (1000, 1280)
+    assert len([k for k in shapes if k.endswith("running_mean")]) == 52
+    feats = B.build_backbone("mobilenet_v2")
+    assert feats.out_features == 1280 and feats(torch.zeros(2, 3, 64, 64)).shape == (2, 1280)

@@ -146,6 +146,10 @@ def test_eval_predictions_round_trip(tmp_path):
     iod = np.array([np.linalg.norm(p[36] - p[45]) for p in gt.values()])
     np.testing.assert_allclose([f["68_outer_eye"] for f in doc["per_face"]], 2 / iod, rtol=1e-6)
     assert "NME 68 / outer_eye (68 of 68 points)" in r.output
+    # the signed offset (+1.2, -1.6) px over the outer-eye distances, not its magnitude
+    np.testing.assert_allclose(json.loads((tmp_path / "e1" / "metrics.json").read_text())
+                               ["landmarks_300w"]["mean_offset_outer_eye"],
+                               [np.mean(1.2 / iod), np.mean(-1.6 / iod)], rtol=1e-6)
     for f in ("ced.png", "per_landmark.csv"):
         assert (tmp_path / "e1" / f).is_file()
 
@@ -200,3 +204,33 @@ def test_eval_checkpoint_writes_predictions_in_the_photos_pixels(tiny_run, tmp_p
     crop_nme = [row["nme"] for row in doc["per_image"] if not row["path"].endswith("unlabelled.png")]
     np.testing.assert_allclose([f["68_outer_eye"] for f in again["per_face"]], crop_nme, rtol=1e-5)
     assert min(crop_nme) > 0.01  # an untrained localiser: the round trip is not trivially 0
+
+
+def test_yaw_bins_and_balanced_nme():
+    """The AFLW2000-3D protocol: bins [0, 30), [30, 60), [60, 90] (a face above 90 deg in the
+    last), unequal counts, the balanced figure the mean of the three bin means."""
+    from mmstn_runtime.learning.landmark_metrics import yaw_bin_scores
+
+    nme = np.array([0.01, 0.03, 0.05, 0.10, 0.20, 0.40, np.nan])
+    yaw = np.array([0.0, -29.9, 30.0, 59.0, 60.0, 95.0, 10.0])  # |yaw|; the NaN face is left out
+    f = yaw_bin_scores(nme, yaw)
+    assert [b["n_faces"] for b in f["bins"]] == [2, 2, 2]
+    np.testing.assert_allclose([b["mean"] for b in f["bins"]], [0.02, 0.075, 0.30])
+    np.testing.assert_allclose(f["balanced"], (0.02 + 0.075 + 0.30) / 3)
+
+
+def test_eval_predictions_reports_yaw_bins_with_a_yaw_file(tmp_path):
+    gt = _faces_folder(tmp_path / "data")
+    (tmp_path / "data" / "yaw.json").write_text(json.dumps({"group": 70.0, "solo": -10.0}))
+    pred = tmp_path / "pred"
+    for name, p in gt.items():
+        write_pts(pred / f"{name}.pts", p + (1.2, -1.6))  # 2 px everywhere
+    r = _run(["--predictions", pred, tmp_path / "data", "--out", tmp_path / "e"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads((tmp_path / "e" / "metrics.json").read_text())
+    box = {n: np.sqrt(np.prod(p.max(0) - p.min(0))) for n, p in gt.items()}
+    # group_1 and group_2 are faces of group.png: their stem group_k has no yaw entry
+    bins = doc["by_yaw_68_box"]["bins"]
+    assert [b["n_faces"] for b in bins] == [1, 0, 0] and doc["by_yaw_68_box"]["n_without_yaw"] == 2
+    np.testing.assert_allclose(bins[0]["mean"], 2 / box["solo"], rtol=1e-6)
+    assert "NME 68 / box by |yaw|" in r.output and (tmp_path / "e" / "ced_yaw.png").is_file()

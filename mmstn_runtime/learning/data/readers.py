@@ -257,8 +257,9 @@ def read_synthetic(root, landmark_set: Optional[str] = None, jaw: str = "contour
             if source_faces is not None and int(source_faces[i]) > 0:
                 extra["source_face"] = int(source_faces[i])
         rect = None if rects is None else rects[i].astype(np.float64)
+        conf = avail * np.isfinite(lms[i]).all(1)  # a point a profiled face could not place: 0
         records.append(Record(os.path.join(root, "images", name), landmark_set,
-                              lms[i].astype(np.float64), avail.copy(), rect, extra))
+                              lms[i].astype(np.float64), conf.astype(np.float32), rect, extra))
     return records
 
 
