@@ -25,6 +25,17 @@ IBUG68_NAMES = (
 )
 assert len(IBUG68_NAMES) == 68
 
+#: iBUG inner-lip corners a closed-mouth mesh does not map (the SFM: its outer lip corners 49 and
+#: 55 are the lateral vertices of the mouth's rim, where inner and outer lip lines meet):
+#: (point, corner, inner-lip points), all 1-based; the point is placed in uv at
+#: ``corner + INNER_CORNER_T * (mean(inner-lip points) - corner)``.
+IBUG68_INNER_CORNERS = ((61, 49, (62, 68)), (65, 55, (64, 66)))
+#: measured on the 2,012 300-W training faces (the median projection of 61 on the line from 49
+#: to the mean of 62 and 68, and of 65 on 55 -> 64, 66: 0.209 and 0.209): the 2D distance of
+#: the placed point to the annotation is 1.8 % of the outer-eye distance at 0.21, 5.1 % at the
+#: corner itself (docs/conventions.md)
+INNER_CORNER_T = 0.21
+
 #: AFLW-21 in the database's order (feature_id 1..21). "Left"/"right" in AFLW's names are the
 #: image's (viewer's) sides, i.e. AFLW "LeftBrow" is the subject's right brow.
 #: Each entry: (AFLW name, iBUG points (1-based) whose uv mean defines it; () = unavailable).

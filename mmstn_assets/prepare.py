@@ -13,7 +13,7 @@ from scipy.spatial import cKDTree
 
 from . import __version__, flatten, symmetry, topology
 from .errors import AssetError
-from .landmark_sets import AFLW21_FROM_IBUG
+from .landmark_sets import AFLW21_FROM_IBUG, IBUG68_INNER_CORNERS, INNER_CORNER_T
 from .linear_model import LinearFaceModel
 from .merge import merged_basis
 
@@ -53,6 +53,13 @@ def _landmark_sets(model: LinearFaceModel, uv: np.ndarray) -> dict[str, Prepared
         available = vertex >= 0
         points = np.where(available[:, None], uv[np.maximum(vertex, 0)], 0.5)
         sets[name] = PreparedLandmarks(list(names), vertex.copy(), points, available)
+    if "ibug68" in sets:  # inner mouth corners a closed-mouth mesh leaves unmapped (the SFM)
+        ibug = sets["ibug68"]
+        for point, corner, inner in IBUG68_INNER_CORNERS:
+            p, c, m = point - 1, corner - 1, np.asarray(inner, dtype=np.int64) - 1
+            if not ibug.available[p] and ibug.available[c] and bool(ibug.available[m].all()):
+                ibug.uv[p] = ibug.uv[c] + INNER_CORNER_T * (ibug.uv[m].mean(axis=0) - ibug.uv[c])
+                ibug.available[p] = True
     if "ibug68" in sets and "aflw21" not in sets:
         ibug = sets["ibug68"]
         names, points, available = [], [], []

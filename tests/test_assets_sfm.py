@@ -139,11 +139,18 @@ def test_two_builds_are_identical(sfm_build, tmp_path):
 
 
 def test_landmark_sets(sfm_build):
-    """ibug68: 50 available (no contour, no inner corners 61/65); aflw21: 19 available, ears not."""
+    """ibug68: 52 available (no contour; the inner corners 61/65 derived); aflw21: 19, ears not."""
+    from mmstn_assets.landmark_sets import INNER_CORNER_T
+
     _, image, _ = sfm_build
     ibug, aflw = image.landmarks["ibug68"], image.landmarks["aflw21"]
-    assert int(ibug.available.sum()) == 50
-    assert not ibug.available[[0, 7, 9, 16, 60, 64]].any() and ibug.available[8]
+    assert int(ibug.available.sum()) == 52
+    assert not ibug.available[[0, 7, 9, 16]].any() and ibug.available[[8, 60, 64]].all()
+    # 61 = 49 + t (mean(62, 68) - 49) in uv, 65 likewise from 55, 64, 66 (t measured on 300-W)
+    for p, c, m in ((60, 48, [61, 67]), (64, 54, [63, 65])):
+        np.testing.assert_allclose(ibug.uv[p], ibug.uv[c] + INNER_CORNER_T * (ibug.uv[m].mean(0) - ibug.uv[c]),
+                                   atol=1e-12)
+    assert ibug.uv[60, 0] > ibug.uv[48, 0] and ibug.uv[64, 0] < ibug.uv[54, 0]  # inside the corners
     assert int(aflw.available.sum()) == 19
     assert not aflw.available[[12, 16]].any()
     # AFLW nose centre is iBUG 31 (nose tip); eye centre is the mean of four lid points

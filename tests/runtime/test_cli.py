@@ -163,7 +163,7 @@ def test_outputs_are_written_atomically(tmp_path, monkeypatch):
 
 
 def test_fit_contour_flag(sfm_model_path, tmp_path):
-    """The jaw contour is fitted by default (66 points of the SFM), not with --no-contour (50)."""
+    """The jaw contour is fitted by default (68 points of the SFM), not with --no-contour (52)."""
     used = {}
     for flag in ("--contour", "--no-contour"):
         r = run("fit", sfm_model_path, "--image", f"{FACES}/takeo.ppm", "--landmarks",
@@ -171,5 +171,5 @@ def test_fit_contour_flag(sfm_model_path, tmp_path):
         assert r.exit_code == 0, r.output
         doc = json.loads((tmp_path / flag / "takeo.json").read_text())
         used[flag] = (doc["n_landmarks_used"], doc["landmark_error_px"]["per_point"][0])
-    assert used["--contour"][0] == 66 and used["--contour"][1] is not None
-    assert used["--no-contour"] == (50, None)
+    assert used["--contour"][0] == 68 and used["--contour"][1] is not None
+    assert used["--no-contour"] == (52, None)

@@ -144,8 +144,8 @@ class TestGradient:
         curves = sfm64.contour("ibug68")
         points, nodes = contour_landmarks(theta, sfm64.stacked_basis(), curves)
         assert torch.allclose(out.landmarks[0, curves.point], points[0])
-        assert int(stn.landmark_available.sum()) == 66
-        assert not stn.landmark_available[[60, 64]].any()
+        assert int(stn.landmark_available.sum()) == 68
+        assert stn.landmark_available[[60, 64]].all()  # the derived inner mouth corners
         assert not torch.equal(nodes[0], curves.frontal)
 
 
@@ -160,7 +160,7 @@ class TestFit:
         conf = stn.landmark_available.to(D64).expand(2, 68).clone()
         target = torch.where(conf[..., None] > 0, target, torch.zeros_like(target))
         res = fit_landmarks(sfm64, target, conf, prior_weight=0.0)
-        assert int(res.usable[0].sum()) == 66
+        assert int(res.usable[0].sum()) == 68
         assert float(res.mean_error.max()) < 0.01
         assert torch.allclose(res.landmarks[:, conf[0] > 0], target[:, conf[0] > 0], atol=0.05)
         fixed = GeometryImageModel.from_file(sfm_model_path, dtype=D64)
@@ -172,7 +172,7 @@ class TestFit:
     def test_without_contour_the_jaw_is_unavailable(self, sfm64):
         lm = torch.full((1, 68, 2), 50.0, dtype=D64) + torch.randn(1, 68, 2, dtype=D64)
         res = fit_landmarks(sfm64, lm, contour=False)
-        assert int(res.usable.sum()) == 50 and torch.isnan(res.landmarks[0, :8]).all()
+        assert int(res.usable.sum()) == 52 and torch.isnan(res.landmarks[0, :8]).all()
 
 
 class TestOldFiles:
@@ -188,9 +188,9 @@ class TestOldFiles:
         path = self._without_contour(sfm_model_path, tmp_path / "old.h5")
         model = GeometryImageModel.from_file(path, dtype=D64)
         assert model.contour("ibug68") is None
-        assert int(model.available("ibug68").sum()) == 50
+        assert int(model.available("ibug68").sum()) == 52
         stn = MorphableSTN(model, landmark_set="ibug68")
-        assert int(stn.landmark_available.sum()) == 50
+        assert int(stn.landmark_available.sum()) == 52
         assert not stn.landmark_available[:8].any()
         from mmstn_assets import geometry_image
 
@@ -270,7 +270,7 @@ class TestSynthLabels:
             avail_fixed = f["landmarks/ibug68/available"][()].astype(bool)
             fixed_points = f["landmarks/ibug68/points"][()]
         jaw = np.r_[0:8, 9:17]
-        assert avail[jaw].all() and not avail_fixed[jaw].any() and int(avail.sum()) == 66
+        assert avail[jaw].all() and not avail_fixed[jaw].any() and int(avail.sum()) == 68
         # the STN on the render grid, at the stored theta, puts the jaw where the labels are
         stn = MorphableSTN(resample_model(GeometryImageModel.from_file(sfm_model_path, dtype=D64), 64),
                            landmark_set="ibug68")
@@ -295,7 +295,7 @@ class TestSynthLabels:
             assert res.exit_code == 0, res.output
             with h5py.File(out / "labels.h5", "r") as f:
                 counts[flag] = int(f["landmarks/ibug68/available"][()].sum())
-        assert counts == {"--contour": 66, "--no-contour": 50}
+        assert counts == {"--contour": 68, "--no-contour": 52}
 
     def test_merge_refuses_renders_with_and_without_the_jaw(self, sfm_model_path, tmp_path):
         """bench/merge_synth.py: one labels.h5 of two folders; folders whose available flags
@@ -316,7 +316,7 @@ class TestSynthLabels:
                        progress=False)
         assert merge_synth.merge(str(tmp_path / "ab"), [str(tmp_path / "a"), str(tmp_path / "b")]) == 4
         with h5py.File(tmp_path / "ab" / "labels.h5", "r") as f:
-            assert f["theta"].shape[0] == 4 and int(f["landmarks/ibug68/available"][()].sum()) == 66
+            assert f["theta"].shape[0] == 4 and int(f["landmarks/ibug68/available"][()].sum()) == 68
         with pytest.raises(SystemExit, match="available differs"):
             merge_synth.merge(str(tmp_path / "ac"), [str(tmp_path / "a"), str(tmp_path / "c")])
         assert not (tmp_path / "ac").exists()

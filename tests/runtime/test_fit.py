@@ -107,7 +107,9 @@ def fitted(sfm_model):
 
     skip_without(*(f"{FACES}/{p}.pts" for p in PHOTOS))
     lm = torch.tensor(np.stack([read_pts(f"{FACES}/{p}.pts") for p in PHOTOS]))
-    return lm, fit_landmarks(sfm_model, lm, contour=False)  # the 50 fixed points
+    conf = torch.ones(lm.shape[:2], dtype=lm.dtype)
+    conf[:, [60, 64]] = 0  # the 50 fixed points eos-py maps (not the derived inner corners 61, 65)
+    return lm, fit_landmarks(sfm_model, lm, conf, contour=False)
 
 
 class TestRealPhotos:
@@ -122,7 +124,7 @@ class TestRealPhotos:
 
         lm, res = fitted
         X0, Xb = (x.numpy() for x in model_landmarks(sfm_model, "ibug68"))
-        avail = sfm_model.landmarks("ibug68")[1].numpy()
+        avail = sfm_model.landmarks("ibug68")[1].numpy() & (res.usable[0].numpy())  # as fitted
         X0, Xb = X0[avail], Xb[:, avail]
         a_ld, a_pr = math.sqrt(0.8998), math.sqrt(0.1)
         rng = np.random.default_rng(0)

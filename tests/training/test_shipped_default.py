@@ -36,7 +36,7 @@ def test_eval_without_checkpoint_uses_the_shipped_localiser(tmp_path, model_300w
     assert "using the shipped localiser" in r.output
     m = json.loads((tmp_path / "e" / "metrics.json").read_text())["landmarks_300w"]
     sub = m["subsets"]["68"]
-    assert sub["n_points"] == 66 and m["n_faces"] == 12
+    assert sub["n_points"] == 68 and m["n_faces"] == 12
     # measured on all 554 test faces: 5.83 %; the untrained localiser gives about 22 %
     assert sub["outer_eye"]["mean"] < 0.10, sub["outer_eye"]
 
