@@ -111,13 +111,14 @@ def run_dlib(records, calibration=None):
     return np.asarray(out, dtype=np.float64), spent / len(records)
 
 
-def run_fit_floor(records, model_path):
+def run_fit_floor(records, model_path, jaw="contour"):
     """``(pred (N, 68, 2), seconds per face, n_available)``: fit_landmarks to the ground
-    truth, the model's landmarks at the fitted theta (NaN where the model has none)."""
+    truth (its jaw convention ``jaw``), the model's landmarks at the fitted theta (NaN where
+    the model has none)."""
     model = GeometryImageModel.from_file(model_path, dtype=torch.float64)
     gt = torch.from_numpy(np.stack([r.landmarks for r in records]))
     t0 = time.perf_counter()
-    res = fit_landmarks(model, gt)
+    res = fit_landmarks(model, gt, jaw=jaw)
     spent = time.perf_counter() - t0
     # the fitted points: the fixed ones and, where the model has curves, the jaw chosen on them
     pred = res.landmarks.double().numpy()
@@ -154,6 +155,11 @@ def main(argv=None):
     ap.add_argument("--out", default="bench_out/300w-anchors")
     ap.add_argument("--limit", type=int, default=0, help="first N faces only (0 = all)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--train", default=None,
+                    help="training folder of the detector-box calibration (default: DATA's sibling "
+                         "trainset/, else the 300w recipe's)")
+    ap.add_argument("--jaw", default="contour", choices=["contour", "3d"],
+                    help="jaw convention of DATA for the fit floor (3d: AFLW2000-3D)")
     ap.add_argument("--calibration-faces", type=int, default=100,
                     help="training faces per trainset subfolder for the detector-box calibration")
     args = ap.parse_args(argv)
@@ -167,7 +173,9 @@ def main(argv=None):
     pred, ms = run_dlib(records)
     results.append(("dlib_gt_box", "(a) dlib 68-point predictor, GT landmark box — "
                     "**contaminated** (trained on all 300-W)", pred, ms))
-    train_root = os.path.join(os.path.dirname(os.path.abspath(data)), "trainset")
+    train_root = args.train or os.path.join(os.path.dirname(os.path.abspath(data)), "trainset")
+    if not os.path.isdir(train_root):
+        train_root = str(fetch_300w(progress=False) / "trainset")
     train = [r for sub in sorted(os.listdir(train_root))
              for r in ground_truth_records(os.path.join(train_root, sub))[:args.calibration_faces]]
     cal, n_cal = calibrate_detector_box(train)
@@ -177,7 +185,7 @@ def main(argv=None):
     results.append(("dlib_detector_box", f"(a') dlib, GT box moved/squared like dlib's detector "
                     f"(dy {cal[1]:+.3f} h, side {(cal[2] + cal[3]) / 2:.3f} (w + h)/2; from "
                     f"{n_cal} training faces) — **contaminated**", pred, ms))
-    pred, ms, n_av = run_fit_floor(records, args.model)
+    pred, ms, n_av = run_fit_floor(records, args.model, args.jaw)
     results.append(("fit_floor", f"(b) fit_landmarks of {os.path.basename(args.model)} to the "
                     f"GT (floor, {n_av} model points)", pred, ms))
     gt = np.stack([r.landmarks for r in records])

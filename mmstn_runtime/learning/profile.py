@@ -44,7 +44,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from typing import List, NamedTuple, Optional, Sequence
+from typing import List, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -194,7 +194,6 @@ def profile_face(A: _ModelArrays, stn: MorphableSTN, photo: np.ndarray, source: 
     """
     H, W = photo.shape[:2]
     th = torch.as_tensor(source.theta, dtype=torch.float64)[None]
-    D = A.D
     alpha = source.theta[6:]
     R_fit = axis_angle_to_matrix(th[:, :3])[0].numpy()
     s, t = math.exp(float(source.theta[5])), np.asarray(source.theta[3:5], np.float64)
@@ -289,26 +288,33 @@ def _box_rect(points: np.ndarray) -> np.ndarray:
         if len(p) else np.full(4, np.nan)
 
 
-def draw_views(rows: Sequence[Sequence[tuple]], cell: int = 160):
+def draw_views(rows: Sequence[Sequence[tuple]], cell: int = 160, margin: float = 1.8):
     """A contact sheet: one row per source face, its source then its views, each with the
-    points drawn (green: contour convention, red: the 3D jaw where it differs) and its yaw."""
+    points drawn (green: contour convention, red: the 3D jaw where it differs) and its yaw.
+    Every cell of a row shows the same square of the image: ``margin`` times the source
+    points' box, about their centre (black outside the image)."""
     from PIL import Image, ImageDraw
 
     ncol = max(len(r) for r in rows)
     sheet = Image.new("RGB", (ncol * cell, len(rows) * cell), (24, 24, 24))
     draw = ImageDraw.Draw(sheet)
     for i, row in enumerate(rows):
+        src = row[0][1][np.isfinite(row[0][1]).all(1)]
+        lo, hi = src.min(0), src.max(0)
+        side = margin * float((hi - lo).max())
+        cx, cy = (lo + hi) / 2 + 0.5  # corner coordinates
+        box = (cx - side / 2, cy - side / 2)
+        k = cell / side
         for j, (image, points, points_3d, label) in enumerate(row):
-            H, W = image.shape[:2]
-            k = cell / max(H, W)
-            im = Image.fromarray(image).resize((max(1, round(W * k)), max(1, round(H * k))), Image.BILINEAR)
+            im = Image.fromarray(image).transform(
+                (cell, cell), Image.AFFINE, (1 / k, 0, box[0], 0, 1 / k, box[1]), Image.BILINEAR)
             x0, y0 = j * cell, i * cell
             sheet.paste(im, (x0, y0))
             for pts, fill in ((points_3d, (255, 64, 64)), (points, (64, 255, 64))):
                 if pts is None:
                     continue
                 for x, y in pts[np.isfinite(pts).all(1)]:
-                    u, v = x0 + (x + 0.5) * k - 0.5, y0 + (y + 0.5) * k - 0.5
+                    u, v = x0 + (x + 0.5 - box[0]) * k - 0.5, y0 + (y + 0.5 - box[1]) * k - 0.5
                     draw.ellipse([u - 1.2, v - 1.2, u + 1.2, v + 1.2], fill=fill)
             draw.text((x0 + 3, y0 + 2), label, fill=(255, 255, 0))
     return sheet

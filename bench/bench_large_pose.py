@@ -1,0 +1,138 @@
+"""Large poses and unseen faces (issue 15): localisers side by side on 300-W and AFLW2000-3D.
+
+    .venv/bin/python bench/bench_large_pose.py --checkpoint shipped=weights/mmstn-300w-sfm.pt \\
+        --checkpoint lp=runs/300w-lp/best.pt [--predictions dlib=bench_out/anchors/dlib/predictions] \\
+        [--out bench_out/large-pose]
+
+Per checkpoint, with the same code as ``mmstn eval`` (it runs it): the 300-W common subset
+(``--w300``, the contour jaw: NME over the points the model defines by the outer-eye distance,
+failure rate at 8 %, AUC at 8 %, the mean signed offset) and ``aflw2000-val`` (``--aflw``,
+``--jaw 3d``: NME 68 by sqrt(w h) of the box per |yaw| bin and balanced), each from the landmark
+box crop as ``mmstn eval`` takes it; and the localiser + STN inference cost per face at batch 1
+and 64 (1 thread, median of 5, random crops at the checkpoint's input size). ``--predictions
+LABEL=DIR`` scores a folder of ``.pts`` predictions on AFLW (an anchor such as dlib's). Writes
+``table.md`` and, per checkpoint, the eval folders (``ced.png``, ``ced_yaw.png``, predictions)
+and ``turned.png``: the normalised textures of the 16 validation faces of largest |yaw|
+(AFLW2000-3D faces: research use only, never to be committed).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+SHARED = os.path.join(ROOT, "..", "shared", "data")
+
+
+def _mmstn():
+    return [os.path.join(os.path.dirname(sys.executable), "mmstn")]
+
+
+def _eval(args, out):
+    cmd = _mmstn() + ["eval"] + args + ["--out", out, "--threads", "1"]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        sys.exit(f"bench_large_pose: {' '.join(cmd)} failed:\n{r.stdout}{r.stderr}")
+    with open(os.path.join(out, "metrics.json")) as f:
+        return json.load(f)
+
+
+def _infer_ms(checkpoint):
+    import torch
+
+    from mmstn_runtime.learning.checkpoint import load_for_inference
+
+    torch.set_num_threads(1)
+    stn, localiser, cfg = load_for_inference(checkpoint)
+    S = cfg["data"]["input_size"]
+    out = {}
+    for n in (1, 64):
+        x = torch.rand(n, 3, S, S)
+        with torch.no_grad():
+            stn(x, localiser(x))
+            ts = []
+            for _ in range(5):
+                t0 = time.perf_counter()
+                for _ in range(10 if n == 1 else 1):
+                    stn(x, localiser(x))
+                ts.append((time.perf_counter() - t0) / (10 if n == 1 else 1) / n)
+        out[n] = 1000 * statistics.median(ts)
+    return out
+
+
+def _turned(checkpoint, aflw, out_png, n=16):
+    """The normalised textures of the n faces of largest |yaw| (their .pts crop)."""
+    import tempfile
+
+    with open(os.path.join(aflw, "yaw.json")) as f:
+        yaw = json.load(f)
+    stems = sorted(yaw, key=lambda s: -abs(float(yaw[s])))[:n]
+    tmp = tempfile.mkdtemp()
+    for s in stems:
+        for ext in (".jpg", ".pts"):
+            os.symlink(os.path.abspath(os.path.join(aflw, s + ext)), os.path.join(tmp, s + ext))
+    norm = os.path.join(os.path.dirname(out_png), "turned")
+    cmd = _mmstn() + ["normalize", "--checkpoint", checkpoint, "--crop", "landmarks", tmp,
+                      "--out", norm, "--jaw", "3d", "--threads", "1"]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode == 0 and os.path.isfile(os.path.join(norm, "contact_sheet.png")):
+        os.replace(os.path.join(norm, "contact_sheet.png"), out_png)
+
+
+def _row(label, w300, aflw, ms):
+    cells = [label]
+    if w300 is not None:
+        s = w300["landmarks_300w"]["subsets"]["68"]
+        f = s["outer_eye"]
+        cells += [f"{100 * f['mean']:.2f} % ({s['n_points']} pts)", f"{100 * f['failure_0.08']:.1f} %",
+                  f"{f['auc_0.08']:.3f}",
+                  "x {:+.2f} %, y {:+.2f} %".format(*(100 * v for v in w300["landmarks_300w"]["mean_offset_outer_eye"]))]
+    else:
+        cells += ["—"] * 4
+    if aflw is not None and aflw.get("by_yaw_68_box"):
+        b = aflw["by_yaw_68_box"]
+        cells += [" / ".join(f"{100 * x['mean']:.2f}" for x in b["bins"]), f"**{100 * b['balanced']:.2f} %**"]
+    else:
+        cells += ["—", "—"]
+    cells += [f"{ms[1]:.2f} / {ms[64]:.2f}" if ms else "—"]
+    return "| " + " | ".join(cells) + " |"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", action="append", default=[], help="LABEL=PATH")
+    ap.add_argument("--predictions", action="append", default=[], help="LABEL=DIR (AFLW .pts)")
+    ap.add_argument("--w300", default=os.path.join(SHARED, "300w", "testset"))
+    ap.add_argument("--aflw", default=os.path.join(SHARED, "aflw2000-val"))
+    ap.add_argument("--out", default="bench_out/large-pose")
+    a = ap.parse_args(argv)
+    os.makedirs(a.out, exist_ok=True)
+    rows = []
+    for spec in a.checkpoint:
+        label, _, path = spec.partition("=")
+        t0 = time.perf_counter()
+        w300 = _eval(["--checkpoint", path, a.w300], os.path.join(a.out, label, "300w"))
+        aflw = _eval(["--checkpoint", path, "--jaw", "3d", a.aflw], os.path.join(a.out, label, "aflw"))
+        _turned(path, a.aflw, os.path.join(a.out, label, "turned.png"))
+        rows.append(_row(label, w300, aflw, _infer_ms(path)))
+        print(f"{label}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    for spec in a.predictions:
+        label, _, path = spec.partition("=")
+        aflw = _eval(["--predictions", path, a.aflw], os.path.join(a.out, label, "aflw"))
+        rows.append(_row(label, None, aflw, None))
+    head = ("| localiser | 300-W common NME 68 / outer eye | failure @ 8 % | AUC @ 8 % | mean offset "
+            "| AFLW2000-val NME 68 / box [0,30) / [30,60) / [60,90] | balanced | ms per face, batch 1 / 64 |\n"
+            "|---|---|---|---|---|---|---|---|")
+    text = head + "\n" + "\n".join(rows) + "\n"
+    with open(os.path.join(a.out, "table.md"), "w") as f:
+        f.write(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
