@@ -65,7 +65,7 @@ class TestLocaliser:
     def test_exceptions(self):
         with pytest.raises(ValueError, match=r"^pool must be one of avg, spatial, got 'max'$"):
             Localiser(4, pool="max")
-        with pytest.raises(ValueError, match=r"^backbone must be one of compact, vgg16, resnet18, resnet50, got 'x'$"):
+        with pytest.raises(ValueError, match=r"^backbone must be one of compact, vgg16, resnet18, resnet50, mobilenet_v2, got 'x'$"):
             Localiser(4, backbone="x")
 
     def test_no_torchvision_needed(self):
