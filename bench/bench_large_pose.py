@@ -65,6 +65,28 @@ def _infer_ms(checkpoint):
     return out
 
 
+def _val_nme(checkpoint, train_data):
+    """NME (outer eyes, the points the model defines) on the 300-W validation split of
+    ``train_data`` as training drew it (data.val_fraction of the photos, run.seed): the
+    criterion that chooses checkpoints and the shipped localiser."""
+    import functools
+
+    import torch
+    from torch.utils.data import DataLoader
+
+    from mmstn_runtime.learning.builders import make_datasets
+    from mmstn_runtime.learning.checkpoint import load_for_inference
+    from mmstn_runtime.learning.data import collate_with_flips
+    from mmstn_runtime.learning.evaluate import evaluate
+
+    torch.set_num_threads(1)
+    stn, localiser, cfg = load_for_inference(checkpoint)
+    _, val = make_datasets(cfg, train_data, None, stn.model.n_params)
+    loader = DataLoader(val, batch_size=32, shuffle=False,
+                        collate_fn=functools.partial(collate_with_flips, scheme=val.scheme, flips=False))
+    return evaluate(stn, localiser, loader)["summary"]["nme"], len(val)
+
+
 def _turned(checkpoint, aflw, out_png, n=16):
     """The normalised textures of the n faces of largest |yaw| (their .pts crop)."""
     import tempfile
@@ -84,8 +106,8 @@ def _turned(checkpoint, aflw, out_png, n=16):
         os.replace(os.path.join(norm, "contact_sheet.png"), out_png)
 
 
-def _row(label, w300, aflw, ms):
-    cells = [label]
+def _row(label, w300, aflw, ms, val=None):
+    cells = [label, f"{100 * val[0]:.2f} % ({val[1]})" if val else "—"]
     if w300 is not None:
         s = w300["landmarks_300w"]["subsets"]["68"]
         f = s["outer_eye"]
@@ -109,6 +131,8 @@ def main(argv=None):
     ap.add_argument("--predictions", action="append", default=[], help="LABEL=DIR (AFLW .pts)")
     ap.add_argument("--w300", default=os.path.join(SHARED, "300w", "testset"))
     ap.add_argument("--aflw", default=os.path.join(SHARED, "aflw2000-val"))
+    ap.add_argument("--train", default=os.path.join(SHARED, "300w", "trainset"),
+                    help="the training set whose validation split is scored (as training drew it)")
     ap.add_argument("--out", default="bench_out/large-pose")
     a = ap.parse_args(argv)
     os.makedirs(a.out, exist_ok=True)
@@ -119,15 +143,15 @@ def main(argv=None):
         w300 = _eval(["--checkpoint", path, a.w300], os.path.join(a.out, label, "300w"))
         aflw = _eval(["--checkpoint", path, "--jaw", "3d", a.aflw], os.path.join(a.out, label, "aflw"))
         _turned(path, a.aflw, os.path.join(a.out, label, "turned.png"))
-        rows.append(_row(label, w300, aflw, _infer_ms(path)))
+        rows.append(_row(label, w300, aflw, _infer_ms(path), _val_nme(path, a.train)))
         print(f"{label}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     for spec in a.predictions:
         label, _, path = spec.partition("=")
         aflw = _eval(["--predictions", path, a.aflw], os.path.join(a.out, label, "aflw"))
         rows.append(_row(label, None, aflw, None))
-    head = ("| localiser | 300-W common NME 68 / outer eye | failure @ 8 % | AUC @ 8 % | mean offset "
+    head = ("| localiser | 300-W validation NME | 300-W common NME 68 / outer eye | failure @ 8 % | AUC @ 8 % | mean offset "
             "| AFLW2000-val NME 68 / box [0,30) / [30,60) / [60,90] | balanced | ms per face, batch 1 / 64 |\n"
-            "|---|---|---|---|---|---|---|---|")
+            "|---|---|---|---|---|---|---|---|---|")
     text = head + "\n" + "\n".join(rows) + "\n"
     with open(os.path.join(a.out, "table.md"), "w") as f:
         f.write(text)
