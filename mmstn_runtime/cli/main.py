@@ -19,6 +19,7 @@ __all__ = ["main"]
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="mmstn", prog_name="mmstn")
 def main():
     """mmstn: the 3D morphable model spatial transformer (torch runtime).
 

@@ -173,3 +173,10 @@ def test_fit_contour_flag(sfm_model_path, tmp_path):
         used[flag] = (doc["n_landmarks_used"], doc["landmark_error_px"]["per_point"][0])
     assert used["--contour"][0] == 68 and used["--contour"][1] is not None
     assert used["--no-contour"] == (52, None)
+
+
+def test_version():
+    from importlib.metadata import version
+
+    r = CliRunner().invoke(main, ["--version"])
+    assert r.exit_code == 0 and r.output.strip() == f"mmstn, version {version('mmstn')}"
