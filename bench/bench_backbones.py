@@ -59,21 +59,15 @@ def main(argv=None):
         loss.backward()
         opt.step()
 
-    def infer(name, n):
+    def infer(name, images):
         _, loc, _ = runs[name]
         loc.eval()
         with torch.no_grad():
-            stn(x[:n] if n <= B else torch.rand(n, 3, S, S), loc(x[:n] if n <= B else torch.rand(n, 3, S, S)))
+            stn(images, loc(images))
 
-    x64 = torch.rand(64, 3, S, S)
-
-    def infer64(name):
-        _, loc, _ = runs[name]
-        loc.eval()
-        with torch.no_grad():
-            stn(x64, loc(x64))
-
-    tasks = {"train step": train_step, "infer b1": lambda n: infer(n, 1), "infer b64": infer64}
+    x1, x64 = x[:1], torch.rand(64, 3, S, S)
+    tasks = {"train step": train_step, "infer b1": lambda n: infer(n, x1),
+             "infer b64": lambda n: infer(n, x64)}
     times = {(t, n): [] for t in tasks for n in names}
     for name in names:  # warm-up
         for fn in tasks.values():

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from mmstn_runtime.atomic import atomic_path
+from mmstn_runtime.core.model import JAW_CONVENTIONS
 
 __all__ = ["main"]
 
@@ -68,7 +69,7 @@ def _detector_factory(upsample=0, threshold=-0.3):
 @click.option("--contour/--no-contour", default=True, show_default=True,
               help="Fit the jaw points (when the model has contour curves); --no-contour fits "
                    "without them.")
-@click.option("--jaw", default="contour", show_default=True, type=click.Choice(["contour", "3d"]),
+@click.option("--jaw", default="contour", show_default=True, type=click.Choice(JAW_CONVENTIONS),
               help="Jaw convention of the landmarks: contour = the visible silhouette (300-W, "
                    "dlib), 3d = fixed 3D points, hidden or not (AFLW2000-3D, 300W-LP).")
 @click.option("--strict", is_flag=True,

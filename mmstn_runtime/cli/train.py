@@ -17,6 +17,7 @@ import click
 import numpy as np
 
 from mmstn_runtime.atomic import write_text
+from mmstn_runtime.core.model import JAW_CONVENTIONS
 
 __all__ = ["register", "cli", "COMMANDS"]
 
@@ -94,7 +95,7 @@ model_option = click.option("--model", "model_path", default=None,
                             type=click.Path(exists=True, dir_okay=False),
                             help="Model file (default: the one in the checkpoint's config).")
 jaw_option = click.option(
-    "--jaw", default=None, type=click.Choice(["contour", "3d"]),
+    "--jaw", default=None, type=click.Choice(JAW_CONVENTIONS),
     help="Jaw convention of the landmarks: contour = the visible silhouette (300-W), 3d = fixed "
          "3D points, hidden or not (AFLW2000-3D, 300W-LP). Default: the config's model.jaw (contour).")
 threads_option = click.option("--threads", default=0, show_default=True, type=click.IntRange(min=0),

@@ -11,6 +11,7 @@ import os
 from typing import Dict
 
 from mmstn_runtime.core.losses import NORMALISATIONS
+from mmstn_runtime.core.model import JAW_CONVENTIONS
 from mmstn_runtime.learning.localiser import BACKBONES, CHANNEL_ORDERS, COMPACT_POOLS, INPUT_RANGES
 
 __all__ = ["ConfigError", "DEFAULT_CONFIG", "merge_config", "load_config"]
@@ -46,7 +47,7 @@ _CHOICES = {
     ("model", "visibility"): ("normals", "zbuffer", "none"),
     # the jaw convention of the labels (core/model.py JAW_CONVENTIONS): the visible silhouette
     # (300-W) or fixed 3D points (AFLW2000-3D, 300W-LP's pt3d)
-    ("model", "jaw"): ("contour", "3d"),
+    ("model", "jaw"): JAW_CONVENTIONS,
     # "": any; else the model file's source attribute (mmstn-assets --source, or "matlab" for a
     # model imported from the original code's model.mat by mmstn-assets import-matlab)
     ("model", "source"): ("", "sfm", "generic", "bfm2009", "bfm2017", "matlab"),

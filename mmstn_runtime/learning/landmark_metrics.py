@@ -149,7 +149,7 @@ def summary_rows(scores: dict):
                          f"failure@8 % {100 * f['failure_0.08']:.1f} %, "
                          f"failure@10 % {100 * f['failure_0.10']:.1f} %, "
                          f"AUC@8 % {f['auc_0.08']:.3f}"))
-    dx, dy = scores.get("mean_offset_outer_eye", (math.nan, math.nan))
+    dx, dy = scores["mean_offset_outer_eye"]
     rows.append(("mean offset / outer_eye", f"x {100 * dx:+.2f} %, y {100 * dy:+.2f} %"))
     return rows
 

@@ -209,7 +209,8 @@ def profile_face(A: _ModelArrays, stn: MorphableSTN, photo: np.ndarray, source: 
         out = stn(img_t, th.to(A.dtype))  # normals visibility, inside the photo
     tex = out.texture[0].permute(1, 2, 0).double().numpy()  # (Hg, Wg, 3)
     # seen: front-facing (the STN's mask) and first along its ray (self-occlusion: the nose)
-    unoccluded = ray_unoccluded(mesh_fit, P_fit, VIS_DEPTH_MM * s).reshape(A.H, A.W)
+    slack = VIS_DEPTH_MM * s  # the ray test's depth slack at this scale
+    unoccluded = ray_unoccluded(mesh_fit, P_fit, slack).reshape(A.H, A.W)
     known = (out.mask[0, 0].numpy() > 0) & unoccluded
     colour = np.clip(fill_texture(tex, known, A.valid), 0, 1).reshape(-1, 3)
     r_old = outline_radius(P_fit[keep, :2], t, A.outline_bins)
@@ -217,6 +218,8 @@ def profile_face(A: _ModelArrays, stn: MorphableSTN, photo: np.ndarray, source: 
     jaw = curves.point.numpy()
     carried = np.setdiff1d(np.arange(len(source.landmarks)), jaw)  # iBUG 9, 18-68
     carried = carried[np.isfinite(source.landmarks[carried]).all(1)]
+    uv, defined = A.sets[JAW_SET]
+    frontal = curves.frontal.numpy()
     views = []
     for yaw_t, dpitch in targets:
         pitch_t = float(np.clip(pitch0 + dpitch, -60.0, 60.0))
@@ -231,7 +234,6 @@ def profile_face(A: _ModelArrays, stn: MorphableSTN, photo: np.ndarray, source: 
         theta = np.concatenate([matrix_to_axis_angle(torch.from_numpy(R)[None])[0].numpy(), t,
                                 [math.log(s)], alpha])
         normals = _vertex_normals(Y, A.faces)
-        slack = VIS_DEPTH_MM * s
         # labels: the annotations carried by the surface, the jaw from the model
         Pc, ok = _carried_points(mesh_fit, X, A.faces, source.landmarks[carried], R, s, t)
         points = np.full((len(source.landmarks), 2), np.nan)
@@ -240,7 +242,6 @@ def profile_face(A: _ModelArrays, stn: MorphableSTN, photo: np.ndarray, source: 
         visible[carried[ok]] = ray_unoccluded(mesh, Pc[ok], slack)
         # an annotation off the model's surface (its ray missed): the model's own point
         miss = carried[~ok]
-        uv, defined = A.sets[JAW_SET]
         miss = miss[defined[miss]]
         if len(miss):
             Pm = _bilinear(P.reshape(A.H, A.W, 3), uv[miss])
@@ -251,7 +252,6 @@ def profile_face(A: _ModelArrays, stn: MorphableSTN, photo: np.ndarray, source: 
         points_3d = points.copy()
         points[jaw] = P[nodes, :2]
         visible[jaw] = (normals[nodes, 2] > 0) & ray_unoccluded(mesh, P[nodes], slack)
-        frontal = curves.frontal.numpy()
         points_3d[jaw] = P[frontal, :2]
         vis = (normals[:, 2] > 0) & ray_unoccluded(mesh, P, slack) & keep
         views.append(ProfiledView(image, theta, np.array([yaw_t, pitch_t, roll0]), points,
@@ -260,15 +260,16 @@ def profile_face(A: _ModelArrays, stn: MorphableSTN, photo: np.ndarray, source: 
 
 
 def _targets(rng, settings: ProfileSettings, yaw0: float) -> List[tuple]:
-    """``[(yaw, pitch change), ...]`` degrees: |yaw| from the view's bin, on the side the face
-    already turns to (as 3DDFA: the seen half stays seen; a face within ``FRONTAL_DEG`` of
-    frontal takes a random side); mirrored faces come from the training batches' flips."""
+    """``[(yaw, pitch change), ...]`` degrees: |yaw| drawn from the view's bin, on the side the
+    face already turns to (as 3DDFA: the seen half stays seen; a face within ``FRONTAL_DEG`` of
+    frontal takes a random side); mirrored faces come from the training batches' flips. A face
+    already turned beyond the bin's upper end keeps its |yaw| (that view only changes pitch)."""
     out = []
     for j in range(settings.views):
         lo, hi = settings.yaw_bins[j % len(settings.yaw_bins)]
         magnitude, side = rng.uniform(lo, hi), rng.uniform()
         sign = math.copysign(1.0, yaw0) if abs(yaw0) > FRONTAL_DEG else (1.0 if side < 0.5 else -1.0)
-        out.append((sign * max(magnitude, abs(yaw0)) if abs(yaw0) > hi else sign * magnitude,
+        out.append((sign * (abs(yaw0) if abs(yaw0) > hi else magnitude),
                     rng.uniform(-settings.max_pitch_change, settings.max_pitch_change)))
     return out
 

@@ -189,7 +189,12 @@ def test_folder_round_trips_and_is_deterministic(tmp_path, sfm):
     from mmstn_runtime.io import read_pts
     np.testing.assert_allclose(read_pts(tmp_path / "a/pts/3d/000001.pts"), prof3[1].landmarks, atol=1e-5)
     assert [image_key(r) for r in prof] == [image_key(recs[0])] * 2 + [image_key(recs[1])] * 2
-    assert all(r.rect is not None and np.isfinite(r.rect).all() for r in prof)
+    # the stored rect crops exactly as the landmark box of one of the view's two conventions
+    from mmstn_runtime.learning.data.dataset import crop_box
+    for r, r3 in zip(prof, prof3):
+        by_rect = np.array(crop_box(r, (SIZE, SIZE), "rect", 1.4))
+        by_points = [np.array(crop_box(q, (SIZE, SIZE), "landmarks", 1.4)) for q in (r, r3)]
+        assert min(np.abs(by_rect - b).max() for b in by_points) < 1e-9, (by_rect, by_points)
 
 
 def test_profiled_faces_never_reach_validation(tmp_path, sfm):
@@ -206,3 +211,20 @@ def test_profiled_faces_never_reach_validation(tmp_path, sfm):
     assert len(val.records) == 2 and all("source" not in r.extra for r in val.records)
     assert len(train.records) == 2 + 4  # two photos and the 2 x 2 views of those two only
     assert all(image_key(r) not in val_keys for r in train.records)
+
+
+def test_fill_texture_takes_the_mirror_texel_then_the_nearest():
+    from mmstn_runtime.learning.profile import fill_texture
+
+    rng = np.random.default_rng(1)
+    tex = rng.uniform(0, 1, (5, 6, 3))
+    known = np.zeros((5, 6), bool)
+    known[:, :2] = True  # the subject's right two columns seen; col 5 mirrors col 0, 4 mirrors 1
+    known[0, 0] = False  # its mirror (0, 5) is unknown too: the nearest seen texel fills both
+    out = fill_texture(tex, known, np.ones((5, 6), bool))
+    np.testing.assert_array_equal(out[known], tex[known])
+    np.testing.assert_array_equal(out[1:, 5], tex[1:, 0])
+    np.testing.assert_array_equal(out[:, 4], tex[:, 1])
+    # nearest seen texel, one step away (a tie: below or to the right)
+    assert any(np.array_equal(out[0, 0], tex[r, c]) for r, c in ((1, 0), (0, 1)))
+    np.testing.assert_array_equal(out[1:, 2], tex[1:, 1])  # the middle: nearest seen, not mirrored
