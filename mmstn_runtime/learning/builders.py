@@ -63,7 +63,8 @@ def make_datasets(cfg, data, val=None, n_params: int = 16):
     ``data`` may be a list of datasets (e.g. 300-W and its profiled faces, ``mmstn profile``):
     their records are joined (the first's photos first, so the split of the first is the one it
     has alone) and split together by photo; a face made from another (``extra["source"]``)
-    goes with its source photo, and only to training: validation keeps the real photos."""
+    goes with its source photo, and only to training: validation keeps the real photos.
+    ``data.real_repeat`` = k lists each real training face k times (a profiled face once)."""
     dc = cfg["data"]
     paths = [os.fspath(data)] if isinstance(data, (str, os.PathLike)) else [os.fspath(d) for d in data]
     if val is None and len(paths) == 1 and os.path.isdir(os.path.join(paths[0], "train")) \
@@ -76,6 +77,10 @@ def make_datasets(cfg, data, val=None, n_params: int = 16):
     else:  # by photo: faces of one photo stay on one side
         train_recs, val_recs = split_by_image(train_recs, dc["val_fraction"], cfg["run"]["seed"])
         val_recs = [r for r in val_recs if "source" not in r.extra]
+    # data.real_repeat: each real photo's face k times per epoch, a profiled face once (so
+    # that the few real faces are not drowned by their many profiled views)
+    train_recs = [r for r in train_recs
+                  for _ in range(1 if "source" in r.extra else dc["real_repeat"])]
     if not train_recs:
         raise DatasetError(f"{data}: no training images")
     kw = dict(size=dc["input_size"], crop=dc["crop"], margin=dc["margin"], n_params=n_params,

@@ -228,3 +228,26 @@ def test_fill_texture_takes_the_mirror_texel_then_the_nearest():
     # nearest seen texel, one step away (a tie: below or to the right)
     assert any(np.array_equal(out[0, 0], tex[r, c]) for r, c in ((1, 0), (0, 1)))
     np.testing.assert_array_equal(out[1:, 2], tex[1:, 1])  # the middle: nearest seen, not mirrored
+
+
+def test_real_repeat_lists_each_real_training_face_k_times(tmp_path, sfm):
+    """data.real_repeat: the real faces k times, the profiled views once; validation untouched;
+    the decoded photo is cached once per path (the k copies share it)."""
+    from mmstn_runtime.learning.builders import make_datasets
+    from mmstn_runtime.learning.config import merge_config
+
+    src = _ibug_folder(tmp_path, sfm, n=4)
+    _, recs = open_records(src)
+    write_profiles(sfm, recs, tmp_path / "lp", settings=ProfileSettings(views=2, render_size=GRID),
+                   progress=False)
+    cfg = merge_config({"model": {"path": "unused"}, "augment": {"enabled": True},
+                        "data": {"val_fraction": 0.5, "input_size": 32, "real_repeat": 3,
+                                 "cache": True}})
+    train, val = make_datasets(cfg, [str(src), str(tmp_path / "lp")])
+    real = [r for r in train.records if "source" not in r.extra]
+    assert len(val.records) == 2 and len(real) == 2 * 3  # 2 real photos x 3; val: once each
+    assert len(train.records) - len(real) == 4  # the 2 x 2 views, once
+    assert len({id(r) for r in real}) == 2
+    for i in range(len(train)):
+        train[i]
+    assert len(train._cache) == 2 + 4  # one decoded photo per path

@@ -216,13 +216,15 @@ class FaceDataset(Dataset):
     def _augmented(self, i: int) -> dict:
         rec = self.records[i]
         S = self.size
-        im = self._cache.get(i) if self._cache is not None else None
+        # the decoded photo, keyed by its path: faces of one photo (and a face listed several
+        # times, data.real_repeat) share it
+        im = self._cache.get(rec.path) if self._cache is not None else None
         if im is None:
             im = self._load(rec)
             if im is None:
                 return {"ok": False, "index": i, "path": rec.path}
             if self._cache is not None:
-                self._cache[i] = im
+                self._cache[rec.path] = im
         box = crop_box(rec, im.size, self.crop, self.margin)
         d = draw(self.augment, rng_from_torch())
         M = crop_similarity(box, S, d)
