@@ -20,6 +20,8 @@ UV     ?=
 BUILD  := build
 EMBEDDING := $(BUILD)/embedding-$(SOURCE).h5
 MODEL  := $(BUILD)/model.h5
+# The model of the shipped localiser (weights/mmstn-300w-sfm.pt): SFM, 10 identity + 6 expression.
+MODEL_300W := $(BUILD)/model-10-6.h5
 
 ASSET_CODE := $(wildcard mmstn_assets/*.py mmstn_assets/sources/*.py data_recipes/*.py data_recipes/*.toml)
 SOURCE_ARGS := --source $(SOURCE) $(if $(MESH),--mesh $(MESH)) $(if $(BASIS),--basis $(BASIS)) \
@@ -29,7 +31,7 @@ SOURCE_FILES := $(MESH) $(BASIS) $(BFM) $(EXP) $(filter-out paper,$(UV))
 FLATTEN_PARAMS := $(BUILD)/.flatten-$(SOURCE)-$(N_ID)-$(N_EXP)-$(notdir $(MESH))-$(notdir $(BASIS))-$(notdir $(BFM))-$(notdir $(EXP))-$(EXP_SCALE)-$(notdir $(UV))
 REMESH_PARAMS  := $(BUILD)/.remesh-$(SIZE)
 
-.PHONY: venv model model-300w model-aflw weights test demo bench lint clean
+.PHONY: venv model model-300w model-aflw weights wheel test demo bench lint clean
 
 venv: $(STAMP)
 
@@ -55,11 +57,10 @@ $(EMBEDDING): $(STAMP) $(ASSET_CODE) $(FLATTEN_PARAMS) $(SOURCE_FILES)
 $(MODEL): $(EMBEDDING) $(REMESH_PARAMS)
 	$(VENV)/bin/mmstn-assets remesh $(EMBEDDING) --size $(SIZE) -o $@
 
-model: $(MODEL)
+# also the model of the shipped localiser (below), so that `mmstn normalize` works right after
+model: $(MODEL) $(MODEL_300W)
 	$(VENV)/bin/mmstn-assets inspect $(MODEL)
 
-# The model of the shipped localiser (weights/mmstn-300w-sfm.pt): SFM, 10 identity + 6 expression.
-MODEL_300W := $(BUILD)/model-10-6.h5
 MIRROR ?= $(or $(MMSTN_DATA_MIRROR),../shared/data)
 model-300w: $(MODEL_300W)
 $(MODEL_300W): $(STAMP) $(ASSET_CODE)
@@ -77,6 +78,13 @@ $(MODEL_AFLW): $(STAMP) $(ASSET_CODE) $(BFM) $(EXP)
 weights: $(MODEL_300W)
 	$(VENV)/bin/mmstn train configs/300w.toml --data $(MIRROR)/300w/trainset --out runs/300w --overwrite
 	$(PY) -m mmstn_runtime.learning.shipped runs/300w/best.pt weights/mmstn-300w-sfm.pt
+
+# A wheel that carries the shipped localiser and its model as package data (their terms:
+# mmstn_runtime/resources/README.md), into dist/.
+RESOURCES := mmstn_runtime/resources
+wheel: $(MODEL_300W) $(STAMP)
+	cp weights/mmstn-300w-sfm.pt $(MODEL_300W) $(RESOURCES)/
+	$(PY) -m pip wheel -q --no-deps --no-build-isolation -w dist .
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -57,14 +57,14 @@ def bench_300w(detector, root, limit=None):
         t1 = time.perf_counter()
         boxes = detector.find_boxes(img)
         t2 = time.perf_counter()
-        points = [detector.landmarks(img, b) for b, _ in boxes]
+        points = [detector.landmarks(img, b) for b, *_ in boxes]
         t3 = time.perf_counter()
         t_dec.append(t1 - t0)
         t_det.append(t2 - t1)
         t_lm.append(t3 - t2)
         if not boxes:
             continue
-        ious = [box_iou(b, landmark_box(gt)) for b, _ in boxes]
+        ious = [box_iou(b, landmark_box(gt)) for b, *_ in boxes]
         k = int(np.argmax(ious))
         if ious[k] > 0.3:
             found += 1
@@ -150,7 +150,7 @@ def main():
     ap.add_argument("--limit", type=int, default=None, help="first N test images only")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    detector = FaceDetector()  # upsample 0, threshold -0.3
+    detector = FaceDetector()  # upsample 0, min score -0.3, CNN check
     bench_300w(detector, os.path.join(SHARED, "300w", "testset"), args.limit)
     print("Four photos (fit from detected landmarks):")
     bench_photos(detector, args.model, args.sheet)

@@ -3,6 +3,7 @@
 The public API, importable from the top level::
 
     from mmstn_runtime import GeometryImageModel, MorphableSTN, fit_landmarks, Localiser
+    from mmstn_runtime import normalize_photo, load_localiser    # one photo -> its faces
 
 Names are resolved lazily (PEP 562 module ``__getattr__``): ``import mmstn_runtime`` imports
 neither torch nor dlib; the first use of a name imports its module. ``FaceDetector`` needs the
@@ -27,6 +28,9 @@ _EXPORTS = {
     "FaceDetector": "mmstn_runtime.fitting.detect",
     "Face": "mmstn_runtime.fitting.detect",
     "Localiser": "mmstn_runtime.learning.localiser",
+    "normalize_photo": "mmstn_runtime.learning.one_photo",
+    "load_localiser": "mmstn_runtime.learning.one_photo",
+    "NormalisedFace": "mmstn_runtime.learning.one_photo",
     "read_pts": "mmstn_runtime.io",
     "write_pts": "mmstn_runtime.io",
     "read_image": "mmstn_runtime.io",

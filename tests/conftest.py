@@ -100,3 +100,26 @@ def build_sfm(path, n_identity: int = 5, n_expression: int = 5, size: int = 224)
 def sfm_build(tmp_path_factory):
     """(path, GeometryImage, PreparedModel) of the real SFM at 224×224, 5 + 5, built once."""
     return build_sfm(tmp_path_factory.mktemp("sfm") / "model.h5")
+
+
+@pytest.fixture(scope="session")
+def sfm_300w_model(tmp_path_factory):
+    """The model of the shipped localiser (`make model-300w`: SFM, 10 + 6, 224), built once."""
+    return build_sfm(tmp_path_factory.mktemp("m300w") / "model-10-6.h5", 10, 6)[0]
+
+
+@pytest.fixture(scope="session")
+def user_workdir(tmp_path_factory, sfm_build, sfm_300w_model):
+    """A folder laid out as a clone after `make model`: ``build/model.h5`` and
+    ``build/model-10-6.h5`` (links to models built here), and ``../shared/data`` (a link to the
+    shared data), so that the README's commands and examples run in it as written."""
+    import os
+
+    skip_without(FACES_DIR / "takeo.pts")
+    root = tmp_path_factory.mktemp("user")
+    work = root / "mmstn"
+    (work / "build").mkdir(parents=True)
+    os.symlink(sfm_build[0], work / "build" / "model.h5")
+    os.symlink(sfm_300w_model, work / "build" / "model-10-6.h5")
+    os.symlink(SHARED_DATA.parent, root / "shared")
+    return work

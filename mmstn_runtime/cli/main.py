@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from mmstn_runtime.atomic import atomic_path
+from mmstn_runtime.cli.detection import detection_options, detector_factory
 from mmstn_runtime.core.model import JAW_CONVENTIONS
 
 __all__ = ["main"]
@@ -34,17 +35,6 @@ def _load_model(path):
         return GeometryImageModel.from_file(path, dtype=torch.float64)
     except ModelFormatError as e:
         raise click.ClickException(str(e)) from None
-
-
-def _detector_factory(upsample=0, threshold=-0.3):
-    """A ``() -> FaceDetector`` that turns a missing extra into a one-line error."""
-    def make():
-        from mmstn_runtime.fitting.detect import DetectionUnavailable, FaceDetector
-        try:
-            return FaceDetector(upsample, threshold)
-        except DetectionUnavailable as e:
-            raise click.ClickException(str(e)) from None
-    return make
 
 
 @main.command("fit")
@@ -74,8 +64,9 @@ def _detector_factory(upsample=0, threshold=-0.3):
                    "dlib), 3d = fixed 3D points, hidden or not (AFLW2000-3D, 300W-LP).")
 @click.option("--strict", is_flag=True,
               help="Fail on a photo that is unreadable or has no face (default: skip and count).")
+@detection_options
 def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibility,
-            contour, jaw, always_detect, all_faces, strict):
+            contour, jaw, always_detect, all_faces, strict, min_score, verify, upsample):
     """Fit pose and shape to landmarks; write theta, errors, texture, mask and overlay.
 
     All faces are fitted as one batch. Per face STEM: STEM.json, STEM_texture.png,
@@ -103,7 +94,8 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
                                        landmark_set=landmark_set,
                                        detect="always" if always_detect or all_faces else "auto",
                                        all_faces=all_faces, strict=strict,
-                                       make_detector=_detector_factory(), progress=True)
+                                       make_detector=detector_factory(upsample, min_score, verify),
+                                       progress=True)
     except (ValueError, OSError) as e:
         raise click.ClickException(str(e).splitlines()[0]) from None
     for _, problem in problems:
@@ -180,12 +172,9 @@ def _check_inside(pts_path, points, available, image_hw) -> None:
                 metavar="IMAGES_OR_FOLDERS...")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Output folder (created): an iBUG folder of face crops + .pts, detections.json.")
-@click.option("--upsample", default=0, show_default=True,
-              help="Upsample the photo before detection (finds smaller faces, slower).")
-@click.option("--threshold", default=-0.3, show_default=True,
-              help="Detector score threshold (lower finds more faces, and more false ones).")
 @click.option("--strict", is_flag=True, help="Fail on a photo that is unreadable or has no face.")
-def detect_cmd(inputs, out_dir, upsample, threshold, strict):
+@detection_options
+def detect_cmd(inputs, out_dir, strict, min_score, verify, upsample):
     """Detect every face and its 68 iBUG landmarks (dlib; the optional extra mmstn[detect]).
 
     Per face k of photo STEM: STEM_k.png (the face cut as the 300-W crops are) and STEM_k.pts
@@ -204,7 +193,7 @@ def detect_cmd(inputs, out_dir, upsample, threshold, strict):
     paths = expand_inputs(inputs)
     if not paths:
         raise click.ClickException("no images found in " + ", ".join(inputs))
-    detector = _detector_factory(upsample, threshold)()
+    detector = detector_factory(upsample, min_score, verify)()
     try:
         doc = write_pseudo_labels(detector, paths, out_dir, strict=strict, progress=True)
     except ValueError as e:
@@ -224,25 +213,41 @@ def detect_cmd(inputs, out_dir, upsample, threshold, strict):
     click.echo(line)
 
 
+def face_size(landmarks) -> float:
+    """sqrt(w h) px of the box of a face's finite landmarks ``(L, 2)`` (the NME(box)
+    normaliser of AFLW2000-3D protocols; defined for any landmark set)."""
+    from mmstn_runtime.fitting.detect import landmark_box
+
+    b = landmark_box(landmarks)
+    return float(np.sqrt(max(b[2] - b[0], 1e-9) * max(b[3] - b[1], 1e-9)))
+
+
 def _summary(done, out_dir, problems) -> str:
-    """summary.csv (one row per face) and the summary line of ``mmstn fit``."""
+    """summary.csv (one row per face) and the summary line of ``mmstn fit``: the mean
+    landmark error in px and relative to the face's size (:func:`face_size` of the landmarks
+    fitted to)."""
     import csv
     import io as text_io
 
     buf = text_io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["stem", "image", "landmarks", "mean_error_px", "detector_score"])
+    w.writerow(["stem", "image", "landmarks", "mean_error_px", "nme_box", "detector_score",
+                "verify_score"])
+    nme = {id(f): e / face_size(f.landmarks) for f, e in done}
     for f, e in done:
-        w.writerow([f.stem, os.path.abspath(f.image), f.source, f"{e:.4f}",
-                    "" if f.score is None else f"{f.score:.4f}"])
+        w.writerow([f.stem, os.path.abspath(f.image), f.source, f"{e:.4f}", f"{nme[id(f)]:.5f}",
+                    "" if f.score is None else f"{f.score:.4f}",
+                    "" if f.verify_score is None else f"{f.verify_score:.4f}"])
     os.makedirs(out_dir, exist_ok=True)
     with atomic_path(os.path.join(out_dir, "summary.csv")) as temporary:
         temporary.write_text(buf.getvalue(), encoding="utf-8")
     errors = np.array([e for _, e in done])
-    worst = sorted(done, key=lambda d: -d[1])[:5]
+    rel = np.array([nme[id(f)] for f, _ in done])
+    worst = sorted(done, key=lambda d: -nme[id(d[0])])[:5]
     line = (f"fitted {len(done)} face(s) to {out_dir}: mean landmark error "
-            f"{errors.mean():.2f} px, median {np.median(errors):.2f} px; worst "
-            + ", ".join(f"{f.stem} {e:.2f}" for f, e in worst) + " px")
+            f"{errors.mean():.2f} px = {100 * rel.mean():.2f} % of the face size (sqrt(w h) of "
+            f"its landmarks' box), median {100 * np.median(rel):.2f} %; worst "
+            + ", ".join(f"{f.stem} {100 * nme[id(f)]:.2f} %" for f, _ in worst))
     if problems:
         line += f"; skipped {len(problems)} photo(s)"
     return line + " (summary.csv)"
@@ -304,7 +309,8 @@ def _write_fits(out_dir, faces, model_path, model, landmark_set, visibility, res
             "objective": float(result.cost[i]),
         }
         if face.source == "detected":
-            doc["detection"] = {"score": face.score, "box": [float(v) for v in face.box],
+            doc["detection"] = {"score": face.score, "verify_score": face.verify_score,
+                                "box": [float(v) for v in face.box],
                                 "points": face.landmarks.tolist()}
         with atomic_path(os.path.join(out_dir, f"{stem}.json")) as temporary:
             temporary.write_text(json.dumps(doc, indent=2, allow_nan=False), encoding="utf-8")

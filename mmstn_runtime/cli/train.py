@@ -17,6 +17,7 @@ import click
 import numpy as np
 
 from mmstn_runtime.atomic import write_text
+from mmstn_runtime.cli.detection import detection_options, detector_factory
 from mmstn_runtime.core.model import JAW_CONVENTIONS
 
 __all__ = ["register", "cli", "COMMANDS"]
@@ -45,19 +46,27 @@ def _resolve_checkpoint(checkpoint):
     found = default_weights()
     if found is None:
         raise click.UsageError(f"no --checkpoint given and no shipped localiser at {DEFAULT_WEIGHTS}")
-    click.echo(f"using the shipped localiser {os.path.relpath(found)} (trained on 300-W: research "
-               f"use only, weights/README.md)", err=True)
+    shown = os.path.relpath(found)
+    shown = found if shown.startswith("..") else shown
+    terms = os.path.join(os.path.dirname(found), "README.md")
+    click.echo(f"using the shipped localiser {shown} (trained on 300-W: research use only, "
+               f"{terms})", err=True)
     return found
 
 
-def _load_checkpoint(checkpoint, model_path, jaw=None):
+def _load_checkpoint(checkpoint, model_path, jaw=None, device="cpu"):
     import pickle
 
+    import torch
+
     checkpoint = _resolve_checkpoint(checkpoint)
+    if device == "cuda" and not torch.cuda.is_available():
+        raise click.ClickException("--device cuda: no CUDA device is available (torch "
+                                   f"{torch.__version__})")
     from mmstn_runtime.core.model import ModelFormatError
     from mmstn_runtime.learning.checkpoint import CheckpointError, load_for_inference
     try:
-        return load_for_inference(checkpoint, model_path, jaw=jaw)
+        return load_for_inference(checkpoint, model_path, device=device, jaw=jaw)
     except (ModelFormatError, CheckpointError) as e:
         raise _fail(e) from None
     except (ValueError, OSError, KeyError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
@@ -100,6 +109,14 @@ jaw_option = click.option(
          "3D points, hidden or not (AFLW2000-3D, 300W-LP). Default: the config's model.jaw (contour).")
 threads_option = click.option("--threads", default=0, show_default=True, type=click.IntRange(min=0),
                               help="torch CPU threads (0 = torch's default).")
+device_option = click.option("--device", default="cpu", show_default=True,
+                             type=click.Choice(["cpu", "cuda"]),
+                             help="Where the localiser and the STN run.")
+batch_option = click.option("--batch-size", default=16, show_default=True, type=click.IntRange(min=1),
+                            help="Faces per localiser batch.")
+margin_option = click.option("--margin", default=None, type=float,
+                             help="Crop side / extent of the face's landmarks (default: the "
+                                  "localiser's training config, data.margin).")
 
 
 @click.command("synth")
@@ -228,15 +245,16 @@ def train_cmd(config, data, val, out_dir, max_steps, resume, overwrite, strict, 
               type=click.Choice(["auto", "ibug", "aflw", "unlabelled", "synthetic"]))
 @click.option("--crop", default=None, type=click.Choice(["auto", "rect", "landmarks", "none"]),
               help="Face crop (default: the training config's).")
-@click.option("--margin", default=None, type=float, help="Crop side / face extent.")
-@click.option("--batch-size", default=16, show_default=True, type=click.IntRange(min=1))
+@margin_option
+@batch_option
 @click.option("--label", default=None, help="Name of the curve in ced.png (default: DATASET).")
 @jaw_option
 @model_option
 @threads_option
+@device_option
 @_one_line_os_errors
 def eval_cmd(checkpoint, predictions, dataset, out_dir, kind, crop, margin, batch_size, label,
-             jaw, model_path, threads):
+             jaw, model_path, threads, device):
     """Landmark error (mean, median, per landmark), NME and a CED curve of a checkpoint, or of
     a folder of predictions (--predictions).
 
@@ -277,7 +295,7 @@ def eval_cmd(checkpoint, predictions, dataset, out_dir, kind, crop, margin, batc
         click.echo(f"wrote {out_dir}/metrics.json, per_landmark.csv, ced.png")
         return
     _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, label,
-                     model_path, threads, jaw)
+                     model_path, threads, jaw, device)
 
 
 def _yaw_figures(dataset, stems, scores, out_dir, label):
@@ -309,7 +327,7 @@ def _echo_rows(rows):
 
 
 def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, label,
-                     model_path, threads, jaw=None):
+                     model_path, threads, jaw=None, device="cpu"):
     import functools
 
     from torch.utils.data import DataLoader
@@ -321,7 +339,7 @@ def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_siz
     from mmstn_runtime.learning.predictions import write_predictions
 
     _threads(threads)
-    stn, localiser, cfg = _load_checkpoint(checkpoint, model_path, jaw)
+    stn, localiser, cfg = _load_checkpoint(checkpoint, model_path, jaw, device)
     try:
         kind, recs = open_records(dataset, kind, None, cfg["model"]["landmark_set"], jaw=stn.jaw)
     except DatasetError as e:
@@ -393,17 +411,6 @@ def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_siz
     click.echo(f"wrote {out_dir}/{written}")
 
 
-def _detector_or_fail():
-    """A ``() -> FaceDetector`` whose missing extra becomes a one-line error."""
-    def make():
-        from mmstn_runtime.fitting.detect import DetectionUnavailable, FaceDetector
-        try:
-            return FaceDetector()
-        except DetectionUnavailable as e:
-            raise click.ClickException(str(e)) from None
-    return make
-
-
 crop_option = click.option(
     "--crop", default="auto", show_default=True, type=click.Choice(["auto", "detect", "landmarks", "none"]),
     help="auto: from STEM.pts beside the photo when present, else every detected face (the "
@@ -413,16 +420,21 @@ crop_option = click.option(
 @click.command("normalize")
 @checkpoint_option
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True))
-@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))
-@click.option("--batch-size", default=16, show_default=True, type=click.IntRange(min=1))
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Output folder (created): per face STEM_k_texture.png, _mask.png, .json; "
+                   "contact_sheet.png.")
+@batch_option
 @crop_option
-@click.option("--margin", default=None, type=float, help="Crop side / landmark extent.")
+@margin_option
 @click.option("--strict", is_flag=True, help="Fail on a photo that is unreadable or has no face.")
+@detection_options
 @jaw_option
 @model_option
 @threads_option
+@device_option
 @_one_line_os_errors
-def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, strict, jaw, model_path, threads):
+def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, strict, min_score, verify,
+                  upsample, jaw, model_path, threads, device):
     """Pose-normalised textures of photos: per face STEM_texture.png, STEM_mask.png,
     STEM.json (theta, landmarks) and a contact_sheet.png. Detected faces are STEM_0,
     STEM_1, ... (largest first), cropped from their 68 points as the localiser was trained.
@@ -435,13 +447,14 @@ def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, strict,
     from mmstn_runtime.learning.normalize import collect_images, normalize_photos
 
     _threads(threads)
-    stn, localiser, cfg = _load_checkpoint(checkpoint, model_path, jaw)
+    stn, localiser, cfg = _load_checkpoint(checkpoint, model_path, jaw, device)
     paths = collect_images(inputs)
     if not paths:
         raise click.ClickException("no images found in " + ", ".join(inputs))
     try:
         res, problems = normalize_photos(stn, localiser, cfg, paths, out_dir, batch_size, crop,
-                                         margin, strict, detector=_detector_or_fail(), progress=True)
+                                         margin, strict, progress=True,
+                                         detector=detector_factory(upsample, min_score, verify))
     except ValueError as e:
         raise _fail(e) from None
     for _, problem in problems:
@@ -454,44 +467,54 @@ def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, strict,
 @click.command("average")
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True))
 @click.option("--checkpoint", default=None, type=click.Path(exists=True, dir_okay=False),
-              help="Normalise INPUTS (photos) first; without it INPUTS are `mmstn normalize` "
-                   "output folders.")
+              help="The localiser that normalises photos among INPUTS (default: the shipped "
+                   "one, trained on 300-W).")
 @click.option("--out", "out_path", required=True, type=click.Path(dir_okay=False),
               help="Average texture PNG (a STEM_coverage.png is written beside it).")
-@click.option("--batch-size", default=16, show_default=True, type=click.IntRange(min=1))
+@batch_option
 @crop_option
+@detection_options
 @model_option
 @threads_option
+@device_option
 @_one_line_os_errors
-def average_cmd(inputs, checkpoint, out_path, batch_size, crop, model_path, threads):
+def average_cmd(inputs, checkpoint, out_path, batch_size, crop, min_score, verify, upsample,
+                model_path, threads, device):
     """Mask-weighted mean of the normalised textures of many photos of one person
-    (the paper's Figure 4).
+    (the paper's Figure 4). INPUTS are `mmstn normalize` output folders (their
+    STEM_texture.png and STEM_mask.png) or photos and folders of photos, normalised here.
 
-    Example: mmstn average --checkpoint runs/synthetic/checkpoint.pt person/ --out mean.png
+    Example: mmstn average person/ --out mean.png
     """
     from mmstn_runtime.io import save_image
     from mmstn_runtime.learning.normalize import average_textures, collect_images, normalize_images, read_normalized
 
     _threads(threads)
-    if checkpoint is not None:
-        stn, localiser, cfg = _load_checkpoint(checkpoint, model_path)
-        paths = collect_images(inputs)
-        try:
-            res = normalize_images(stn, localiser, cfg, paths, None, batch_size, crop,
-                                   detector=_detector_or_fail())
-        except ValueError as e:
-            raise _fail(e) from None
-        textures, masks = [r["texture"] for r in res], [r["mask"] for r in res]
-    else:
-        textures, masks = [], []
-        for d in inputs:
-            if not os.path.isdir(d):
-                raise click.ClickException(f"{d}: not a folder (give --checkpoint to average photos)")
-            t, m = read_normalized(d)
+    loaded = _load_checkpoint(checkpoint, model_path, None, device) if checkpoint else None
+    textures, masks, photos = [], [], []
+    for d in inputs:
+        t, m = read_normalized(d) if os.path.isdir(d) else ([], [])
+        if t:  # a normalize output folder
             textures += t
             masks += m
+        else:
+            photos.append(d)
+    paths = collect_images(photos)
+    if photos and not paths:
+        raise click.ClickException(f"{', '.join(photos)}: no photos and no `mmstn normalize` "
+                                   f"textures (STEM_texture.png) to average")
+    if paths:
+        stn, localiser, cfg = loaded or _load_checkpoint(checkpoint, model_path, None, device)
+        try:
+            res = normalize_images(stn, localiser, cfg, paths, None, batch_size, crop,
+                                   detector=detector_factory(upsample, min_score, verify))
+        except ValueError as e:
+            raise _fail(e) from None
+        textures += [r["texture"] for r in res]
+        masks += [r["mask"] for r in res]
     if not textures:
-        raise click.ClickException("no textures to average")
+        raise click.ClickException(f"no face found in the {len(paths)} photo(s) of "
+                                   f"{', '.join(photos)}: nothing to average")
     try:
         mean, coverage = average_textures(textures, masks)
     except ValueError as e:

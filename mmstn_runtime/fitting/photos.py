@@ -34,6 +34,7 @@ class PhotoFace:
     source: str
     score: Optional[float] = None
     box: Optional[np.ndarray] = None
+    verify_score: Optional[float] = None  # the CNN check's confidence (fitting.detect.Face)
 
 
 def expand_inputs(inputs: Sequence[str]) -> List[str]:
@@ -130,5 +131,5 @@ def gather_faces(images: Sequence[str], landmark_files: Sequence[str] = (), *,
         chosen = found if all_faces else found[:1]
         for k, f in enumerate(chosen):
             faces.append(PhotoFace(path, f"{stem}_{k}" if all_faces else stem, f.landmarks,
-                                   "detected", f.score, f.box))
+                                   "detected", f.score, f.box, f.verify_score))
     return faces, problems

@@ -52,7 +52,8 @@ def write_pseudo_labels(detector, paths: Sequence[str], out_dir, strict: bool = 
     os.makedirs(out_dir, exist_ok=True)
     stems = unique_stems([os.path.splitext(os.path.basename(p))[0] for p in paths])
     doc = {"detector": {"name": "dlib frontal_face_detector + shape_predictor_68_face_landmarks",
-                        "upsample": detector.upsample, "threshold": detector.threshold,
+                        "upsample": detector.upsample, "min_score": detector.min_score,
+                        "verify": detector.verify,
                         "coordinates": "photo pixels, 0-based, upright (EXIF applied), full resolution"},
            "images": [], "no_face": [], "unreadable": []}
     it = list(zip(paths, stems))
@@ -80,7 +81,7 @@ def write_pseudo_labels(detector, paths: Sequence[str], out_dir, strict: bool = 
             save_pil(decoded.image.crop(box), os.path.join(out_dir, f"{name}.png"))
             write_pts(os.path.join(out_dir, f"{name}.pts"), f.landmarks - np.array(box[:2]))
             full = f.scaled(decoded.scale)
-            entry["faces"].append({"name": name, "score": f.score,
+            entry["faces"].append({"name": name, "score": f.score, "verify_score": f.verify_score,
                                    "box": [float(v) for v in full.box],
                                    "landmarks": full.landmarks.tolist(),
                                    "crop": {"left": box[0], "top": box[1], "right": box[2],

@@ -170,12 +170,10 @@ def load_for_inference(checkpoint, model_path=None, device=None, jaw=None):
     cfg = copy.deepcopy(ck["config"])
     if model_path is not None:
         cfg["model"]["path"] = os.fspath(model_path)
-    elif ck.get("format") == "mmstn-localiser-1":  # a shipped file: its model path is the repo's
-        from mmstn_runtime.learning.shipped import REPO_ROOT
+    elif ck.get("format") == "mmstn-localiser-1":  # a shipped file: the repo's, or the package's
+        from mmstn_runtime.learning.shipped import shipped_model_path
 
-        p = cfg["model"]["path"]
-        if not os.path.isabs(p) and not os.path.exists(p):
-            cfg["model"]["path"] = os.path.join(REPO_ROOT, p)
+        cfg["model"]["path"] = shipped_model_path(cfg["model"]["path"])
     device = torch.device(device) if device is not None else torch.device("cpu")
     if not os.path.isfile(cfg["model"]["path"]):
         hint = ck.get("model_build", "")

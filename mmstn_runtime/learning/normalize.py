@@ -25,7 +25,7 @@ from mmstn_runtime.learning.data import Record, crop_box, crop_image, list_image
 from mmstn_runtime.learning.data.readers import IMAGE_EXTENSIONS
 from mmstn_runtime.io import read_pts
 
-__all__ = ["collect_images", "normalize_images", "normalize_photos", "NORMALIZE_CROPS", "average_textures", "contact_sheet",
+__all__ = ["InMemoryPhoto", "collect_images", "normalize_images", "normalize_photos", "NORMALIZE_CROPS", "average_textures", "contact_sheet",
            "theta_to_image", "tensor_to_pil"]
 
 
@@ -70,14 +70,43 @@ def tensor_to_pil(x: torch.Tensor) -> Image.Image:
 NORMALIZE_CROPS = ("auto", "detect", "landmarks", "none")
 
 
+class InMemoryPhoto:
+    """A photo already in memory, for :func:`normalize_photos` in place of a path.
+
+    Args:
+        image: a PIL image, or an 8-bit ``(H, W, 3)`` / ``(H, W)`` array (RGB / grey), upright.
+        name: what results call it (``path``, ``stem``).
+        landmarks: ``(L, 2)`` 0-based photo pixels to crop from (as a ``STEM.pts`` beside a
+            file would); None = detect.
+    """
+
+    def __init__(self, image, name: str = "photo", landmarks=None):
+        from mmstn_runtime.io import DecodedImage
+
+        if not isinstance(image, Image.Image):
+            a = np.asarray(image)
+            if a.dtype != np.uint8 or a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] != 3):
+                raise ValueError(f"{name}: an image array must be 8-bit (H, W, 3) or (H, W), got "
+                                 f"{a.dtype} {a.shape}")
+            image = Image.fromarray(np.ascontiguousarray(a))
+        image = image.convert("RGB")
+        self.name = name
+        self.decoded = DecodedImage(image, 1, image.size)
+        self.landmarks = None if landmarks is None else np.asarray(landmarks, np.float64)
+
+
 def _faces_of(path, decoded, crop, L, scheme, get_detector):
     """``[(suffix, landmarks (L, 2) px of the decoded image or None, detection or None)]``."""
     k = decoded.scale
     if crop in ("auto", "landmarks"):
-        p = _pts_beside(path, L)
+        p = path.landmarks if isinstance(path, InMemoryPhoto) else _pts_beside(path, L)
+        if p is not None and p.shape != (L, 2):
+            raise ValueError(f"{path.name}: landmarks must be ({L}, 2), got {p.shape}")
         if p is not None:
             return [("", (p + 0.5) / k - 0.5, None)]
         if crop == "landmarks":
+            if isinstance(path, InMemoryPhoto):
+                raise ValueError(f"{path.name}: crop 'landmarks' needs its landmarks")
             raise ValueError(f"{path}: crop 'landmarks' needs {os.path.splitext(path)[0]}.pts "
                              f"with {L} points")
     if crop == "none":
@@ -85,7 +114,8 @@ def _faces_of(path, decoded, crop, L, scheme, get_detector):
     if scheme != "ibug68":
         raise ValueError(f"{path}: detection gives iBUG-68 points; this localiser uses {scheme}")
     faces = get_detector().detect(np.asarray(decoded.image))
-    return [(f"_{i}", f.landmarks, {"score": f.score, "box": ((f.box + 0.5) * k - 0.5).tolist(),
+    return [(f"_{i}", f.landmarks, {"score": f.score, "verify_score": f.verify_score,
+                                    "box": ((f.box + 0.5) * k - 0.5).tolist(),
                                     "points": ((f.landmarks + 0.5) * k - 0.5).tolist()})
             for i, f in enumerate(faces)]
 
@@ -109,7 +139,8 @@ def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
     photo. A face is cropped as the localiser was trained: the landmarks' box x ``margin``
     (default: the checkpoint's ``data.margin``), resized to ``data.input_size``. Photos are
     decoded through :func:`mmstn_runtime.io.read_image` (upright; over ``WORK_PIXELS`` reduced,
-    theta and landmarks are returned in full-resolution pixels).
+    theta and landmarks are returned in full-resolution pixels). An :class:`InMemoryPhoto` may
+    stand in for a path.
 
     Args:
         detector: a :class:`~mmstn_runtime.fitting.detect.FaceDetector` or a ``() -> detector``
@@ -149,13 +180,13 @@ def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
     if out_dir is not None:
         os.makedirs(out_dir, exist_ok=True)
     results, problems, pending, stems = [], [], [], {}
-    held = {}  # path -> its decoded photo, for the pending faces (each photo decoded once)
+    held = {}  # input position -> its decoded photo, for the pending faces (each photo decoded once)
     photo_cache = {}
 
-    def photo(path):
-        if photo_cache.get("path") != path:
-            d = held[path]
-            photo_cache.update(path=path, tensor=image_to_tensor(d.image).to(device, dtype), scale=d.scale)
+    def photo(key):
+        if photo_cache.get("key") != key:
+            d = held[key]
+            photo_cache.update(key=key, tensor=image_to_tensor(d.image).to(device, dtype), scale=d.scale)
         return photo_cache["tensor"], photo_cache["scale"]
 
     def flush():
@@ -163,7 +194,7 @@ def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
             return
         theta_crop = localiser(torch.stack([f["image"] for f in pending]).to(device))
         for b, f in enumerate(pending):
-            img, k = photo(f["path"])
+            img, k = photo(f["key"])
             th = theta_to_image(theta_crop[b:b + 1].double(), f["box"], S)  # decoded pixels
             out = stn(img, th.to(dtype))
             full = th.clone()  # decoded (reduced by k) -> full-resolution pixels
@@ -189,9 +220,10 @@ def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
     if progress:
         from tqdm import tqdm
         it = tqdm(paths, desc="normalize", unit="image", disable=None)
-    for path in it:
+    for n_item, item in enumerate(it):
+        path = item.name if isinstance(item, InMemoryPhoto) else item
         try:
-            decoded = read_image(path, "RGB", WORK_PIXELS)
+            decoded = item.decoded if isinstance(item, InMemoryPhoto) else read_image(path, "RGB", WORK_PIXELS)
         except ImageReadError as e:
             if strict:
                 raise
@@ -204,7 +236,7 @@ def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
                 raise ValueError(text)
             problems.append((path, text))
             continue
-        faces = _faces_of(path, decoded, crop, L, stn.landmark_set, get_detector)
+        faces = _faces_of(item, decoded, crop, L, stn.landmark_set, get_detector)
         if not faces:
             if strict:
                 raise ValueError(f"{path}: no face found")
@@ -225,8 +257,8 @@ def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
                 box = crop_box(rec, decoded.image.size, "landmarks", margin)
             pix = np.asarray(crop_image(decoded.image, box, S), dtype=np.uint8)
             image = torch.from_numpy(np.ascontiguousarray(pix.transpose(2, 0, 1))).float() / 255.0
-            held[path] = decoded
-            pending.append({"path": path, "stem": base + suffix, "image": image, "box": box,
+            held[n_item] = decoded  # by position: two in-memory photos may share a name
+            pending.append({"key": n_item, "path": path, "stem": base + suffix, "image": image, "box": box,
                             "detection": detection})
             # a full batch, or photos held up to HELD_PIXELS (as 8-bit RGB: 3 bytes a pixel)
             if len(pending) >= batch_size or sum(d.image.size[0] * d.image.size[1]

@@ -7,6 +7,10 @@ expected, relative to the repository), ``n_params``, ``input_size``, ``model_fin
 (sha256 of the model file's mean and basis, so a different model file is refused) and ``trained_on``
 (a line on the training data and its terms), ``model_build`` (the command that builds the model
 file). It loads with ``torch.load(weights_only=True)``.
+
+Where they are found: in a source tree, ``weights/`` and the model under ``build/`` (``make
+model``); in an installed wheel, the package data ``mmstn_runtime/resources/`` (``make wheel``
+puts both there), found by :mod:`importlib.resources`, whatever the working directory.
 """
 from __future__ import annotations
 
@@ -17,17 +21,44 @@ from typing import Optional
 import numpy as np
 import torch
 
-__all__ = ["REPO_ROOT", "DEFAULT_WEIGHTS", "default_weights", "model_fingerprint", "export_weights"]
+__all__ = ["REPO_ROOT", "DEFAULT_WEIGHTS", "WEIGHTS_NAME", "default_weights", "packaged_file",
+           "shipped_model_path", "model_fingerprint", "export_weights"]
 
 #: the repository (or source tree) this package sits in
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+WEIGHTS_NAME = "mmstn-300w-sfm.pt"
 #: the localiser trained on 300-W by ``make weights`` (research use only: see weights/README.md)
-DEFAULT_WEIGHTS = os.path.join(REPO_ROOT, "weights", "mmstn-300w-sfm.pt")
+DEFAULT_WEIGHTS = os.path.join(REPO_ROOT, "weights", WEIGHTS_NAME)
+
+
+def packaged_file(name: str) -> Optional[str]:
+    """``mmstn_runtime/resources/NAME`` of the installed package (a wheel's package data), or
+    None where the package has no such file."""
+    from importlib.resources import files
+
+    p = files("mmstn_runtime").joinpath("resources", name)
+    return os.fspath(p) if p.is_file() else None
 
 
 def default_weights() -> Optional[str]:
-    """The shipped localiser's path, or None where it is absent (an installed wheel)."""
-    return DEFAULT_WEIGHTS if os.path.isfile(DEFAULT_WEIGHTS) else None
+    """The shipped localiser's path: ``weights/`` of the source tree, else the installed
+    package's copy, else None."""
+    if os.path.isfile(DEFAULT_WEIGHTS):
+        return DEFAULT_WEIGHTS
+    return packaged_file(WEIGHTS_NAME)
+
+
+def shipped_model_path(path: str) -> str:
+    """Where the model file of a shipped localiser is (its config's ``model.path``, relative to
+    the repository): ``path`` itself when it exists, else under this source tree, else the
+    installed package's copy of its file name; where none exists, the source-tree path (for
+    the error that names it)."""
+    if os.path.isabs(path) or os.path.exists(path):
+        return path
+    in_tree = os.path.join(REPO_ROOT, path)
+    if os.path.exists(in_tree):
+        return in_tree
+    return packaged_file(os.path.basename(path)) or in_tree
 
 
 def model_fingerprint(path) -> str:

@@ -172,3 +172,33 @@ def test_fit_without_the_extra_is_a_one_line_error(model_path, tmp_path, monkeyp
     assert not (tmp_path / "o").exists()
 
 
+
+
+@needs_faces
+def test_the_cnn_check_drops_the_car_seat_and_keeps_both_faces(detector):
+    """breakingbad.jpg: HOG at -0.3 finds the two faces (scores -0.15 and +0.40) and a car seat
+    (-0.19, between them: no score threshold separates it); the default CNN check rejects the
+    seat only (bench/bench_detect_scores.py: it keeps 553 of 554 300-W test faces)."""
+    from mmstn_runtime.fitting.detect import VERIFY_BELOW, FaceDetector, box_iou
+
+    faces = detector.detect_file(FACES / "breakingbad.jpg")
+    unchecked = FaceDetector(verify=False).detect_file(FACES / "breakingbad.jpg")
+    assert len(unchecked) == 3 and len(faces) == 2
+    seat = [u for u in unchecked if max(box_iou(u.box, f.box) for f in faces) < 0.5]
+    assert len(seat) == 1 and -0.3 <= seat[0].score <= max(f.score for f in faces)
+    assert min(f.score for f in faces) < seat[0].score + 0.1  # not separable by score
+    face, iou = _matching_face(faces, _manual("breakingbad.jpg"))
+    assert iou > 0.3
+    for f in faces:  # checked ones carry the CNN's confidence
+        assert (f.verify_score is not None) == (f.score < VERIFY_BELOW)
+
+
+@needs_faces
+def test_min_score_is_the_hog_threshold(detector):
+    from mmstn_runtime.fitting.detect import FaceDetector
+
+    strict = FaceDetector(min_score=0.2, verify=False).detect_file(FACES / "breakingbad.jpg")
+    assert [round(f.score, 3) for f in strict] == [round(f.score, 3) for f in
+                                                   detector.detect_file(FACES / "breakingbad.jpg")
+                                                   if f.score >= 0.2]
+    assert len(strict) == 1 and strict[0].score >= 0.2

@@ -9,7 +9,7 @@ from click.testing import CliRunner
 
 from mmstn_runtime.cli.main import main as mmstn
 from mmstn_runtime.learning.shipped import DEFAULT_WEIGHTS
-from tests.conftest import SHARED_DATA, build_sfm
+from tests.conftest import SHARED_DATA
 
 TEST = SHARED_DATA / "300w" / "testset" / "helen"
 pytestmark = [pytest.mark.skipif(not os.path.isfile(DEFAULT_WEIGHTS), reason="no shipped weights"),
@@ -18,9 +18,9 @@ pytestmark = [pytest.mark.skipif(not os.path.isfile(DEFAULT_WEIGHTS), reason="no
 
 
 @pytest.fixture(scope="module")
-def model_300w(tmp_path_factory):
+def model_300w(sfm_300w_model):
     """The model of the shipped localiser (`make model-300w`), built here."""
-    return build_sfm(tmp_path_factory.mktemp("m300w") / "model-10-6.h5", 10, 6)[0]
+    return sfm_300w_model
 
 
 def test_eval_without_checkpoint_uses_the_shipped_localiser(tmp_path, model_300w):
