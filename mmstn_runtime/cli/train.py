@@ -189,9 +189,13 @@ def synth_cmd(model_path, n, out_dir, seed, size, vis_size, render_size, max_yaw
                    "curves and TensorBoard log).")
 @click.option("--strict", is_flag=True, help="Fail on an unreadable image instead of skipping it.")
 @click.option("--progress/--no-progress", default=None, help="tqdm progress bar (default: config).")
+@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
+              help="Override one config value (repeatable), checked like the file: "
+                   "--set optim.lr=1e-3 --set run.max_minutes=3.")
 @jaw_option
 @_one_line_os_errors
-def train_cmd(config, data, val, out_dir, max_steps, resume, overwrite, strict, progress, jaw):
+def train_cmd(config, data, val, out_dir, max_steps, resume, overwrite, strict, progress,
+              overrides, jaw):
     """Train the localiser with the paper's losses (landmark, prior, Siamese, symmetry).
 
     Runs on one process, or on N with torchrun (gloo on CPU, NCCL on GPU):
@@ -200,6 +204,9 @@ def train_cmd(config, data, val, out_dir, max_steps, resume, overwrite, strict, 
     A run folder that already holds files is refused unless --resume or --overwrite is given.
 
     Example: mmstn train configs/synthetic.toml --data data/synth --out runs/synthetic
+
+    Example: mmstn train configs/quick.toml --data ../shared/data/300w/trainset --out runs/quick
+    --set run.max_minutes=2
     """
     from mmstn_runtime.learning.data.readers import DatasetError
     from mmstn_runtime.core.model import ModelFormatError
@@ -209,7 +216,7 @@ def train_cmd(config, data, val, out_dir, max_steps, resume, overwrite, strict, 
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        cfg = load_config(config)
+        cfg = load_config(config, overrides)
         if strict:
             cfg["data"]["strict"] = True
         if jaw is not None:
@@ -223,8 +230,12 @@ def train_cmd(config, data, val, out_dir, max_steps, resume, overwrite, strict, 
         raise _fail(e) from None
     if result["rank"] == 0:
         v = result["val"]
-        figs = ", ".join(f"{k} {v[k]:.4g}" for k in ("landmark_px", "nme", "yaw_deg") if k in v)
+        figs = ", ".join(f"{k} {v[k]:.4g}" for k in ("landmark_px", "yaw_deg") if k in v)
+        if "nme" in v:
+            figs += f"{', ' if figs else ''}NME {100 * v['nme']:.2f} %"
         click.echo(f"trained to step {result['step']} in {result['wall_s']:.0f} s"
+                   + (f" (stopped by run.max_minutes = {cfg['run']['max_minutes']:g} before "
+                      f"step {result['max_steps']})" if result.get("stopped_by_budget") else "")
                    + (f"; validation: {figs}" if figs else "")
                    + (f"; skipped {result['skipped']} unreadable image(s)" if result["skipped"] else ""))
 

@@ -14,7 +14,7 @@ from mmstn_runtime.core.losses import NORMALISATIONS
 from mmstn_runtime.core.model import JAW_CONVENTIONS
 from mmstn_runtime.learning.localiser import BACKBONES, CHANNEL_ORDERS, COMPACT_POOLS, INPUT_RANGES
 
-__all__ = ["ConfigError", "DEFAULT_CONFIG", "merge_config", "load_config"]
+__all__ = ["ConfigError", "DEFAULT_CONFIG", "merge_config", "load_config", "parse_override"]
 
 #: every key a config may set, with its default (the paper's recipe where it has one)
 DEFAULT_CONFIG: Dict[str, dict] = {
@@ -142,8 +142,33 @@ def _check_range(section: str, key: str, value, source: str) -> None:
         raise ConfigError(f"{source}: {name} must be < 1, got {value!r}")
 
 
-def load_config(path) -> dict:
-    """Read a TOML config and merge it with :data:`DEFAULT_CONFIG` (see :func:`merge_config`).
+def parse_override(text: str) -> tuple:
+    """``"section.key=value"`` (``mmstn train --set``) -> ``(section, key, value)``; the value
+    is read as a TOML value (``3e-3``, ``true``, ``"a"``, ``[1, 2]``), else taken as a bare
+    string (``build/model.h5``). Checked like the config file (:func:`merge_config`).
+
+    Raises:
+        ConfigError: not ``section.key=value``, an unknown key, or a wrong type or range.
+    """
+    try:
+        import tomllib
+    except ImportError:  # Python < 3.11
+        import tomli as tomllib
+    name, sep, raw = text.partition("=")
+    section, dot, key = name.strip().partition(".")
+    if not sep or not dot or not section or not key:
+        raise ConfigError(f"--set {text}: expected section.key=value (e.g. optim.lr=1e-3)")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    merge_config({section: {key: value}}, f"--set {text}")  # the same checks, named by --set
+    return section, key, value
+
+
+def load_config(path, overrides=()) -> dict:
+    """Read a TOML config and merge it with :data:`DEFAULT_CONFIG` (see :func:`merge_config`),
+    then ``overrides`` (``"section.key=value"``, :func:`parse_override`) over the file's values.
     Relative paths in it (``model.path``, ``localiser.weights``) are tried from the current
     folder, then from the config's folder."""
     try:
@@ -158,6 +183,9 @@ def load_config(path) -> dict:
         raise ConfigError(f"{path}: cannot read ({e.strerror})") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML ({e})") from None
+    for text in overrides:
+        section, key, value = parse_override(text)
+        user.setdefault(section, {})[key] = value
     cfg = merge_config(user, path)
     base = os.path.dirname(os.path.abspath(path))
     for section, key in (("model", "path"), ("localiser", "weights")):

@@ -81,7 +81,9 @@ def write_report(run_dir, extra_dirs: Iterable = (), title: Optional[str] = None
     if os.path.isfile(metrics_csv):
         last = _last_validation(metrics_csv)
         if last:
-            rows = [(k, float(v)) for k, v in last.items() if v not in ("", None)]
+            # one unit: NME (a fraction in metrics.csv) in %, like the curves
+            rows = [(f"{k} (%)", 100 * float(v)) if "nme" in k else (k, float(v))
+                    for k, v in last.items() if v not in ("", None)]
             parts.append("<h2>Last validation</h2>" + _table(rows))
     for folder in folders:
         for name in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:

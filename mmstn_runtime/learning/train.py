@@ -36,7 +36,7 @@ from mmstn_runtime.learning.distributed import (all_reduce, dist_info, init_proc
 from mmstn_runtime.learning.objective import balance_warning, step_losses
 from mmstn_runtime.atomic import write_text
 from mmstn_runtime.learning.report import write_report
-from mmstn_runtime.learning.run_log import append_metrics, truncate_metrics, write_curves
+from mmstn_runtime.learning.run_log import append_metrics, truncate_metrics, write_curves, write_texture_sheet
 from mmstn_runtime.core.stn import MorphableSTN
 
 __all__ = ["main", "train_one_epoch"]
@@ -51,7 +51,6 @@ def train_one_epoch(stn, localiser, optimizer, scheduler, loader, cfg, state, ho
     localiser.train()
     world = state["world"]
     clip = cfg["optim"]["grad_clip"]
-    delay = float(os.environ.get("MMSTN_TEST_STEP_DELAY", "0") or 0)  # test hook: slow steps
     for batch in loader:
         if state["step"] >= state["max_steps"] or time.perf_counter() > state["deadline"]:
             return False
@@ -78,8 +77,6 @@ def train_one_epoch(stn, localiser, optimizer, scheduler, loader, cfg, state, ho
         state["n_sum"] += 1
         state["images"] += n_images
         state["seconds"] += time.perf_counter() - t0
-        if delay:
-            time.sleep(delay)
         hooks["after_step"](state)
     return True
 
@@ -334,6 +331,12 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
 
     def after_step(st):
         if bar is not None:
+            if math.isfinite(st["deadline"]):  # the bar's end (and ETA): the budget's last step
+                now = time.perf_counter()
+                done = st["step"] - first_step
+                if done > 0:
+                    reach = st["step"] + int(max(0.0, st["deadline"] - now) * done / (now - t_start))
+                    bar.total = min(st["max_steps"], max(reach, st["step"]))
             bar.update(1)
             if st["n_sum"]:
                 bar.set_postfix(loss=f"{st['sums'][0] / st['n_sum']:.4g}")
@@ -346,6 +349,7 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
             checkpoint()
 
     t_start = time.perf_counter()
+    first_step = state["step"]
     # run.max_minutes: a wall-clock budget for this invocation (0 = none); the run then ends
     # as at its last step (validation, checkpoint), with the schedule where it is
     budget = cfg["run"]["max_minutes"]
@@ -380,6 +384,12 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
             write_curves(metrics_path, os.path.join(out_dir, "curves.png"))
         except Exception as e:  # a plotting failure must not lose the run
             log.warning("could not write curves.png: %s", e)
+        if val_loader is not None:
+            try:  # the validation crops over their normalised textures, for the report
+                write_texture_sheet(stn, localiser, val_loader,
+                                    os.path.join(out_dir, "val_textures.png"))
+            except Exception as e:
+                log.warning("could not write val_textures.png: %s", e)
         try:
             write_report(out_dir)
         except Exception as e:
@@ -390,4 +400,6 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
         dist.barrier()
         dist.destroy_process_group()
     return {"step": state["step"], "epoch": state["epoch"], "val": figs, "wall_s": wall,
-            "skipped": state["skipped"], "rank": rank, "world_size": world}
+            "skipped": state["skipped"], "rank": rank, "world_size": world,
+            "max_steps": state["max_steps"],
+            "stopped_by_budget": state["step"] < state["max_steps"] and budget > 0}

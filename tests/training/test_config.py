@@ -44,3 +44,41 @@ def test_errors_name_key_and_file(tmp_path, text, message):
     assert str(e.value).startswith(f"{path}: ")
     assert message in str(e.value)
     assert "\n" not in str(e.value)
+
+
+def test_set_overrides_are_checked_like_the_file(tmp_path):
+    """`mmstn train --set section.key=value`: TOML values over the file's, bare strings for
+    paths; a bad key, type or range is the file's one-line error, named by --set."""
+    import pytest
+
+    from mmstn_runtime.learning.config import ConfigError, load_config, parse_override
+
+    path = tmp_path / "c.toml"
+    path.write_text('[optim]\nlr = 2e-3\n[model]\npath = "a.h5"\n')
+    cfg = load_config(path, ["optim.lr=1e-3", "run.max_minutes=3", "model.path=build/b.h5",
+                             "augment.enabled=true", "localiser.input_mean=[0.5, 0.5, 0.5]"])
+    assert cfg["optim"]["lr"] == 1e-3 and cfg["run"]["max_minutes"] == 3.0
+    assert cfg["model"]["path"] == "build/b.h5" and cfg["augment"]["enabled"] is True
+    assert cfg["localiser"]["input_mean"] == [0.5, 0.5, 0.5]
+    assert load_config(path)["optim"]["lr"] == 2e-3
+    for text, message in (("optim.lrr=1", "--set optim.lrr=1: unknown key 'optim.lrr'"),
+                          ("optim.lr=abc", "--set optim.lr=abc: optim.lr must be float, got 'abc'"),
+                          ("optim.batch_size=0", "--set optim.batch_size=0: optim.batch_size must be >= 1"),
+                          ("lr=1", "--set lr=1: expected section.key=value"),
+                          ("optim.lr", "--set optim.lr: expected section.key=value")):
+        with pytest.raises(ConfigError) as e:
+            parse_override(text)
+        assert str(e.value).startswith(message) and "\n" not in str(e.value), str(e.value)
+
+
+def test_the_shipped_configs_load(tmp_path):
+    import glob
+    import os
+
+    from mmstn_runtime.learning.config import load_config
+
+    root = os.path.join(os.path.dirname(__file__), "..", "..", "configs")
+    names = sorted(glob.glob(os.path.join(root, "*.toml")))
+    assert any(n.endswith("quick.toml") for n in names)
+    for name in names:
+        load_config(name)

@@ -46,3 +46,27 @@ def test_a_failed_rewrite_keeps_the_old_file_whole(metrics, monkeypatch):
 def test_no_file_is_a_no_op(tmp_path):
     truncate_metrics(tmp_path / "metrics.csv", 10)
     assert not (tmp_path / "metrics.csv").exists()
+
+
+def test_curves_of_real_data_have_no_empty_pose_panel_and_no_warning(tmp_path):
+    """Validation without pose labels (real photos): two panels, no empty-legend warning;
+    with pose labels (synthetic renders): three."""
+    import warnings
+
+    from PIL import Image
+
+    from mmstn_runtime.learning.run_log import write_curves
+
+    real, synth = tmp_path / "real.csv", tmp_path / "synth.csv"
+    for step in (0, 10, 20):
+        row = {"step": step, "loss": 1.0 / (step + 1), "landmark": 2.0 / (step + 1),
+               "val_landmark_px": 5.0 - step / 10, "val_nme": 0.1 - step / 1000}
+        append_metrics(real, row)
+        append_metrics(synth, dict(row, val_yaw_deg=3.0, val_pitch_deg=2.0, val_roll_deg=1.0))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        write_curves(real, str(tmp_path / "real.png"))
+        write_curves(synth, str(tmp_path / "synth.png"))
+    assert not [w for w in caught if "artists" in str(w.message)], [str(w.message) for w in caught]
+    w_real, w_synth = Image.open(tmp_path / "real.png").size[0], Image.open(tmp_path / "synth.png").size[0]
+    assert w_real / w_synth == pytest.approx(10 / 15, abs=0.01)  # 2 panels of 3

@@ -29,10 +29,19 @@ def _losses(run):
     return [(int(r["step"]), float(r["loss"])) for r in _rows(run) if r["loss"]]
 
 
-def _cli(*args, env=None, **kw):
+#: `python -c` of the training CLI with every step slowed by ``sys.argv[1]`` seconds (the
+#: delay injected from the test, not by a hook in the training code)
+_SLOW_CLI = ("import sys, time; import mmstn_runtime.learning.train as t; real = t.step_losses; "
+             "delay = float(sys.argv.pop(1)); "
+             "t.step_losses = lambda *a, **k: (time.sleep(delay), real(*a, **k))[1]; "
+             "from mmstn_runtime.cli.train import cli; cli()")
+
+
+def _cli(*args, env=None, step_delay=None, **kw):
     e = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
     e.update(env or {})
-    return subprocess.Popen([PY, "-m", "mmstn_runtime.cli.train", *args], cwd=ROOT, env=e,
+    head = ["-m", "mmstn_runtime.cli.train"] if step_delay is None else ["-c", _SLOW_CLI, str(step_delay)]
+    return subprocess.Popen([PY, *head, *args], cwd=ROOT, env=e,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **kw)
 
 
@@ -127,7 +136,7 @@ def test_sigkill_resume_is_exact(tmp_path, tiny_config, tiny_synth):
     out_a = a.communicate(timeout=120)[0].decode()
     assert a.returncode == 0, out_a
     b = _cli("train", tiny_config, "--data", tiny_synth, "--out", str(tmp_path / "b"),
-             "--max-steps", steps, env={"MMSTN_TEST_STEP_DELAY": "0.15"})
+             "--max-steps", steps, step_delay=0.15)
     ck_path = tmp_path / "b" / "checkpoint.pt"
     t0 = time.time()
     killed_at = None
