@@ -38,7 +38,8 @@ from PIL import Image
 from mmstn_runtime.atomic import atomic_path, save_pil
 
 __all__ = ["read_pts", "write_pts", "read_image", "load_image", "save_image", "DecodedImage",
-           "ImageReadError", "image_to_tensor", "MAX_DECODE_PIXELS", "WORK_PIXELS", "to_full_resolution"]
+           "ImageReadError", "image_to_tensor", "tensor_to_image", "MAX_DECODE_PIXELS", "WORK_PIXELS",
+           "to_full_resolution"]
 
 #: the most pixels an image is decoded with at full resolution (64 Mpx: 192 MB as 8-bit RGB)
 MAX_DECODE_PIXELS = 64_000_000
@@ -217,12 +218,17 @@ def image_to_tensor(im: Image.Image) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1)))[None]
 
 
-def save_image(path, image: torch.Tensor) -> None:
-    """Save ``(C, H, W)`` or ``(1, C, H, W)`` in [0, 1] (C = 1 or 3) as an 8-bit image."""
+def tensor_to_image(image: torch.Tensor) -> Image.Image:
+    """``(C, H, W)`` or ``(1, C, H, W)`` in [0, 1] (C = 1 or 3) -> an 8-bit PIL image."""
     x = image.detach().cpu()
     if x.ndim == 4:
         x = x[0]
     if x.ndim != 3 or x.shape[0] not in (1, 3):
         raise ValueError(f"image must be (C, H, W) with C = 1 or 3, got {tuple(image.shape)}")
     a = (x.clamp(0, 1).numpy().transpose(1, 2, 0) * 255.0 + 0.5).astype(np.uint8)
-    save_pil(Image.fromarray(a[..., 0] if a.shape[-1] == 1 else a), path)
+    return Image.fromarray(a[..., 0] if a.shape[-1] == 1 else a)
+
+
+def save_image(path, image: torch.Tensor) -> None:
+    """Save ``(C, H, W)`` or ``(1, C, H, W)`` in [0, 1] (C = 1 or 3) as an 8-bit image."""
+    save_pil(tensor_to_image(image), path)

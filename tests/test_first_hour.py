@@ -85,8 +85,12 @@ def test_normalize_after_make_model_writes_a_texture_per_face(user_workdir, monk
     stems = {os.path.splitext(p)[0] for p in PHOTOS}
     # breakingbad: its two faces (the car seat HOG also finds is dropped by the CNN check)
     assert sorted(docs) == sorted([f"{s}_0" for s in stems] + ["breakingbad_1"])
-    for stem, doc in docs.items():
-        assert (out / f"{stem}_texture.png").is_file() and (out / f"{stem}_mask.png").is_file()
+    from PIL import Image
+
+    assert (out / "contact_sheet.png").is_file()
+    for stem, doc in docs.items():  # the same files as `mmstn fit` writes, the same texture size
+        assert Image.open(out / f"{stem}_texture.png").size == (224, 224)
+        assert (out / f"{stem}_mask.png").is_file() and (out / f"{stem}_overlay.png").is_file()
         points = np.array(doc["landmarks"], float)
         assert points.shape == (68, 2) and np.isfinite(points).all()
         assert isinstance(doc["detection"]["score"], float)

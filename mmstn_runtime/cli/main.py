@@ -64,9 +64,13 @@ def _load_model(path):
                    "dlib), 3d = fixed 3D points, hidden or not (AFLW2000-3D, 300W-LP).")
 @click.option("--strict", is_flag=True,
               help="Fail on a photo that is unreadable or has no face (default: skip and count).")
+@click.option("--texture-size", default=224, show_default=True, type=click.IntRange(min=8, max=1024),
+              help="Side of the written textures and masks, px (the model's geometry image "
+                   "resampled to it; the same option as `mmstn normalize`).")
 @detection_options
 def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibility,
-            contour, jaw, always_detect, all_faces, strict, min_score, verify, upsample):
+            contour, jaw, always_detect, all_faces, strict, texture_size, min_score, verify,
+            upsample):
     """Fit pose and shape to landmarks; write theta, errors, texture, mask and overlay.
 
     All faces are fitted as one batch. Per face STEM: STEM.json, STEM_texture.png,
@@ -132,7 +136,7 @@ def fit_cmd(model_path, images, landmark_files, out_dir, landmark_set, visibilit
                                    "in theta); nothing was written")
     try:
         written = _write_fits(out_dir, faces, model_path, model, landmark_set, visibility,
-                              result, strict, jaw)
+                              result, strict, jaw, texture_size)
     except OSError as e:
         raise click.ClickException(f"{e.filename or out_dir}: {e.strerror or e}") from None
     except ValueError as e:  # an image unreadable at output time, with --strict
@@ -264,8 +268,9 @@ def _photo_for(path, cache):
 
 
 def _write_fits(out_dir, faces, model_path, model, landmark_set, visibility, result, strict,
-                jaw="contour"):
-    """Per face: <stem>.json, _texture.png, _mask.png, _overlay.png (each written atomically).
+                jaw="contour", texture_size=None):
+    """Per face: <stem>.json, _texture.png, _mask.png (``texture_size`` px a side), _overlay.png
+    (each written atomically), and a named contact_sheet.png of all.
 
     A photo decoded reduced by k (more than WORK_PIXELS pixels) is sampled with theta in its
     pixels (t' = (t + 0.5) / k - 0.5, log s' = log s - log k); the outputs keep the theta of the
@@ -276,9 +281,14 @@ def _write_fits(out_dir, faces, model_path, model, landmark_set, visibility, res
     from tqdm import tqdm
 
     os.makedirs(out_dir, exist_ok=True)
+    from mmstn_runtime.fitting.pictures import face_cell, write_contact_sheet, write_overlay
+    from mmstn_runtime.learning.data.resample import resample_model
+
     stn = MorphableSTN(model, landmark_set=landmark_set, visibility=visibility, jaw=jaw)
+    tex_stn = stn if texture_size is None else MorphableSTN(
+        resample_model(model, texture_size), landmark_set=landmark_set, visibility=visibility, jaw=jaw)
     D = model.n_basis
-    cache, written = {}, []
+    cache, written, cells = {}, [], []
     for i, face in enumerate(tqdm(faces, desc="writing", unit="face", disable=None)):
         try:
             photo, k = _photo_for(face.image, cache)
@@ -294,9 +304,10 @@ def _write_fits(out_dir, faces, model_path, model, landmark_set, visibility, res
             th_photo[:, 5] = th[:, 5] - math.log(k)
         with torch.no_grad():
             out = stn(photo, th_photo)
+            tex = out if tex_stn is stn else tex_stn(photo, th_photo)
         stem = face.stem
-        save_image(os.path.join(out_dir, f"{stem}_texture.png"), out.texture[0])
-        save_image(os.path.join(out_dir, f"{stem}_mask.png"), out.mask[0])
+        save_image(os.path.join(out_dir, f"{stem}_texture.png"), tex.texture[0])
+        save_image(os.path.join(out_dir, f"{stem}_mask.png"), tex.mask[0])
         t = th[0].tolist()
         per_point = [None if math.isnan(e) else e for e in result.per_point[i].tolist()]
         doc = {
@@ -315,40 +326,16 @@ def _write_fits(out_dir, faces, model_path, model, landmark_set, visibility, res
         with atomic_path(os.path.join(out_dir, f"{stem}.json")) as temporary:
             temporary.write_text(json.dumps(doc, indent=2, allow_nan=False), encoding="utf-8")
         given = (face.landmarks + 0.5) / k - 0.5
-        _overlay(os.path.join(out_dir, f"{stem}_overlay.png"), photo[0], out.points[0],
-                 model.valid, given, out.landmarks[0].numpy(), result.usable[i].numpy())
+        usable = result.usable[i].numpy()
+        write_overlay(os.path.join(out_dir, f"{stem}_overlay.png"), photo[0], out.points[0],
+                      model.valid, out.landmarks[0].numpy(), usable, given, title=stem)
+        from mmstn_runtime.io import tensor_to_image
+        cells.append(face_cell(tensor_to_image(photo[0]), out.landmarks[0].numpy(), usable,
+                               tex.texture[0], stem))
         written.append((face, None))
+    if cells:
+        write_contact_sheet(cells, os.path.join(out_dir, "contact_sheet.png"))
     return written
-
-
-def _overlay(path, photo, points, valid, given, fitted, usable, max_lines: int = 24):
-    """Photo, the projected grid (every k-th row and column), given (o) vs fitted (x) landmarks."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    img = photo.permute(1, 2, 0).numpy()
-    H, W = img.shape[:2]
-    P = points.detach().numpy()  # (H', W', 2)
-    V = valid.cpu().numpy() > 0
-    step = max(1, int(math.ceil(max(P.shape[:2]) / max_lines)))
-    fig = plt.figure(figsize=(W / 100.0, H / 100.0), dpi=100)
-    ax = fig.add_axes([0, 0, 1, 1])
-    ax.imshow(img.squeeze() if img.shape[2] == 1 else img, cmap="gray")
-    for r in list(range(0, P.shape[0], step)) + [P.shape[0] - 1]:
-        row = np.where(V[r][:, None], P[r], np.nan)
-        ax.plot(row[:, 0], row[:, 1], "-", color="cyan", lw=0.5, alpha=0.7)
-    for c in list(range(0, P.shape[1], step)) + [P.shape[1] - 1]:
-        col = np.where(V[:, c][:, None], P[:, c], np.nan)
-        ax.plot(col[:, 0], col[:, 1], "-", color="cyan", lw=0.5, alpha=0.7)
-    ax.plot(given[usable, 0], given[usable, 1], "o", ms=3, mfc="none", color="lime")
-    ax.plot(fitted[usable, 0], fitted[usable, 1], "x", ms=3, color="red")
-    ax.set_xlim(-0.5, W - 0.5)
-    ax.set_ylim(H - 0.5, -0.5)
-    ax.axis("off")
-    with atomic_path(path) as temporary:
-        fig.savefig(temporary, dpi=100, format="png")
-    plt.close(fig)
 
 
 def _register_training_commands() -> None:

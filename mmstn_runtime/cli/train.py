@@ -74,6 +74,19 @@ def _load_checkpoint(checkpoint, model_path, jaw=None, device="cpu"):
         raise click.ClickException(f"{checkpoint}: not a readable mmstn checkpoint ({type(e).__name__}: {text})") from None
 
 
+def _texture_stn(stn, cfg, size: int):
+    """The STN that writes ``size`` x ``size`` textures: ``stn`` when its grid is that size,
+    else the same model file resampled (``--texture-size``)."""
+    from mmstn_runtime.core.stn import MorphableSTN
+    from mmstn_runtime.learning.data.resample import resample_model
+
+    if (stn.model.height, stn.model.width) == (size, size):
+        return stn
+    model = resample_model(_load_model(cfg["model"]["path"]), size).to(stn.model.mean.device)
+    return MorphableSTN(model, landmark_set=stn.landmark_set, visibility=cfg["model"]["visibility"],
+                        jaw=stn.jaw)
+
+
 def _one_line_os_errors(command):
     """A filesystem error (read-only or missing folder, disk full) in ``command`` becomes
     ``Error: <file>: <reason>`` instead of a traceback."""
@@ -114,6 +127,10 @@ device_option = click.option("--device", default="cpu", show_default=True,
                              help="Where the localiser and the STN run.")
 batch_option = click.option("--batch-size", default=16, show_default=True, type=click.IntRange(min=1),
                             help="Faces per localiser batch.")
+texture_size_option = click.option(
+    "--texture-size", default=224, show_default=True, type=click.IntRange(min=8, max=1024),
+    help="Side of the written textures and masks, px (the model's geometry image resampled to "
+         "it; the same option as `mmstn fit`).")
 margin_option = click.option("--margin", default=None, type=float,
                              help="Crop side / extent of the face's landmarks (default: the "
                                   "localiser's training config, data.margin).")
@@ -437,6 +454,9 @@ crop_option = click.option(
 @batch_option
 @crop_option
 @margin_option
+@texture_size_option
+@click.option("--overlays/--no-overlays", default=True, show_default=True,
+              help="Write STEM_overlay.png per face (the model's grid and landmarks on the photo).")
 @click.option("--strict", is_flag=True, help="Fail on a photo that is unreadable or has no face.")
 @detection_options
 @jaw_option
@@ -444,8 +464,8 @@ crop_option = click.option(
 @threads_option
 @device_option
 @_one_line_os_errors
-def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, strict, min_score, verify,
-                  upsample, jaw, model_path, threads, device):
+def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, texture_size, overlays,
+                  strict, min_score, verify, upsample, jaw, model_path, threads, device):
     """Pose-normalised textures of photos: per face STEM_texture.png, STEM_mask.png,
     STEM.json (theta, landmarks) and a contact_sheet.png. Detected faces are STEM_0,
     STEM_1, ... (largest first), cropped from their 68 points as the localiser was trained.
@@ -465,7 +485,9 @@ def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, strict,
     try:
         res, problems = normalize_photos(stn, localiser, cfg, paths, out_dir, batch_size, crop,
                                          margin, strict, progress=True,
-                                         detector=detector_factory(upsample, min_score, verify))
+                                         detector=detector_factory(upsample, min_score, verify),
+                                         texture_stn=_texture_stn(stn, cfg, texture_size),
+                                         overlays=overlays)
     except ValueError as e:
         raise _fail(e) from None
     for _, problem in problems:

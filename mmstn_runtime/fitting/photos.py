@@ -130,6 +130,6 @@ def gather_faces(images: Sequence[str], landmark_files: Sequence[str] = (), *,
             continue
         chosen = found if all_faces else found[:1]
         for k, f in enumerate(chosen):
-            faces.append(PhotoFace(path, f"{stem}_{k}" if all_faces else stem, f.landmarks,
+            faces.append(PhotoFace(path, f"{stem}_{k}", f.landmarks,  # as mmstn normalize names them
                                    "detected", f.score, f.box, f.verify_score))
     return faces, problems

@@ -18,7 +18,7 @@ from typing import List, Optional, Sequence
 
 import numpy as np
 import torch
-from PIL import Image, ImageDraw
+from PIL import Image
 
 from mmstn_runtime.atomic import save_pil, write_text
 from mmstn_runtime.learning.data import Record, crop_box, crop_image, list_images
@@ -129,10 +129,13 @@ HELD_PIXELS = 64_000_000
 def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
                      batch_size: int = 16, crop: str = "auto", margin: Optional[float] = None,
                      strict: bool = False, sheet: bool = True, detector=None,
-                     progress: bool = False):
+                     progress: bool = False, texture_stn=None, overlays: bool = True):
     """Textures, masks, landmarks and theta of every face of every photo; written to
     ``out_dir`` when given (``STEM_texture.png``, ``STEM_mask.png``, ``STEM.json``,
-    ``contact_sheet.png``; ``STEM_k`` for the k-th detected face, largest first).
+    ``STEM_overlay.png`` (with ``overlays``), a named ``contact_sheet.png``; ``STEM_k`` for
+    the k-th detected face, largest first, as ``mmstn fit``). ``texture_stn``: the STN that
+    samples the textures (e.g. the model at another grid size: ``--texture-size``); default
+    ``stn``, whose landmarks are returned either way.
 
     ``crop``: ``auto`` = the landmarks of ``STEM.pts`` beside the photo, else detection;
     ``detect``: detection always; ``landmarks``: ``STEM.pts`` required; ``none``: the whole
@@ -197,6 +200,7 @@ def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
             img, k = photo(f["key"])
             th = theta_to_image(theta_crop[b:b + 1].double(), f["box"], S)  # decoded pixels
             out = stn(img, th.to(dtype))
+            tex = out if texture_stn is None else texture_stn(img, th.to(texture_stn.model.mean.dtype))
             full = th.clone()  # decoded (reduced by k) -> full-resolution pixels
             full[:, 3:5] = (th[:, 3:5] + 0.5) * k - 0.5
             full[:, 5] = th[:, 5] + math.log(k)
@@ -205,13 +209,19 @@ def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
             res = {"path": f["path"], "stem": f["stem"], "theta": full[0].cpu().numpy(),
                    "box": [(box[0]) * k, (box[1]) * k, box[2] * k],
                    "landmarks": (lms + 0.5) * k - 0.5, "available": available,
-                   "texture": out.texture[0].cpu(), "mask": out.mask[0].cpu(),
+                   "texture": tex.texture[0].cpu(), "mask": tex.mask[0].cpu(),
                    "crop": tensor_to_pil(f["image"]),
                    "crop_landmarks": (lms + 0.5 - np.array(box[:2])) * S / box[2] - 0.5,
                    "detection": f["detection"]}
             results.append(res)
             if out_dir is not None:
                 _write_result(out_dir, res, stn.landmark_set, D)
+                if overlays:
+                    from mmstn_runtime.fitting.pictures import write_overlay
+                    write_overlay(os.path.join(out_dir, f"{f['stem']}_overlay.png"), img[0],
+                                  out.points[0], stn.model.valid, lms, available, f["given"],
+                                  title=f["stem"], given_label="detected landmarks (the crop)"
+                                  if f["detection"] is not None else "STEM.pts (the crop)")
         pending.clear()
         held.clear()
         photo_cache.clear()
@@ -259,7 +269,7 @@ def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
             image = torch.from_numpy(np.ascontiguousarray(pix.transpose(2, 0, 1))).float() / 255.0
             held[n_item] = decoded  # by position: two in-memory photos may share a name
             pending.append({"key": n_item, "path": path, "stem": base + suffix, "image": image, "box": box,
-                            "detection": detection})
+                            "detection": detection, "given": lms})
             # a full batch, or photos held up to HELD_PIXELS (as 8-bit RGB: 3 bytes a pixel)
             if len(pending) >= batch_size or sum(d.image.size[0] * d.image.size[1]
                                                  for d in held.values()) >= HELD_PIXELS:
@@ -295,25 +305,10 @@ def normalize_images(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
 
 
 def contact_sheet(results: List[dict], cell: int = 160, columns: int = 4) -> Image.Image:
-    """Per photo: the localiser's crop with its landmarks, and the normalised texture."""
-    n = len(results)
-    cols = min(columns, n)
-    rows = int(math.ceil(n / cols))
-    sheet = Image.new("RGB", (cols * 2 * cell, rows * cell), (255, 255, 255))
-    for i, r in enumerate(results):
-        crop = r["crop"].convert("RGB")
-        k = cell / crop.size[0]
-        crop = crop.resize((cell, cell), Image.BILINEAR)
-        draw = ImageDraw.Draw(crop)
-        for (x, y), a in zip(r["crop_landmarks"], r["available"]):
-            if a:
-                x, y = (x + 0.5) * k - 0.5, (y + 0.5) * k - 0.5
-                draw.ellipse([x - 1.5, y - 1.5, x + 1.5, y + 1.5], fill=(0, 255, 0))
-        tex = tensor_to_pil(r["texture"]).convert("RGB").resize((cell, cell), Image.BILINEAR)
-        x0, y0 = (i % cols) * 2 * cell, (i // cols) * cell
-        sheet.paste(crop, (x0, y0))
-        sheet.paste(tex, (x0 + cell, y0))
-    return sheet
+    """Per face: the localiser's crop with its landmarks, the normalised texture, its name."""
+    from mmstn_runtime.fitting.pictures import named_contact_sheet
+
+    return named_contact_sheet([dict(r, name=r["stem"]) for r in results], cell, columns)
 
 
 def average_textures(textures: Sequence[torch.Tensor], masks: Sequence[torch.Tensor]):

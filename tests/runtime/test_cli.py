@@ -36,7 +36,8 @@ def test_fit_two_images(model_path, tmp_path):
         for suffix in ("texture", "mask", "overlay"):
             assert (out / f"{stem}_{suffix}.png").stat().st_size > 0
     from PIL import Image
-    assert Image.open(out / "takeo_texture.png").size == (32, 32)
+    # --texture-size (default 224, as normalize): the 32 x 32 fixture model resampled
+    assert Image.open(out / "takeo_texture.png").size == (224, 224)
 
 
 def _error_line(r):

@@ -157,8 +157,18 @@ def test_fit_folder_uses_pts_beside_then_detection(detector, model_path, tmp_pat
     r = run("fit", model_path, "--image", folder, "--out", out)
     assert r.exit_code == 0, r.output
     assert json.loads((out / "takeo.json").read_text())["landmarks"] == str(folder / "takeo.pts")
-    assert json.loads((out / "einstein.json").read_text())["landmarks"] == "detected"
+    # a detected face is STEM_k (k = 0 the largest), as `mmstn normalize` names it
+    assert json.loads((out / "einstein_0.json").read_text())["landmarks"] == "detected"
     assert "fitted 2 face(s)" in r.output and "median" in r.output and "worst" in r.output
+    assert "% of the face size" in r.output
+    for stem in ("takeo", "einstein_0"):
+        for suffix in ("_texture.png", "_mask.png", "_overlay.png"):
+            assert (out / (stem + suffix)).is_file()
+        assert Image.open(out / f"{stem}_texture.png").size == (224, 224)
+    assert (out / "contact_sheet.png").is_file()
+    r = run("fit", model_path, "--image", folder, "--out", tmp_path / "small", "--texture-size", "112")
+    assert r.exit_code == 0, r.output
+    assert Image.open(tmp_path / "small" / "takeo_texture.png").size == (112, 112)
 
 
 def test_fit_without_the_extra_is_a_one_line_error(model_path, tmp_path, monkeypatch):
