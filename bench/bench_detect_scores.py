@@ -44,8 +44,9 @@ def _checked(detector, image, faces):
 
 
 def scores_300w(detector, root):
-    """``(annotated (554, 2), others (n, 2))``: (score, passes the check) of each annotated
-    face's detection (score nan = not detected) and of every other detection."""
+    """``(faces, others)``: per annotated face the (score, passes the check) of each detection
+    overlapping it (IoU > 0.3 with the box of its manual points), and the (score, passes) of
+    every detection overlapping no annotated face (false ones, or faces nobody annotated)."""
     faces, others = [], []
     pts = sorted(os.path.join(d, f) for d, _, fs in os.walk(root) for f in fs if f.endswith(".pts"))
     for p in tqdm(pts, desc="300-W test", unit="face"):
@@ -57,15 +58,15 @@ def scores_300w(detector, root):
         checks = _checked(detector, image, found)
         dets = [f.scaled(decoded.scale) for f in found]
         gt = landmark_box(read_pts(p))
-        ious = [box_iou(f.box, gt) for f in dets]
-        best = int(np.argmax(ious)) if dets else -1
-        if best >= 0 and ious[best] > 0.3:
-            faces.append(checks[best])
-        else:
-            faces.append((np.nan, False))
-            best = -1
-        others += [c for i, c in enumerate(checks) if i != best]
-    return np.array(faces, float).reshape(-1, 2), np.array(others, float).reshape(-1, 2)
+        hit = [box_iou(f.box, gt) > 0.3 for f in dets]
+        faces.append([c for c, h in zip(checks, hit) if h])
+        others += [c for c, h in zip(checks, hit) if not h]
+    return faces, np.array(others, float).reshape(-1, 2)
+
+
+def kept(faces, c: float, check: bool) -> int:
+    """Annotated faces with a detection at score >= c (that passes the check, with ``check``)."""
+    return sum(any(s >= c and (ok or not check) for s, ok in f) for f in faces)
 
 
 def main(argv=None) -> int:
@@ -77,17 +78,17 @@ def main(argv=None) -> int:
     detector.verify = False  # every candidate returned; the check is applied (and counted) here
     faces, others = scores_300w(detector, os.path.join(SHARED, "300w", "testset"))
     lines = [f"# dlib detection scores (HOG threshold {a.floor}; CNN check below {VERIFY_BELOW})", "",
-             f"300-W common test set: {len(faces)} annotated faces, {np.isfinite(faces[:, 0]).sum()} "
-             f"detected at {a.floor}; {len(others)} other detections (false ones, or faces "
-             f"nobody annotated).", "",
+             f"300-W common test set: {len(faces)} annotated faces, {kept(faces, a.floor, False)} "
+             f"detected at {a.floor} (a detection with IoU > 0.3); {len(others)} other "
+             f"detections (overlapping no annotated face: false ones, or faces nobody annotated).", "",
              "| min score | annotated faces kept | + CNN check | other detections kept | + CNN check |",
              "|---|---|---|---|---|"]
     for c in CANDIDATES:
-        fk, ok = faces[:, 0] >= c, others[:, 0] >= c
-        lines.append(f"| {c:+.2f} | {fk.sum()} | {(fk & (faces[:, 1] > 0)).sum()} | {ok.sum()} | "
+        ok = others[:, 0] >= c
+        lines.append(f"| {c:+.2f} | {kept(faces, c, False)} | {kept(faces, c, True)} | {ok.sum()} | "
                      f"{(ok & (others[:, 1] > 0)).sum()} |")
-    low = np.sort(faces[np.isfinite(faces[:, 0]), 0])[:8]
-    lines += ["", "lowest scores of annotated faces: " + ", ".join(f"{s:+.3f}" for s in low), "",
+    best = np.sort([max(s for s, _ in f) for f in faces if f])
+    lines += ["", "lowest best scores of annotated faces: " + ", ".join(f"{s:+.3f}" for s in best[:8]), "",
               "| photo | detections: score, box width px, CNN check (x = rejected) |", "|---|---|"]
     for name in PHOTOS:
         path = os.path.join(SHARED, "faces", name)
