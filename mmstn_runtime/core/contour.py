@@ -15,16 +15,17 @@ Data form: ``theta (B, 6 + D)``; ``stacked (3 (D + 1) + 1, H W)`` from
 """
 from __future__ import annotations
 
-from typing import Dict, NamedTuple
+from typing import Dict, NamedTuple, Optional
 
 import numpy as np
 import torch
 
 from mmstn_runtime.core.geometry import axis_angle_to_matrix
-from mmstn_runtime.core.grid import project_stacked, split_theta
+from mmstn_runtime.core.grid import project_rows, projection_rows, split_theta
 
 __all__ = ["JawCurves", "CONTOUR_DATASETS", "read_contour_group", "contour_tensors",
-           "select_nodes", "project_nodes", "contour_landmarks", "with_contour"]
+           "curve_columns", "select_nodes", "select_nodes_with", "project_nodes",
+           "project_nodes_with", "contour_landmarks", "with_contour"]
 
 CONTOUR_DATASETS = ("point", "uv", "count", "outward", "frontal")
 
@@ -98,25 +99,49 @@ def contour_tensors(arrays: Dict[str, np.ndarray], height: int, width: int,
 
 
 @torch.no_grad()
-def select_nodes(theta: torch.Tensor, stacked: torch.Tensor, curves: JawCurves) -> torch.Tensor:
+def curve_columns(stacked: torch.Tensor, curves: JawCurves) -> torch.Tensor:
+    """``(Q, 3 K C)``: what :func:`select_nodes` projects, gathered once (it does not depend on
+    theta): the stacked columns of every curve node, then of the central differences along
+    the grid's columns (right - left neighbour) and rows (below - above). A difference's ones
+    row is 0, so its projection is the projected difference, without the translation."""
+    K, C = curves.nodes.shape
+    nb = curves.neighbours.reshape(K * C, 4)
+    centre = stacked.index_select(1, curves.nodes.reshape(-1))
+    du = stacked.index_select(1, nb[:, 1]) - stacked.index_select(1, nb[:, 0])
+    dv = stacked.index_select(1, nb[:, 3]) - stacked.index_select(1, nb[:, 2])
+    return torch.cat([centre, du, dv], 1)
+
+
+@torch.no_grad()
+def select_nodes(theta: torch.Tensor, stacked: torch.Tensor, curves: JawCurves,
+                 columns: Optional[torch.Tensor] = None) -> torch.Tensor:
     """``(B, K)`` long: the chosen grid node of every curve for every pose (no gradient).
 
     Visible: the image-frame cross product of the central differences along the grid's columns
     and rows is positive (the mesh's front faces, as ``normals_mask(..., image_frame=True)``).
+    ``columns``: :func:`curve_columns` of ``stacked`` when already gathered (the STN keeps it).
     """
     theta = theta.detach().to(stacked.dtype)
+    if columns is None:
+        columns = curve_columns(stacked, curves)
+    return select_nodes_with(projection_rows(theta), curves, columns)
+
+
+@torch.no_grad()
+def select_nodes_with(rows: torch.Tensor, curves: JawCurves, columns: torch.Tensor) -> torch.Tensor:
+    """:func:`select_nodes` from the projection rows of theta (``grid.projection_rows``,
+    ``(B, 2, Q)``) and the gathered :func:`curve_columns`: one product, no rotation rebuilt."""
+    rows = rows.detach()
     K, C = curves.nodes.shape
-    cols = torch.cat([curves.nodes.reshape(-1), curves.neighbours.reshape(-1)])
-    p = project_stacked(theta, stacked[:, cols])  # (B, 2, K C 5)
+    p = project_rows(rows, columns)  # (B, 2, 3 K C)
     B = p.shape[0]
     centre = p[:, :, :K * C].reshape(B, 2, K, C)
-    nb = p[:, :, K * C:].reshape(B, 2, K, C, 4)
-    du = nb[..., 1] - nb[..., 0]  # (B, 2, K, C) along +col
-    dv = nb[..., 3] - nb[..., 2]  # along +row
+    du = p[:, :, K * C:2 * K * C].reshape(B, 2, K, C)  # along +col
+    dv = p[:, :, 2 * K * C:].reshape(B, 2, K, C)  # along +row
     visible = du[:, 0] * dv[:, 1] - du[:, 1] * dv[:, 0] > 0  # (B, K, C)
-    r, _, _, _ = split_theta(theta)
-    R = axis_angle_to_matrix(r)
-    direction = torch.stack([R[:, 0], -R[:, 1]], 1) @ curves.outward.to(theta.dtype).T  # (B, 2, K)
+    # the curves' outward directions on the image: M o_k, M = the mean's block of the rows
+    # (s P R; the positive scale s does not change the argmax)
+    direction = rows[:, :, :3] @ curves.outward.to(rows.dtype).T  # (B, 2, K)
     score = (centre * direction[..., None]).sum(1)  # (B, K, C)
     any_visible = visible.any(-1, keepdim=True)
     score = torch.where(visible | ~any_visible, score, torch.full_like(score, -torch.inf))
@@ -128,7 +153,7 @@ def project_nodes(theta: torch.Tensor, stacked: torch.Tensor, nodes: torch.Tenso
     """``(B, K, 2)`` pixels: grid node ``nodes[b, k]`` of the model at ``theta[b]`` (differentiable)."""
     r, t, log_s, alpha = split_theta(theta)
     B, D = alpha.shape
-    X = stacked[:3 * (D + 1), nodes.reshape(-1)].view(D + 1, 3, B, -1)  # (D + 1, 3, B, K)
+    X = stacked[:3 * (D + 1)].index_select(1, nodes.reshape(-1)).view(D + 1, 3, B, -1)  # (D + 1, 3, B, K)
     c = torch.cat([torch.ones_like(alpha[:, :1]), alpha], 1)  # (B, D + 1)
     shape = torch.einsum("bd,dcbk->bkc", c, X)  # (B, K, 3)
     Y = shape @ axis_angle_to_matrix(r).transpose(1, 2)  # (B, K, 3)
@@ -136,17 +161,33 @@ def project_nodes(theta: torch.Tensor, stacked: torch.Tensor, nodes: torch.Tenso
     return p * torch.exp(log_s)[:, None, None] + t[:, None, :]
 
 
-def contour_landmarks(theta: torch.Tensor, stacked: torch.Tensor, curves: JawCurves):
-    """The jaw points for ``theta``: ``(points (B, K, 2) px, nodes (B, K) long)``."""
-    nodes = select_nodes(theta, stacked, curves)
-    return project_nodes(theta, stacked, nodes), nodes
+def project_nodes_with(rows: torch.Tensor, stacked: torch.Tensor, nodes: torch.Tensor) -> torch.Tensor:
+    """:func:`project_nodes` from the projection rows ``(B, 2, Q)`` (differentiable through
+    them): ``(B, K, 2)`` px."""
+    B, K = nodes.shape
+    X = stacked.index_select(1, nodes.reshape(-1)).view(-1, B, K).permute(1, 0, 2)  # (B, Q, K)
+    return torch.bmm(rows, X).transpose(1, 2)
+
+
+def contour_landmarks(theta: torch.Tensor, stacked: torch.Tensor, curves: JawCurves,
+                      columns: Optional[torch.Tensor] = None, rows: Optional[torch.Tensor] = None):
+    """The jaw points for ``theta``: ``(points (B, K, 2) px, nodes (B, K) long)``. ``columns``
+    (:func:`curve_columns`) and ``rows`` (``grid.projection_rows(theta)``, in pixels) when
+    already at hand: then no rotation is rebuilt and nothing gathered but the chosen nodes."""
+    if rows is None:
+        nodes = select_nodes(theta, stacked, curves, columns)
+        return project_nodes(theta, stacked, nodes), nodes
+    nodes = select_nodes_with(rows, curves, curve_columns(stacked, curves) if columns is None
+                              else columns)
+    return project_nodes_with(rows, stacked, nodes), nodes
 
 
 def with_contour(landmarks: torch.Tensor, theta: torch.Tensor, stacked: torch.Tensor,
-                 curves) -> torch.Tensor:
+                 curves, columns: Optional[torch.Tensor] = None,
+                 rows: Optional[torch.Tensor] = None) -> torch.Tensor:
     """``landmarks (B, L, 2)`` with the curves' points replaced by the marching contour
     (unchanged when ``curves`` is None)."""
     if curves is None:
         return landmarks
-    points, _ = contour_landmarks(theta, stacked, curves)
+    points, _ = contour_landmarks(theta, stacked, curves, columns, rows)
     return landmarks.index_copy(1, curves.point, points.to(landmarks.dtype))

@@ -14,7 +14,8 @@ from mmstn_runtime.core.geometry import (axis_angle_to_matrix, morphable, projec
                        translate)
 
 __all__ = ["ThetaParts", "split_theta", "check_theta", "theta_to_points", "stack_basis",
-           "theta_to_points2d", "project_stacked", "GridGenerator"]
+           "theta_to_points2d", "project_stacked", "projection_rows", "project_rows", "scale_rows",
+           "GridGenerator"]
 
 
 class ThetaParts(NamedTuple):
@@ -119,9 +120,25 @@ def project_stacked(theta: torch.Tensor, stacked: torch.Tensor,
                     offset: Optional[torch.Tensor] = None) -> torch.Tensor:
     """``(B, 2, K)``: the projection of K stacked columns (any subset of the grid vertices),
     as in :func:`theta_to_points2d` (x plane, then y plane)."""
+    return project_rows(projection_rows(theta, factor, offset), stacked)
+
+
+def project_rows(rows: torch.Tensor, columns: torch.Tensor) -> torch.Tensor:
+    """``(B, 2, K)``: :func:`projection_rows` ``(B, 2, Q)`` applied to stacked columns
+    ``(Q, K)`` (one matrix product for the whole batch)."""
+    B, two, Q = rows.shape
+    return (rows.reshape(two * B, Q) @ columns).view(B, two, columns.shape[1])
+
+
+def projection_rows(theta: torch.Tensor, factor: Optional[torch.Tensor] = None,
+                    offset: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """``(B, 2, Q)``: the rows that project stacked columns, ``K = [c_0 M, ..., c_D M, t]``
+    with ``M = s [[1, 0, 0], [0, -1, 0]] R`` (2 x 3) and c = (1, alpha): column k of
+    :func:`stack_basis` lands at ``K @ X_k``. Built once per theta; the grid, the landmarks and
+    the contour all multiply it (:func:`project_rows`). With ``factor`` / ``offset``
+    (``(2,)``): the rows of ``points2d * factor + offset``."""
     r, t, log_s, alpha = split_theta(theta)
     B, D = alpha.shape
-    Q = 3 * (D + 1) + 1
     R = axis_angle_to_matrix(r)  # (B, 3, 3)
     M = torch.stack([R[:, 0], -R[:, 1]], 1) * torch.exp(log_s)[:, None, None]  # (B, 2, 3)
     if factor is not None:
@@ -131,8 +148,13 @@ def project_stacked(theta: torch.Tensor, stacked: torch.Tensor,
         t = t + offset
     c = torch.cat([torch.ones_like(alpha[:, :1]), alpha], 1)  # (B, D + 1)
     K = (M[:, :, None, :] * c[:, None, :, None]).reshape(B, 2, 3 * (D + 1))  # (B, 2, Q - 1)
-    K = torch.cat([K, t[:, :, None]], 2).reshape(2 * B, Q)  # (2 B, Q)
-    return (K @ stacked).view(B, 2, stacked.shape[1])
+    return torch.cat([K, t[:, :, None]], 2)  # (B, 2, Q)
+
+
+def scale_rows(rows: torch.Tensor, factor: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
+    """The rows of ``points2d * factor + offset`` from those of ``points2d`` (``(B, 2, Q)``)."""
+    scaled = rows * factor[None, :, None]
+    return torch.cat([scaled[..., :-1], scaled[..., -1:] + offset[None, :, None]], -1)
 
 
 class GridGenerator(nn.Module):

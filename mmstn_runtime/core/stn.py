@@ -5,20 +5,32 @@ Data form: ``images (B, C, H, W)`` float, ``theta (B, 6 + D)``; outputs on the m
 """
 from __future__ import annotations
 
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import torch
 from torch import nn
 
 import torch.nn.functional as F
 
-from mmstn_runtime.core.contour import with_contour
+from mmstn_runtime.core.contour import curve_columns, with_contour
 from mmstn_runtime.core.geometry import landmark_weights
 from mmstn_runtime.core.model import check_jaw
-from mmstn_runtime.core.grid import check_theta, project_stacked, theta_to_points, theta_to_points2d
+from mmstn_runtime.core.grid import (check_theta, project_rows, projection_rows, scale_rows,
+                                     theta_to_points)
 from mmstn_runtime.core.visibility import VISIBILITY_MODES, normals_mask, visibility_mask
 
 __all__ = ["STNOutput", "MorphableSTN", "check_images"]
+
+
+class LandmarkStencil(NamedTuple):
+    """The model's part of the landmarks, independent of theta (:meth:`MorphableSTN._landmark_stencil`):
+    ``columns (Q, 4 L)`` the stacked columns of each landmark's four grid corners,
+    ``weight (L, 4)`` their bilinear weights, ``curves`` the jaw curves (None: fixed jaw
+    points), ``curve_columns (Q, 3 K C)`` or None."""
+    columns: torch.Tensor
+    weight: torch.Tensor
+    curves: Optional[object]
+    curve_columns: Optional[torch.Tensor]
 
 
 class STNOutput:
@@ -140,7 +152,10 @@ class MorphableSTN(nn.Module):
         factor = torch.tensor([2.0 / (W - 1), 2.0 / (H - 1)], dtype=dt, device=theta.device)
         offset = -torch.ones_like(factor)
         images = images.to(dt)
-        grid = theta_to_points2d(theta, stacked, Hm, Wm, factor, offset)  # (B, H', W', 2)
+        rows = projection_rows(theta)  # (B, 2, Q) px: built once, used by grid and landmarks
+        B = theta.shape[0]
+        grid = project_rows(scale_rows(rows, factor, offset), stacked).view(B, 2, Hm, Wm) \
+            .permute(0, 2, 3, 1)  # (B, H', W', 2), as theta_to_points2d(theta, ..., factor, offset)
         mask = self._mask(theta, grid, image_mask)  # (B, 1, H', W')
         # masked-out vertices sample far outside the image, where grid_sample (zeros padding)
         # returns 0 with zero gradient to image and grid: texture = sampled * mask exactly,
@@ -151,24 +166,47 @@ class MorphableSTN(nn.Module):
         texture = F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros",
                                 align_corners=True)  # (B, C, H', W')
 
-        def make_sampled():
-            g = theta_to_points2d(theta, stacked, Hm, Wm, factor, offset)
+        def make_sampled():  # the grid again (the texture's was masked in place), same ops
+            g = project_rows(scale_rows(rows, factor, offset), stacked).view(B, 2, Hm, Wm) \
+                .permute(0, 2, 3, 1)
             return F.grid_sample(images, g, mode="bilinear", padding_mode="zeros",
                                  align_corners=True)
 
-        def make_points():
-            return theta_to_points2d(theta, stacked, Hm, Wm)  # (B, H', W', 2) px
+        def make_points():  # (B, H', W', 2) px
+            return project_rows(rows, stacked).view(B, 2, Hm, Wm).permute(0, 2, 3, 1)
 
         if self.landmark_set is not None:
-            uv, _ = m.landmarks(self.landmark_set, self.jaw)
-            index, weight = landmark_weights(uv, Hm, Wm)  # (L, 4)
-            corners = project_stacked(theta, stacked[:, index.reshape(-1)])  # (B, 2, 4 L)
-            lms = (corners.view(-1, 2, *index.shape) * weight).sum(-1).transpose(1, 2)  # (B, L, 2)
+            prep = self._landmark_stencil(stacked)
+            corners = project_rows(rows, prep.columns)  # (B, 2, 4 L)
+            lms = (corners.view(-1, 2, *prep.weight.shape) * prep.weight).sum(-1).transpose(1, 2)  # (B, L, 2)
             if self.jaw == "contour":
-                lms = with_contour(lms, theta, stacked, m.contour(self.landmark_set))
+                lms = with_contour(lms, theta, stacked, prep.curves, prep.curve_columns, rows)
         else:
             lms = theta.new_zeros(theta.shape[0], 0, 2)
         return STNOutput(texture, mask, lms, theta, make_sampled, make_points)
+
+    def _landmark_stencil(self, stacked: torch.Tensor) -> "LandmarkStencil":
+        """What the landmarks need of the model and does not depend on theta, gathered once
+        per ``stacked`` (rebuilt when the model's mean or basis change, or every call when they
+        are trainable and ``stacked`` carries a gradient): the bilinear stencil's columns and
+        weights and the contour curves' columns (:func:`~mmstn_runtime.core.contour.curve_columns`)."""
+        m = self.model
+        key = (stacked.data_ptr(), stacked._version, stacked.dtype, str(stacked.device),
+               tuple(stacked.shape), self.landmark_set, self.jaw)
+        cached = getattr(self, "_stencil_cache", None)
+        if cached is not None and cached[0] == key and not stacked.requires_grad:
+            return cached[1]
+        uv, _ = m.landmarks(self.landmark_set, self.jaw)
+        index, weight = landmark_weights(uv, m.height, m.width)  # (L, 4)
+        curves = m.contour(self.landmark_set) if self.jaw == "contour" else None
+        # never an inference tensor in the cache (a later training step could not save it)
+        with torch.inference_mode(False):
+            stencil = LandmarkStencil(
+                stacked.index_select(1, index.reshape(-1)), weight.to(stacked.dtype), curves,
+                None if curves is None else curve_columns(stacked, curves))
+        if not stacked.requires_grad:
+            self._stencil_cache = (key, stencil)
+        return stencil
 
     @torch.no_grad()
     def _mask(self, theta: torch.Tensor, grid: torch.Tensor,
