@@ -11,8 +11,8 @@ candidate scoring below ``VERIFY_BELOW`` (0.5) then checked by dlib's CNN face d
 ``mmod_human_face_detector.dat`` of the same package) on a crop around it: kept only when the
 CNN finds a face overlapping it. Measured (``bench/bench_detect_scores.py``): the check drops
 the car seat that HOG finds in ``breakingbad.jpg`` at -0.19, which no HOG threshold separates
-from that photo's second face (-0.15), and keeps 553 of the 554 300-W test faces (HOG alone at
--0.3: 550).
+from that photo's second face (-0.15), and keeps all 553 of the 554 300-W test faces that HOG
+finds at -0.3.
 Landmarks: dlib's ``shape_predictor_68_face_landmarks.dat`` from the PyPI package
 ``face-recognition-models`` (trained on the 300-W data; **its upstream terms (davisking/
 dlib-models) say this model is not for commercial use**). Nothing is downloaded at run time.
@@ -36,7 +36,7 @@ __all__ = ["Face", "FaceDetector", "DetectionUnavailable", "INSTALL_HINT", "pred
 #: the lowest HOG detection score kept (dlib's detector.run threshold)
 DEFAULT_MIN_SCORE = -0.3
 #: HOG candidates scoring below this are checked by the CNN detector; above it they are kept
-#: (on the 300-W test set, 507 of the 554 annotated faces score above it)
+#: (on the 300-W test set, 510 of the 554 annotated faces score above it)
 VERIFY_BELOW = 0.5
 #: the CNN check's crop: the candidate box at VERIFY_BOX px (MMOD's window is about 80 px) in
 #: the middle of a crop of twice its side

@@ -188,7 +188,7 @@ def test_fit_without_the_extra_is_a_one_line_error(model_path, tmp_path, monkeyp
 def test_the_cnn_check_drops_the_car_seat_and_keeps_both_faces(detector):
     """breakingbad.jpg: HOG at -0.3 finds the two faces (scores -0.15 and +0.40) and a car seat
     (-0.19, between them: no score threshold separates it); the default CNN check rejects the
-    seat only (bench/bench_detect_scores.py: it keeps 553 of 554 300-W test faces)."""
+    seat only (bench/bench_detect_scores.py: it keeps the 553 of 554 300-W test faces HOG finds)."""
     from mmstn_runtime.fitting.detect import VERIFY_BELOW, FaceDetector, box_iou
 
     faces = detector.detect_file(FACES / "breakingbad.jpg")
