@@ -176,9 +176,12 @@ def _check_inside(pts_path, points, available, image_hw) -> None:
                 metavar="IMAGES_OR_FOLDERS...")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Output folder (created): an iBUG folder of face crops + .pts, detections.json.")
+@click.option("--overlays", "overlay_dir", default=None, type=click.Path(file_okay=False),
+              help="Also write STEM.png per photo here (boxes, k, scores, points); a folder "
+                   "outside --out, where an image would be read as an unlabelled face.")
 @click.option("--strict", is_flag=True, help="Fail on a photo that is unreadable or has no face.")
 @detection_options
-def detect_cmd(inputs, out_dir, strict, min_score, verify, upsample):
+def detect_cmd(inputs, out_dir, overlay_dir, strict, min_score, verify, upsample):
     """Detect every face and its 68 iBUG landmarks (dlib; the optional extra mmstn[detect]).
 
     Per face k of photo STEM: STEM_k.png (the face cut as the 300-W crops are) and STEM_k.pts
@@ -199,7 +202,12 @@ def detect_cmd(inputs, out_dir, strict, min_score, verify, upsample):
         raise click.ClickException("no images found in " + ", ".join(inputs))
     detector = detector_factory(upsample, min_score, verify)()
     try:
-        doc = write_pseudo_labels(detector, paths, out_dir, strict=strict, progress=True)
+        if overlay_dir is not None and os.path.abspath(overlay_dir).startswith(
+                os.path.join(os.path.abspath(out_dir), "")):
+            raise click.UsageError(f"--overlays {overlay_dir}: inside --out {out_dir} (its images "
+                                   f"would be read as unlabelled faces); give another folder")
+        doc = write_pseudo_labels(detector, paths, out_dir, strict=strict, progress=True,
+                                  overlay_dir=overlay_dir)
     except ValueError as e:
         raise click.ClickException(str(e)) from None
     except OSError as e:

@@ -270,7 +270,8 @@ def train_cmd(config, data, val, out_dir, max_steps, resume, overwrite, strict, 
               help="Folder for metrics.json, per_landmark.csv, ced.png and predictions/ "
                    "(default: next to the checkpoint, or to the predictions, eval-DATASET).")
 @click.option("--kind", default="auto", show_default=True,
-              type=click.Choice(["auto", "ibug", "aflw", "unlabelled", "synthetic"]))
+              type=click.Choice(["auto", "ibug", "aflw", "unlabelled", "synthetic"]),
+              help="Dataset layout (auto: from the folder's files).")
 @click.option("--crop", default=None, type=click.Choice(["auto", "rect", "landmarks", "none"]),
               help="Face crop (default: the training config's).")
 @margin_option

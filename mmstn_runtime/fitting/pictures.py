@@ -16,7 +16,7 @@ from PIL import Image, ImageDraw
 
 from mmstn_runtime.atomic import atomic_path, save_pil
 
-__all__ = ["grid_lines", "write_overlay", "face_cell", "named_contact_sheet"]
+__all__ = ["grid_lines", "write_overlay", "face_cell", "named_contact_sheet", "detection_overlay"]
 
 #: the overlay's grid: about one line per this many photo pixels of the face, within the bounds
 GRID_PX_PER_LINE = 12.0
@@ -151,3 +151,25 @@ def write_contact_sheet(cells: List[dict], path) -> None:
 
 
 __all__ += ["write_contact_sheet"]
+
+
+def detection_overlay(photo: Image.Image, faces, max_side: int = 1024) -> Image.Image:
+    """The photo (reduced to ``max_side`` px at most) with each detected face's box, its index
+    k (``STEM_k``), HOG score and CNN check (``verify_score``), and its 68 points.
+
+    ``faces``: :class:`~mmstn_runtime.fitting.detect.Face` in ``photo``'s pixels."""
+    im = photo.convert("RGB")
+    k = min(1.0, max_side / max(im.size))
+    if k < 1.0:
+        im = im.resize((max(1, round(im.size[0] * k)), max(1, round(im.size[1] * k))), Image.BILINEAR)
+    draw = ImageDraw.Draw(im)
+    to = lambda v: (np.asarray(v, np.float64) + 0.5) * k - 0.5  # noqa: E731  (pixel centres)
+    for i, f in enumerate(faces):
+        x0, y0, x1, y1 = to(f.box)
+        draw.rectangle([x0, y0, x1, y1], outline=(255, 200, 0), width=2)
+        label = f"{i}: {f.score:+.2f}" + ("" if f.verify_score is None else f" cnn {f.verify_score:.2f}")
+        draw.rectangle([x0, max(0, y0 - 12), x0 + 7 * len(label), max(0, y0 - 12) + 12], fill=(255, 200, 0))
+        draw.text((x0 + 2, max(0, y0 - 12)), label, fill=(0, 0, 0))
+        for x, y in to(f.landmarks):
+            draw.ellipse([x - 1.5, y - 1.5, x + 1.5, y + 1.5], fill=(0, 255, 0))
+    return im

@@ -36,8 +36,10 @@ def face_crop_box(points, size, factor: float = 2.0):
 
 
 def write_pseudo_labels(detector, paths: Sequence[str], out_dir, strict: bool = False,
-                        progress: bool = False) -> dict:
-    """Detect every face of ``paths`` and write the iBUG folder ``out_dir``.
+                        progress: bool = False, overlay_dir=None) -> dict:
+    """Detect every face of ``paths`` and write the iBUG folder ``out_dir``; with
+    ``overlay_dir`` (a folder outside ``out_dir``: an image there would be read as an
+    unlabelled face) also ``STEM.png`` per photo with every face's box, k, scores and points.
 
     Returns:
         the ``detections.json`` document: ``images`` (per photo: ``image``, ``size`` (W, H),
@@ -87,6 +89,12 @@ def write_pseudo_labels(detector, paths: Sequence[str], out_dir, strict: bool = 
                                    "crop": {"left": box[0], "top": box[1], "right": box[2],
                                             "bottom": box[3], "scale": decoded.scale}})
         doc["images"].append(entry)
+        if overlay_dir is not None:
+            from mmstn_runtime.fitting.pictures import detection_overlay
+
+            os.makedirs(overlay_dir, exist_ok=True)
+            save_pil(detection_overlay(decoded.image, faces),
+                     os.path.join(overlay_dir, f"{stem}.png"))
     write_text(os.path.join(out_dir, "detections.json"), json.dumps(doc, indent=1))
     return doc
 

@@ -105,8 +105,15 @@ def test_detect_writes_an_ibug_folder(detector, tmp_path):
 
     Image.new("RGB", (120, 90), (128, 128, 128)).save(tmp_path / "grey.png")
     out = tmp_path / "labels"
-    r = run("detect", FACES / "takeo.ppm", FACES / "breakingbad.jpg", tmp_path / "grey.png", "--out", out)
+    r = run("detect", FACES / "takeo.ppm", FACES / "breakingbad.jpg", tmp_path / "grey.png", "--out", out,
+            "--overlays", tmp_path / "overlays")
     assert r.exit_code == 0, r.output
+    # an overlay per photo with a face, outside the iBUG folder; the photo's size, reduced to 1024
+    assert sorted(p.name for p in (tmp_path / "overlays").iterdir()) == ["breakingbad.png", "takeo.png"]
+    assert max(Image.open(tmp_path / "overlays" / "breakingbad.png").size) == 1024
+    assert Image.open(tmp_path / "overlays" / "takeo.png").size == Image.open(FACES / "takeo.ppm").size
+    bad = run("detect", FACES / "takeo.ppm", "--out", tmp_path / "l2", "--overlays", tmp_path / "l2" / "o")
+    assert bad.exit_code == 2 and "inside --out" in bad.output
     assert f"no face: {tmp_path / 'grey.png'}" in r.output
     doc = json.loads((out / "detections.json").read_text())
     assert doc["no_face"] == [str(tmp_path / "grey.png")]

@@ -122,3 +122,23 @@ def test_average_weights_by_mask():
     mean, cov = average_textures([a, b], [ma, mb])
     assert mean[:, 0, 0].tolist() == [0.5] * 3 and mean[:, 0, 1].tolist() == [0.0] * 3
     assert mean[:, 1, 0].tolist() == [1.0] * 3 and cov[0].tolist() == [[2, 1], [1, 0]]
+
+
+def test_every_option_has_help_text():
+    """Every option of every `mmstn` command says what it does in --help."""
+    import click
+
+    from mmstn_runtime.cli.main import main as mmstn
+
+    missing = []
+
+    def walk(cmd, path):
+        if isinstance(cmd, click.Group):
+            for name, sub in cmd.commands.items():
+                walk(sub, path + [name])
+            return
+        missing.extend(f"{' '.join(path)} {p.opts[0]}" for p in cmd.params
+                       if isinstance(p, click.Option) and not p.help)
+
+    walk(mmstn, ["mmstn"])
+    assert not missing, missing

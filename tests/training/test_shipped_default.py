@@ -37,6 +37,14 @@ def test_eval_without_checkpoint_uses_the_shipped_localiser(tmp_path, model_300w
     m = json.loads((tmp_path / "e" / "metrics.json").read_text())["landmarks_300w"]
     sub = m["subsets"]["68"]
     assert sub["n_points"] == 68 and m["n_faces"] == 12
+    from mmstn_runtime.io import read_pts
+    import numpy as np
+
+    preds = sorted((tmp_path / "e" / "predictions").glob("*.pts"))
+    assert len(preds) == 12
+    for p in preds:  # 68 of 68 points, the inner mouth corners 61 and 65 included
+        pts = read_pts(p)
+        assert pts.shape == (68, 2) and np.isfinite(pts).all(), p
     # measured on all 554 test faces: 5.83 %; the untrained localiser gives about 22 %
     assert sub["outer_eye"]["mean"] < 0.10, sub["outer_eye"]
 
