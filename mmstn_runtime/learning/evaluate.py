@@ -170,7 +170,7 @@ def _euler_of(r: torch.Tensor) -> torch.Tensor:
 def ced_curve(nme: np.ndarray, max_nme: float = 0.2, n: int = 201):
     """Cumulative error distribution: ``(thresholds (n,), fraction of images <= threshold)``."""
     nme = np.asarray(nme, dtype=np.float64)
-    nme = nme[np.isfinite(nme)]
+    nme = nme[~np.isnan(nme)]  # +inf (a face missing a prediction) stays: never below a threshold
     x = np.linspace(0, max_nme, n)
     if not len(nme):
         return x, np.zeros_like(x)
@@ -188,7 +188,7 @@ def write_ced_png(path, curves: Dict[str, np.ndarray], max_nme: float = 0.2,
     fig, ax = plt.subplots(figsize=(5, 4))
     for name, nme in curves.items():
         x, y = ced_curve(nme, max_nme)
-        ax.plot(100 * x, y, label=f"{name} (n = {int(np.isfinite(nme).sum())})")
+        ax.plot(100 * x, y, label=f"{name} (n = {int((~np.isnan(np.asarray(nme, float))).sum())})")
     if mark is not None:
         ax.axvline(100 * mark, color="0.5", ls=":", lw=1)
     ax.set_xlabel(xlabel)

@@ -21,6 +21,11 @@ both: every figure is a ratio of distances); ``usable (N, 68)`` bool, the points
 A point the predictor cannot place (``usable`` False for every face, e.g. the jaw of a model
 without contour landmarks) is left out of every figure of its subset and listed in
 ``missing_points`` (1-based); ``n_points`` says how many points the figure is over.
+
+A face whose prediction of such a placed point is missing (not finite) where its ground truth
+is finite is **incomplete**: its NME is +inf, a failure at every threshold and 0 in the AUC, and
+the mean over faces is then +inf too (never a smaller denominator: dropping the face would let
+a worse predictor score better); ``incomplete_faces`` counts them per subset.
 """
 from __future__ import annotations
 
@@ -83,7 +88,7 @@ def point_errors(pred: np.ndarray, gt: np.ndarray, usable: Optional[np.ndarray] 
 def auc_ced(nme: np.ndarray, limit: float = AUC_LIMIT) -> float:
     """Area under the CED of ``nme (N,)`` from 0 to ``limit``, divided by ``limit``."""
     nme = np.asarray(nme, dtype=np.float64)
-    nme = nme[np.isfinite(nme)]
+    nme = nme[~np.isnan(nme)]  # +inf (an incomplete face) counts, as 0
     if not len(nme):
         return math.nan
     return float(np.maximum(0.0, limit - nme).mean() / limit)
@@ -102,20 +107,26 @@ def score_landmarks(pred: np.ndarray, gt: np.ndarray, usable: Optional[np.ndarra
     norms = normalisers(gt)
     n = err.shape[0]
     defined = np.isfinite(err).any(0)  # (68,) points placed on at least one face
+    gt_ok = np.isfinite(np.asarray(gt, np.float64)).all(-1)
+    placed = np.isfinite(np.asarray(pred, np.float64)).all(-1)
+    missing = defined[None] & gt_ok & ~placed  # (N, 68): a placed point not predicted here
     out = {"n_faces": int(n), "subsets": {}, "per_face": {}}
     for sname, idx in SUBSETS.items():
         e = err[:, idx]
         have = np.isfinite(e).any(1)
         mean_err = np.full(n, np.nan)
         mean_err[have] = np.nanmean(e[have], axis=1)
+        incomplete = missing[:, idx].any(1)
         sub = {"n_points": int(defined[idx].sum()),
-               "missing_points": [int(i) + 1 for i in idx if not defined[i]]}
+               "missing_points": [int(i) + 1 for i in idx if not defined[i]],
+               "incomplete_faces": int(incomplete.sum())}
         for norm in NORMALISERS:
             d = norms[norm]
             with np.errstate(divide="ignore", invalid="ignore"):
                 nme = np.where(d > 0, mean_err / d, np.nan)
+            nme = np.where(incomplete & (d > 0), np.inf, nme)
             out["per_face"][f"{sname}_{norm}"] = nme
-            fin = nme[np.isfinite(nme)]
+            fin = nme[~np.isnan(nme)]  # incomplete faces (inf) stay in
             fig = {"mean": float(fin.mean()) if len(fin) else math.nan,
                    "median": float(np.median(fin)) if len(fin) else math.nan,
                    "n_faces": int(len(fin))}
@@ -125,8 +136,10 @@ def score_landmarks(pred: np.ndarray, gt: np.ndarray, usable: Optional[np.ndarra
             sub[norm] = fig
         out["subsets"][sname] = sub
     d = np.where(np.isfinite(err)[..., None], np.asarray(pred, np.float64) - np.asarray(gt, np.float64), np.nan)
+    cnt_face = np.isfinite(d).all(-1).sum(1)[:, None]  # (N, 1) usable points per face
     with np.errstate(invalid="ignore", divide="ignore"):
-        per_face_offset = np.nanmean(d, axis=1) / norms["outer_eye"][:, None]  # (N, 2)
+        per_face_offset = np.where(cnt_face > 0, np.nansum(d, axis=1) / np.maximum(cnt_face, 1),
+                                   np.nan) / norms["outer_eye"][:, None]  # (N, 2)
     ok = np.isfinite(per_face_offset).all(1)
     out["mean_offset_outer_eye"] = per_face_offset[ok].mean(0) if ok.any() else np.full(2, np.nan)
     cnt = np.isfinite(err).sum(0)
@@ -142,6 +155,9 @@ def summary_rows(scores: dict):
     rows = []
     for sname, sub in scores["subsets"].items():
         pts = f"{sub['n_points']} of {len(SUBSETS[sname])} points"
+        if sub.get("incomplete_faces"):
+            pts += (f"; {sub['incomplete_faces']} face(s) missing a prediction count as "
+                    f"failures, NME inf")
         for norm in NORMALISERS:
             f = sub[norm]
             rows.append((f"NME {sname} / {norm} ({pts})",
@@ -229,15 +245,16 @@ def read_yaw_file(dataset) -> Optional[Dict[str, float]]:
 
 def yaw_bin_scores(nme: np.ndarray, yaw_deg: np.ndarray) -> dict:
     """The AFLW2000-3D figures: mean NME per |yaw| bin of :data:`YAW_BINS` and their mean
-    ("balanced"); ``nme, yaw_deg (N,)`` (NaN yaw or NME: left out)."""
+    ("balanced"); ``nme, yaw_deg (N,)`` (NaN yaw or NME: left out; +inf, a face missing a
+    prediction, stays in and makes its bin inf)."""
     nme, yaw = np.asarray(nme, np.float64), np.abs(np.asarray(yaw_deg, np.float64))
     bins = []
     for lo, hi in YAW_BINS:
-        sel = (yaw >= lo) & (yaw < hi) & np.isfinite(nme)
+        sel = (yaw >= lo) & (yaw < hi) & ~np.isnan(nme)
         bins.append({"lo": lo, "hi": hi if math.isfinite(hi) else None, "n_faces": int(sel.sum()),
                      "mean": float(nme[sel].mean()) if sel.any() else math.nan})
     means = [b["mean"] for b in bins]
-    return {"bins": bins, "balanced": float(np.mean(means)) if all(map(math.isfinite, means)) else math.nan}
+    return {"bins": bins, "balanced": float(np.mean(means)) if not any(map(math.isnan, means)) else math.nan}
 
 
 def yaw_bin_rows(figures: dict, label: str = "NME 68 / box"):

@@ -96,3 +96,41 @@ def test_evaluate_reports_a_known_offset_as_error_and_nme(tiny_model_path):
     iod = float(torch.linalg.vector_norm(target[0, 36] - target[0, 45]))
     assert math.isclose(row["nme"], 5.0 / iod, rel_tol=1e-6)  # evaluate measures in float32
     np.testing.assert_allclose(result["per_landmark"][available.numpy()], 5.0, atol=1e-5)  # float32
+
+
+def test_a_missing_prediction_is_a_failure_not_a_smaller_denominator():
+    """Writing the bad half of the predictions as NaN must not score better than writing them
+    (issue 18: 58.6 % -> 24.4 % failures before): a face missing a placed point is a failure
+    (NME inf), counted, and in the AUC as 0."""
+    import math
+
+    from mmstn_runtime.learning.landmark_metrics import score_landmarks, summary_rows
+
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(50, 150, (6, 68, 2))
+    gt[:, 36], gt[:, 45] = [60.0, 80.0], [140.0, 80.0]  # outer-eye distance 80 px
+    pred = gt + rng.normal(0, 1.0, gt.shape)  # about 1.6 % NME: good faces
+    bad = pred.copy()
+    bad[3:] += 20.0  # 35 % NME: failures
+    hidden = bad.copy()
+    hidden[3:] = np.nan  # the same failures, written as "nan nan"
+    hidden_one = bad.copy()
+    hidden_one[3:] = pred[3:]
+    hidden_one[5, 61] = np.nan  # one good face missing one point
+    s_bad, s_hidden = (score_landmarks(p, gt)["subsets"]["68"] for p in (bad, hidden))
+    f_bad, f_hidden = s_bad["outer_eye"], s_hidden["outer_eye"]
+    assert f_bad["failure_0.08"] == f_hidden["failure_0.08"] == 0.5
+    assert f_hidden["auc_0.08"] <= f_bad["auc_0.08"] + 1e-12
+    assert math.isinf(f_hidden["mean"]) and s_hidden["incomplete_faces"] == 3
+    assert f_hidden["n_faces"] == 6 and s_hidden["n_points"] == 68
+    one = score_landmarks(hidden_one, gt)
+    assert one["subsets"]["68"]["incomplete_faces"] == 1 and one["subsets"]["51"]["incomplete_faces"] == 1
+    assert one["subsets"]["68"]["outer_eye"]["failure_0.08"] == 1 / 6
+    assert math.isinf(one["per_face"]["68_outer_eye"][5])
+    text = dict(summary_rows(score_landmarks(hidden, gt)))
+    assert any("3 face(s) missing a prediction count as failures" in k for k in text)
+    # a point no face has (a model without that landmark) is still left out, not a failure
+    absent = pred.copy()
+    absent[:, 60] = np.nan
+    s = score_landmarks(absent, gt)["subsets"]["68"]
+    assert s["n_points"] == 67 and s["incomplete_faces"] == 0 and s["missing_points"] == [61]
