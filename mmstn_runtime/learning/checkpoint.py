@@ -167,6 +167,12 @@ def load_for_inference(checkpoint, model_path=None, device=None, jaw=None):
     ck = read_checkpoint(checkpoint)
     if "localiser" not in ck or "config" not in ck:
         raise CheckpointError(f"{checkpoint}: not an mmstn training checkpoint")
+    if ck.get("weights_sha256"):
+        from mmstn_runtime.learning.shipped import weights_digest
+
+        if not isinstance(ck["localiser"], dict) or weights_digest(ck["localiser"]) != ck["weights_sha256"]:
+            raise CheckpointError(f"{checkpoint}: the localiser's weights do not match their "
+                                  f"sha256 (a damaged file); download or export it again")
     cfg = copy.deepcopy(ck["config"])
     if model_path is not None:
         cfg["model"]["path"] = os.fspath(model_path)

@@ -4,7 +4,8 @@ checkpoint becomes such a file.
 A shipped file holds what inference needs and nothing of the run's state: ``localiser`` (the
 state dict, float32), ``config`` (the training config; ``model.path`` is where the model file is
 expected, relative to the repository), ``n_params``, ``input_size``, ``model_fingerprint``
-(sha256 of the model file's mean and basis, so a different model file is refused) and ``trained_on``
+(sha256 of the model file's mean and basis, so a different model file is refused),
+``weights_sha256`` (:func:`weights_digest` of the localiser: a damaged file is refused) and ``trained_on``
 (a line on the training data and its terms), ``model_build`` (the command that builds the model
 file). It loads with ``torch.load(weights_only=True)``.
 
@@ -22,7 +23,8 @@ import numpy as np
 import torch
 
 __all__ = ["REPO_ROOT", "DEFAULT_WEIGHTS", "WEIGHTS_NAME", "default_weights", "packaged_file",
-           "shipped_model_path", "model_fingerprint", "export_weights"]
+           "shipped_model_path", "model_fingerprint", "weights_digest", "add_weights_digest",
+           "export_weights"]
 
 #: the repository (or source tree) this package sits in
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -85,6 +87,32 @@ def model_fingerprint(path) -> str:
     return h.hexdigest()
 
 
+def weights_digest(state: dict) -> str:
+    """sha256 of a state dict: every tensor's name, dtype, shape and bytes, in name order (a
+    flipped bit in any weight changes it)."""
+    h = hashlib.sha256()
+    for name in sorted(state):
+        t = state[name]
+        if not isinstance(t, torch.Tensor):
+            continue
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def add_weights_digest(path) -> str:
+    """Store :func:`weights_digest` in a shipped file made before it had one (atomically);
+    returns the digest."""
+    from mmstn_runtime.atomic import atomic_path
+
+    obj = torch.load(os.fspath(path), map_location="cpu", weights_only=True)
+    obj["weights_sha256"] = weights_digest(obj["localiser"])
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+    return obj["weights_sha256"]
+
+
 def export_weights(checkpoint, out, trained_on: str, model_build: str = "") -> str:
     """Write the shipped form of a training checkpoint to ``out`` (atomically); returns ``out``."""
     from mmstn_runtime.atomic import atomic_path
@@ -96,7 +124,8 @@ def export_weights(checkpoint, out, trained_on: str, model_build: str = "") -> s
     obj = {"localiser": state, "config": cfg, "n_params": stn.model.n_params,
            "input_size": cfg["data"]["input_size"],
            "model_fingerprint": model_fingerprint(cfg["model"]["path"]),
-           "trained_on": trained_on, "model_build": model_build, "format": "mmstn-localiser-1"}
+           "trained_on": trained_on, "model_build": model_build, "format": "mmstn-localiser-1",
+           "weights_sha256": weights_digest(state)}
     with atomic_path(out) as tmp:
         torch.save(obj, tmp)
     return os.fspath(out)

@@ -80,3 +80,37 @@ def test_fingerprint_refuses_an_external_link(exported, tmp_path):
         model_fingerprint(linked)
     assert str(e.value).startswith(f"{linked}: basis is an external link to {elsewhere}:/basis")
     assert len(model_fingerprint(d / "model.h5")) == 64
+
+
+def test_a_flipped_bit_in_the_weights_is_refused(exported, tmp_path):
+    """One bit of one float of the localiser changed: the stored sha256 no longer matches."""
+    d, out = exported
+    obj = torch.load(out, map_location="cpu", weights_only=True)
+    assert len(obj["weights_sha256"]) == 64
+    name = sorted(k for k, v in obj["localiser"].items() if v.is_floating_point())[0]
+    raw = obj["localiser"][name].view(-1).view(torch.int32)
+    raw[0] ^= 1  # the lowest mantissa bit
+    torch.save(obj, tmp_path / "flipped.pt")
+    with pytest.raises(CheckpointError, match="do not match their sha256"):
+        load_for_inference(tmp_path / "flipped.pt")
+
+
+def test_the_fingerprint_covers_the_basis(exported, tmp_path):
+    """The model check hashes the basis too: a basis changed alone is refused."""
+    d, out = exported
+    other = tmp_path / "basis.h5"
+    shutil.copy(d / "model.h5", other)
+    import h5py
+    with h5py.File(other, "r+") as f:
+        f["basis"][0, 0, 0, 2] += 1e-3
+    with pytest.raises(CheckpointError, match="not the model .* was trained with"):
+        load_for_inference(out, other)
+
+
+def test_the_shipped_file_carries_its_weights_digest():
+    from mmstn_runtime.learning.shipped import DEFAULT_WEIGHTS, weights_digest
+    from tests.conftest import skip_without
+
+    skip_without(DEFAULT_WEIGHTS)
+    obj = torch.load(DEFAULT_WEIGHTS, map_location="cpu", weights_only=True)
+    assert obj.get("weights_sha256") == weights_digest(obj["localiser"])
