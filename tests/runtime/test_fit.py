@@ -185,4 +185,6 @@ class TestRealPhotos:
         assert int(res.usable[0].sum()) == 50 and len(common) == 50
         assert 5.5 < eos_error < 6.6  # the shared README's figure for eos-py is 6.1 px
         assert ours < eos_error
-        assert abs(ours - 5.654) < 0.005, ours  # measured 5.654 px: a worse fit is a regression
+        # measured 5.654 px; the optimum is pinned by test_optimal (least_squares), so a bound
+        # that lets a better fit pass: at most the measured value plus rounding
+        assert ours < 5.654 + 0.005, ours

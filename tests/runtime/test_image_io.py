@@ -33,9 +33,13 @@ def test_16bit_grey_is_scaled_not_clipped(tmp_path):
     assert t.shape == (1, 3, 8, 64) and abs(float(t.mean()) - 0.5) < 0.01
 
 
-@pytest.mark.parametrize("orientation, upright", [
-    (3, lambda a: a[::-1, ::-1]), (6, lambda a: np.rot90(a, -1)), (8, lambda a: np.rot90(a, 1)),
-    (2, lambda a: a[:, ::-1]), (5, lambda a: a.transpose(1, 0, 2))])
+@pytest.mark.parametrize("orientation, upright", [  # all eight, as the EXIF table says them:
+    (1, lambda a: a), (2, lambda a: a[:, ::-1]),  # 2: mirror horizontal
+    (3, lambda a: np.rot90(a, 2)), (4, lambda a: a[::-1]),  # 3: rotate 180; 4: mirror vertical
+    (5, lambda a: np.rot90(a[:, ::-1], 1)),  # mirror horizontal, then rotate 270 CW
+    (6, lambda a: np.rot90(a, -1)),  # rotate 90 CW
+    (7, lambda a: np.rot90(a[:, ::-1], -1)),  # mirror horizontal, then rotate 90 CW
+    (8, lambda a: np.rot90(a, 1))])  # rotate 270 CW
 def test_exif_orientation_is_applied(tmp_path, orientation, upright):
     a = _asymmetric()
     path = _save_with_orientation(tmp_path / "r.png", a, orientation)
@@ -140,3 +144,26 @@ def test_fit_folder_skips_a_bomb_and_reads_16bit(model_path, tmp_path, monkeypat
     a = np.asarray(Image.open(tmp_path / "o" / "t8_texture.png"), float)
     b = np.asarray(Image.open(tmp_path / "o" / "t16_texture.png"), float)
     assert np.abs(a - b).max() <= 1.0
+
+
+def test_reduced_decode_and_face_scaled_round_trip_exactly(tmp_path):
+    """A block at known full-resolution pixels, decoded reduced by 4 (box filter): its centroid
+    in the reduced image mapped back by Face.scaled ((x + 0.5) k - 0.5) is the full-resolution
+    centroid, to 1e-9 px (without the half-pixel terms it is 1.5 px off)."""
+    from mmstn_runtime.fitting.detect import Face
+    from mmstn_runtime.io import read_image, to_full_resolution
+
+    a = np.zeros((300, 400, 3), np.uint8)
+    a[80:96, 40:48] = 255  # pixel centres 40..47 x 80..95: centroid (43.5, 87.5)
+    Image.fromarray(a).save(tmp_path / "block.png")
+    d = read_image(tmp_path / "block.png", "RGB", work_pixels=400 * 300 // 16)
+    assert d.scale == 4 and d.image.size == (100, 75)
+    r = np.asarray(d.image, np.float64)[..., 0]
+    ys, xs = np.mgrid[0:r.shape[0], 0:r.shape[1]]
+    centroid = np.array([(xs * r).sum() / r.sum(), (ys * r).sum() / r.sum()])
+    np.testing.assert_allclose(centroid, [10.5, 21.5], atol=1e-12)  # rows 20-23, cols 10-11
+    face = Face(np.array([*centroid, *centroid]), 1.0, centroid[None].copy())
+    full = face.scaled(d.scale)
+    np.testing.assert_allclose(full.landmarks[0], [43.5, 87.5], atol=1e-9)
+    np.testing.assert_allclose(full.box, [43.5, 87.5, 43.5, 87.5], atol=1e-9)
+    np.testing.assert_allclose(to_full_resolution(centroid, d.scale), [43.5, 87.5], atol=1e-9)
