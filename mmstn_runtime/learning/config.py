@@ -26,7 +26,7 @@ DEFAULT_CONFIG: Dict[str, dict] = {
     "augment": {"enabled": False, "scale": 0.1, "rotate_deg": 15.0, "translate": 0.05,
                 "brightness": 0.3, "contrast": 0.3, "saturation": 0.3, "grayscale": 0.05,
                 "occlusion": 0.3, "occlusion_size": 0.4},
-    "localiser": {"backbone": "compact", "weights": "", "fill": 0.6, "init_std": 1e-3,
+    "localiser": {"backbone": "compact", "weights": "", "init_from": "", "fill": 0.6, "init_std": 1e-3,
                   "pool": "spatial",
                   # what the backbone's weights expect (identity: the images as the STN samples
                   # them, RGB in [0, 1]); mean / std in input_range units, backbone channel order
@@ -188,7 +188,7 @@ def load_config(path, overrides=()) -> dict:
         user.setdefault(section, {})[key] = value
     cfg = merge_config(user, path)
     base = os.path.dirname(os.path.abspath(path))
-    for section, key in (("model", "path"), ("localiser", "weights")):
+    for section, key in (("model", "path"), ("localiser", "weights"), ("localiser", "init_from")):
         p = cfg[section][key]
         if p and not os.path.isabs(p) and not os.path.exists(p) \
                 and os.path.exists(os.path.join(base, p)):

@@ -44,6 +44,28 @@ __all__ = ["main", "train_one_epoch"]
 log = logging.getLogger("mmstn.train")
 
 
+def resumed_from_checkpoint(out_dir, resume: bool) -> bool:
+    """True when this run continues from ``out_dir/checkpoint.pt`` (its weights win over
+    ``localiser.init_from``)."""
+    return bool(resume) and os.path.isfile(os.path.join(os.fspath(out_dir), "checkpoint.pt"))
+
+
+def init_localiser_from(localiser, path) -> None:
+    """``localiser.init_from``: start from the localiser weights of a training checkpoint or a
+    shipped file (fine-tuning; the same architecture and model size, checked strictly; the
+    optimiser and schedule start afresh).
+
+    Raises:
+        CheckpointError: unreadable, not an mmstn checkpoint, or another architecture."""
+    from mmstn_runtime.learning.checkpoint import CheckpointError, load_localiser_state, read_checkpoint
+
+    ck = read_checkpoint(path)
+    if not isinstance(ck.get("localiser"), dict):
+        raise CheckpointError(f"{path}: not an mmstn checkpoint (no localiser weights)")
+    load_localiser_state(localiser, ck["localiser"], path)
+    log.info("localiser initialised from %s", path)
+
+
 def train_one_epoch(stn, localiser, optimizer, scheduler, loader, cfg, state, hooks) -> bool:
     """Run the rest of the current epoch (or until the step limit); returns True when the
     epoch ran to its end. ``state`` holds step, epoch, batch_in_epoch and the running sums;
@@ -186,7 +208,10 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
             != train_ds.n_landmarks:
         raise DatasetError(f"{_label(data)}: landmarks are {train_ds.scheme} ({train_ds.n_landmarks} "
                            f"points) but model.landmark_set is {cfg['model']['landmark_set']!r}")
-    localiser = build_localiser(cfg, model).to(device)
+    localiser = build_localiser(cfg, model)
+    if cfg["localiser"].get("init_from") and not resumed_from_checkpoint(out_dir, resume):
+        init_localiser_from(localiser, cfg["localiser"]["init_from"])
+    localiser = localiser.to(device)
     stn = MorphableSTN(model, None, cfg["model"]["landmark_set"], cfg["model"]["visibility"],
                        jaw=cfg["model"]["jaw"])
     train_loc = localiser

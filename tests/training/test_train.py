@@ -199,3 +199,28 @@ def test_torchrun_two_processes_match_one(tmp_path, tiny_config, tiny_synth):
     print("max relative difference", max(abs(a - b) / abs(a) for (_, a), (_, b) in zip(l1, l2)))
     ck = torch.load(tmp_path / "two" / "checkpoint.pt", map_location="cpu", weights_only=True)
     assert ck["world_size"] == 2 and len(ck["rng"]) == 2
+
+
+def test_init_from_starts_from_another_runs_localiser(tmp_path, tiny_config, tiny_synth):
+    """localiser.init_from: a fine-tuning run starts from the given checkpoint's weights (after
+    one step at lr 1e-12 they are still those, to 1e-6); another architecture is one error."""
+    import pytest
+
+    from mmstn_runtime.learning.checkpoint import CheckpointError
+
+    main(load_config(tiny_config), tiny_synth, tmp_path / "a", max_steps=3)
+    cfg = load_config(tiny_config, [f"localiser.init_from={tmp_path / 'a' / 'checkpoint.pt'}",
+                                    "optim.lr=1e-12", "log.val_at_start=false"])
+    main(cfg, tiny_synth, tmp_path / "b", max_steps=1)
+    a = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=True)["localiser"]
+    b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)["localiser"]
+    fresh = main(load_config(tiny_config, ["optim.lr=1e-12", "log.val_at_start=false"]), tiny_synth,
+                 tmp_path / "c", max_steps=1)
+    c = torch.load(tmp_path / "c" / "checkpoint.pt", weights_only=True)["localiser"]
+    floats = [k for k, v in a.items() if v.is_floating_point() and "running" not in k]
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in floats)
+    assert not all(torch.allclose(a[k], c[k], atol=1e-6) for k in floats) and fresh["step"] == 1
+    bad = load_config(tiny_config, [f"localiser.init_from={tmp_path / 'a' / 'checkpoint.pt'}",
+                                    "localiser.backbone=mobilenet_v2"])
+    with pytest.raises(CheckpointError, match="checkpoint.pt: "):
+        main(bad, tiny_synth, tmp_path / "d", max_steps=1)
