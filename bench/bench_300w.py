@@ -26,7 +26,7 @@ import torch
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
 
-from mmstn_runtime.atomic import save_pil, write_text  # noqa: E402
+from mmstn_format.atomic import save_pil, write_text  # noqa: E402
 from mmstn_runtime.learning.checkpoint import load_for_inference  # noqa: E402
 from mmstn_runtime.learning.data import FaceDataset, collate_with_flips, open_records  # noqa: E402
 from mmstn_runtime.learning.normalize import (average_textures, contact_sheet,  # noqa: E402

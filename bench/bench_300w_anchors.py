@@ -31,7 +31,7 @@ from PIL import Image
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from data_recipes.ibug300w import fetch_300w  # noqa: E402
-from mmstn_runtime.atomic import write_text  # noqa: E402
+from mmstn_format.atomic import write_text  # noqa: E402
 from mmstn_runtime.core.model import GeometryImageModel  # noqa: E402
 from mmstn_runtime.fitting.fit import fit_landmarks  # noqa: E402
 from mmstn_runtime.learning.evaluate import write_ced_png  # noqa: E402

@@ -31,7 +31,7 @@ import torch.nn.functional as F
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, ".."))
 
-from mmstn_runtime.atomic import write_text  # noqa: E402
+from mmstn_format.atomic import write_text  # noqa: E402
 from mmstn_runtime.core.stn import MorphableSTN  # noqa: E402
 from mmstn_runtime.learning.checkpoint import load_for_inference  # noqa: E402
 from mmstn_runtime.learning.shipped import default_weights  # noqa: E402

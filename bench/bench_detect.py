@@ -113,7 +113,7 @@ def write_sheet(path, rows, cell=200):
     """Per photo: face region with detected (green o) and fitted (red x) landmarks | texture."""
     from PIL import Image, ImageDraw
 
-    from mmstn_runtime.atomic import save_pil
+    from mmstn_format.atomic import save_pil
     from mmstn_runtime.learning.data import crop_image
 
     sheet = Image.new("RGB", (2 * cell * 2, cell * 2), (255, 255, 255))

@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from mmstn_runtime.atomic import write_text  # noqa: E402
+from mmstn_format.atomic import write_text  # noqa: E402
 from mmstn_runtime.fitting.detect import VERIFY_BELOW, FaceDetector, box_iou, landmark_box  # noqa: E402
 from mmstn_runtime.io import WORK_PIXELS, read_image, read_pts  # noqa: E402
 

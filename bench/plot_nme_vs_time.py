@@ -10,7 +10,7 @@ import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from mmstn_runtime.atomic import save_figure  # noqa: E402
+from mmstn_format.atomic import save_figure  # noqa: E402
 
 
 def main(argv=None) -> int:

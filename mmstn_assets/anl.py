@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mmstn_runtime.atomic import atomic_path
+from mmstn_format.atomic import atomic_path
 from .errors import AssetError
 from .linear_model import require_file
 

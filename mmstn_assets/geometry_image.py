@@ -12,13 +12,12 @@ import json
 import h5py
 import numpy as np
 
-from mmstn_runtime.atomic import atomic_path
+from mmstn_format.atomic import atomic_path
 from .contour import ContourCurves
 from .errors import AssetError
-from mmstn_runtime.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, unsafe_object
+from mmstn_format.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, unsafe_object
+from mmstn_format.schema import MODEL_FORMAT as FORMAT, MODEL_FORMAT_VERSION as FORMAT_VERSION
 
-FORMAT = "mmstn-geometry-image"
-FORMAT_VERSION = 1
 REQUIRED_ATTRS = ("format", "format_version", "units", "height", "width", "n_identity", "n_expression", "source", "provenance")
 
 

@@ -19,7 +19,7 @@ import numpy as np
 import scipy.io
 
 from . import __version__, remesh
-from mmstn_runtime.atomic import atomic_path
+from mmstn_format.atomic import atomic_path
 from .errors import AssetError
 from .geometry_image import GeometryImage, LandmarkSet
 from .landmark_sets import AFLW21_FROM_IBUG, IBUG68_NAMES
@@ -54,7 +54,7 @@ def _load_v73(path, names) -> dict[str, np.ndarray]:
         raise AssetError(f"cannot read MATLAB v7.3 file ({str(err).splitlines()[0]})", path) from None
     out = {}
     with f:
-        from mmstn_runtime.safe_hdf5 import unsafe_object
+        from mmstn_format.safe_hdf5 import unsafe_object
 
         unsafe = unsafe_object(f)
         if unsafe:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmstn_runtime.atomic import atomic_path
+from mmstn_format.atomic import atomic_path
 from .geometry_image import GeometryImage
 
 

@@ -15,9 +15,9 @@ import json
 import h5py
 import numpy as np
 
-from mmstn_runtime.atomic import atomic_path
+from mmstn_format.atomic import atomic_path
 from .errors import AssetError
-from mmstn_runtime.safe_hdf5 import unsafe_object
+from mmstn_format.safe_hdf5 import unsafe_object
 from .prepare import PreparedLandmarks, PreparedModel
 
 FORMAT = "mmstn-embedding"

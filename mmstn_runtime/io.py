@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from mmstn_runtime.atomic import atomic_path, save_pil
+from mmstn_format.atomic import atomic_path, save_pil
 
 __all__ = ["read_pts", "write_pts", "read_image", "load_image", "save_image", "DecodedImage",
            "ImageReadError", "image_to_tensor", "tensor_to_image", "MAX_DECODE_PIXELS", "WORK_PIXELS",

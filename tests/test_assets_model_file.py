@@ -172,7 +172,7 @@ def test_a_killed_writers_temporary_is_removed_by_the_next_write(tmp_path):
     import subprocess
     import sys
 
-    from mmstn_runtime.atomic import atomic_path as runtime_atomic_path
+    from mmstn_format.atomic import atomic_path as runtime_atomic_path
 
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()

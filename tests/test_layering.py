@@ -1,4 +1,6 @@
-"""The package rules of the brief: mmstn_assets never imports torch; mmstn_runtime never imports mmstn_assets."""
+"""The package rules of the brief: mmstn_assets never imports torch; mmstn_runtime never imports
+mmstn_assets; the file contract both share (mmstn_format) imports neither of them nor torch,
+and mmstn_assets does not import mmstn_runtime."""
 
 import subprocess
 import sys
@@ -17,6 +19,27 @@ def test_assets_do_not_import_torch():
         "    importlib.import_module(m.name)\n"
         "import mmstn_assets.cli")
     assert "mmstn_assets.pipeline" in loaded and "torch" not in loaded
+
+
+def test_assets_do_not_import_the_runtime():
+    loaded = _modules_after(
+        "import pkgutil, importlib, mmstn_assets\n"
+        "for m in pkgutil.walk_packages(mmstn_assets.__path__, 'mmstn_assets.'):\n"
+        "    importlib.import_module(m.name)\n"
+        "import mmstn_assets.cli")
+    assert "mmstn_format.atomic" in loaded and "mmstn_format.safe_hdf5" in loaded
+    assert not any(name.startswith("mmstn_runtime") for name in loaded), \
+        sorted(n for n in loaded if n.startswith("mmstn_runtime"))
+
+
+def test_the_format_package_stands_alone():
+    loaded = _modules_after(
+        "import pkgutil, importlib, mmstn_format\n"
+        "for m in pkgutil.walk_packages(mmstn_format.__path__, 'mmstn_format.'):\n"
+        "    importlib.import_module(m.name)")
+    assert {"mmstn_format.atomic", "mmstn_format.safe_hdf5", "mmstn_format.schema"} <= loaded
+    assert "torch" not in loaded
+    assert not any(n.startswith(("mmstn_runtime", "mmstn_assets")) for n in loaded)
 
 
 def test_runtime_does_not_import_assets():

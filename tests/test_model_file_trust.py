@@ -16,7 +16,7 @@ from click.testing import CliRunner
 
 from mmstn_assets import geometry_image
 from mmstn_assets.cli import main as assets_cli
-from mmstn_runtime import safe_hdf5 as runtime_safe
+from mmstn_format import safe_hdf5 as shared_safe
 from mmstn_runtime.cli.main import main as mmstn
 from mmstn_runtime.core.model import GeometryImageModel, ModelFormatError
 from tests.test_assets_model_file import small_image
@@ -169,7 +169,7 @@ def test_a_fresh_file_verifies_and_both_packages_agree(tmp_path):
     assert result.exit_code == 0 and "valid, checksum verified" in result.output, result.output
     with h5py.File(model) as f:
         stored = f.attrs["datasets_sha256"]
-        assert geometry_image.datasets_sha256(f) == runtime_safe.datasets_sha256(f) == stored
+        assert geometry_image.datasets_sha256(f) == shared_safe.datasets_sha256(f) == stored
     GeometryImageModel.from_file(model)
 
 
@@ -214,14 +214,17 @@ def test_the_other_hdf5_readers_refuse_links_out_of_the_file(reader, tmp_path):
         read()
 
 
-def test_the_asset_readers_use_the_runtime_safe_hdf5():
+def test_the_asset_readers_use_the_shared_safe_hdf5():
     """One copy of the link/VDS/external checks and the checksum: every asset module that
-    reads or writes HDF5 uses mmstn_runtime.safe_hdf5's functions (torch-free)."""
+    reads or writes HDF5 uses mmstn_format.safe_hdf5's functions (torch-free)."""
     from mmstn_assets import matlab, stage_file
     from mmstn_assets.sources import bfm2017
 
-    assert geometry_image.unsafe_object is runtime_safe.unsafe_object
-    assert geometry_image.datasets_sha256 is runtime_safe.datasets_sha256
-    assert stage_file.unsafe_object is runtime_safe.unsafe_object
+    assert geometry_image.unsafe_object is shared_safe.unsafe_object
+    assert geometry_image.datasets_sha256 is shared_safe.datasets_sha256
+    assert stage_file.unsafe_object is shared_safe.unsafe_object
+    from mmstn_runtime.core import model as runtime_model
+
+    assert runtime_model.unsafe_object is shared_safe.unsafe_object  # the reader's, the same
     for module in (matlab, bfm2017):  # imported where used
-        assert "from mmstn_runtime.safe_hdf5 import unsafe_object" in inspect.getsource(module)
+        assert "from mmstn_format.safe_hdf5 import unsafe_object" in inspect.getsource(module)

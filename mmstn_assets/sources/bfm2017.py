@@ -56,7 +56,7 @@ def read_bfm2017(bfm=None, expressions=None, **_ignored) -> LinearFaceModel:
     except OSError as err:
         raise AssetError(f"not an HDF5 file ({str(err).splitlines()[0]})", path) from None
     with f:
-        from mmstn_runtime.safe_hdf5 import unsafe_object
+        from mmstn_format.safe_hdf5 import unsafe_object
 
         unsafe = unsafe_object(f)
         if unsafe:

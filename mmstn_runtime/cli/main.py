@@ -13,7 +13,7 @@ import click
 import numpy as np
 import torch
 
-from mmstn_runtime.atomic import atomic_path
+from mmstn_format.atomic import atomic_path
 from mmstn_runtime.cli.detection import detection_options, detector_factory
 from mmstn_runtime.core.model import JAW_CONVENTIONS
 

@@ -16,7 +16,7 @@ import os
 import click
 import numpy as np
 
-from mmstn_runtime.atomic import write_text
+from mmstn_format.atomic import write_text
 from mmstn_runtime.cli.detection import detection_options, detector_factory
 from mmstn_runtime.core.model import JAW_CONVENTIONS
 

@@ -17,7 +17,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from mmstn_runtime.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, unsafe_object
+from mmstn_format.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, unsafe_object
+from mmstn_format.schema import MODEL_FORMAT, MODEL_FORMAT_VERSION
 from mmstn_runtime.core.contour import JawCurves, contour_tensors, read_contour_group
 
 __all__ = ["ModelFormatError", "GeometryImageModel", "FORMAT_NAME", "FORMAT_MAJOR", "JAW_CONVENTIONS",
@@ -35,8 +36,8 @@ def check_jaw(jaw: str) -> str:
         raise ValueError(f"jaw must be one of {', '.join(JAW_CONVENTIONS)}, got {jaw!r}")
     return jaw
 
-FORMAT_NAME = "mmstn-geometry-image"
-FORMAT_MAJOR = 1
+FORMAT_NAME = MODEL_FORMAT  # the file format both sides share (mmstn_format.schema)
+FORMAT_MAJOR = MODEL_FORMAT_VERSION
 
 
 class ModelFormatError(ValueError):

@@ -14,7 +14,7 @@ from typing import List, Optional, Sequence
 import numpy as np
 from PIL import Image, ImageDraw
 
-from mmstn_runtime.atomic import atomic_path, save_pil
+from mmstn_format.atomic import atomic_path, save_pil
 
 __all__ = ["grid_lines", "write_overlay", "face_cell", "named_contact_sheet", "detection_overlay"]
 

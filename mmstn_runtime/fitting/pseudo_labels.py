@@ -17,7 +17,7 @@ from typing import Sequence
 
 import numpy as np
 
-from mmstn_runtime.atomic import save_pil, write_text
+from mmstn_format.atomic import save_pil, write_text
 from mmstn_runtime.io import WORK_PIXELS, ImageReadError, read_image, to_full_resolution, write_pts
 
 __all__ = ["face_crop_box", "write_pseudo_labels"]

@@ -21,7 +21,7 @@ from typing import Dict, List, Optional
 import numpy as np
 import torch
 
-from mmstn_runtime.atomic import save_figure
+from mmstn_format.atomic import save_figure
 from mmstn_runtime.learning.data.schemes import OUTER_EYE_CORNERS
 from mmstn_runtime.learning.predictions import crop_to_image
 from mmstn_runtime.core.geometry import axis_angle_to_matrix

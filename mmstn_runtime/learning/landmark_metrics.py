@@ -36,7 +36,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from mmstn_runtime.atomic import write_text
+from mmstn_format.atomic import write_text
 from mmstn_runtime.learning.data.schemes import OUTER_EYE_CORNERS
 
 __all__ = ["SUBSETS", "NORMALISERS", "FAILURE_THRESHOLDS", "AUC_LIMIT", "normalisers",

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from mmstn_runtime.atomic import save_pil, write_text
+from mmstn_format.atomic import save_pil, write_text
 from mmstn_runtime.learning.data import Record, crop_box, crop_image, list_images
 from mmstn_runtime.learning.data.readers import IMAGE_EXTENSIONS
 from mmstn_runtime.io import read_pts

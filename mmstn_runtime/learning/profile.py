@@ -339,7 +339,7 @@ def _profile_record(i: int) -> dict:
     image ``i * views + k``, whatever process made it)."""
     from PIL import Image
 
-    from mmstn_runtime.atomic import save_pil
+    from mmstn_format.atomic import save_pil
     from mmstn_runtime.io import read_image, write_pts
 
     w = _WORKER
@@ -382,7 +382,7 @@ def write_profiles(model, records, out_dir, seed: int = 0,
     import h5py
     from tqdm import tqdm
 
-    from mmstn_runtime.atomic import save_pil
+    from mmstn_format.atomic import save_pil
     from mmstn_runtime.fitting.fit import fit_landmarks
 
     records = [r for r in records if r.scheme == JAW_SET and r.confidence is not None

@@ -15,7 +15,7 @@ import json
 import os
 from typing import Iterable, List, Optional
 
-from mmstn_runtime.atomic import write_text
+from mmstn_format.atomic import write_text
 
 __all__ = ["write_report"]
 

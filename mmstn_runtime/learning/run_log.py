@@ -5,7 +5,7 @@ import csv
 import io
 import os
 
-from mmstn_runtime.atomic import write_text
+from mmstn_format.atomic import write_text
 
 __all__ = ["METRIC_COLUMNS", "truncate_metrics", "append_metrics", "write_curves"]
 
@@ -97,7 +97,7 @@ def write_texture_sheet(stn, localiser, loader, png_path, n: int = 16, columns: 
     import torch
     from PIL import Image
 
-    from mmstn_runtime.atomic import save_pil
+    from mmstn_format.atomic import save_pil
 
     crops, textures = [], []
     device = next(localiser.parameters()).device

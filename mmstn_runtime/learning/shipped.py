@@ -70,12 +70,12 @@ def model_fingerprint(path) -> str:
 
     Raises:
         ModelFormatError: the file holds a link, virtual dataset or external storage
-            (:func:`mmstn_runtime.safe_hdf5.unsafe_object`), checked before anything is read.
+            (:func:`mmstn_format.safe_hdf5.unsafe_object`), checked before anything is read.
     """
     import h5py
 
     from mmstn_runtime.core.model import ModelFormatError
-    from mmstn_runtime.safe_hdf5 import unsafe_object
+    from mmstn_format.safe_hdf5 import unsafe_object
 
     h = hashlib.sha256()
     with h5py.File(os.fspath(path), "r") as f:
@@ -104,7 +104,7 @@ def weights_digest(state: dict) -> str:
 def add_weights_digest(path) -> str:
     """Store :func:`weights_digest` in a shipped file made before it had one (atomically);
     returns the digest."""
-    from mmstn_runtime.atomic import atomic_path
+    from mmstn_format.atomic import atomic_path
 
     obj = torch.load(os.fspath(path), map_location="cpu", weights_only=True)
     obj["weights_sha256"] = weights_digest(obj["localiser"])
@@ -115,7 +115,7 @@ def add_weights_digest(path) -> str:
 
 def export_weights(checkpoint, out, trained_on: str, model_build: str = "") -> str:
     """Write the shipped form of a training checkpoint to ``out`` (atomically); returns ``out``."""
-    from mmstn_runtime.atomic import atomic_path
+    from mmstn_format.atomic import atomic_path
     from mmstn_runtime.learning.checkpoint import load_for_inference
 
     stn, localiser, cfg = load_for_inference(checkpoint)

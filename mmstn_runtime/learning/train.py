@@ -34,7 +34,7 @@ from mmstn_runtime.learning.data.readers import DatasetError
 from mmstn_runtime.learning.distributed import (all_reduce, dist_info, init_process_group, pick_device,
                                                 sync_batchnorm)
 from mmstn_runtime.learning.objective import balance_warning, step_losses
-from mmstn_runtime.atomic import write_text
+from mmstn_format.atomic import write_text
 from mmstn_runtime.learning.report import write_report
 from mmstn_runtime.learning.run_log import append_metrics, truncate_metrics, write_curves, write_texture_sheet
 from mmstn_runtime.core.stn import MorphableSTN

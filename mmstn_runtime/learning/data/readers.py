@@ -220,7 +220,7 @@ def read_synthetic(root, landmark_set: Optional[str] = None, jaw: str = "contour
     path = os.path.join(root, "labels.h5")
     if not os.path.isfile(path):
         raise DatasetError(f"{root}: no labels.h5 (not a folder written by mmstn synth)")
-    from mmstn_runtime.safe_hdf5 import unsafe_object
+    from mmstn_format.safe_hdf5 import unsafe_object
 
     try:
         f = h5py.File(path, "r")

@@ -4,8 +4,8 @@ A model or label file may only hold its own data: an external link, a soft link,
 dataset or a dataset with external raw storage could make a reader open any local file (or
 block on a FIFO), so :func:`unsafe_object` names the first such object before anything is
 read. :func:`datasets_sha256` hashes every dataset of a file generically (a dataset added
-later is covered without naming it). mmstn_assets uses these same functions (this module
-imports neither torch nor anything of mmstn_assets).
+later is covered without naming it). mmstn_assets and mmstn_runtime both use these functions
+(this module imports neither torch nor either package).
 """
 from __future__ import annotations
 

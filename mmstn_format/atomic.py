@@ -1,6 +1,6 @@
 """Write an output file through a temporary sibling and rename it into place (no half files).
 
-Shared by mmstn_assets (model files, previews) and the runtime: it imports no torch.
+Shared by mmstn_assets (model files, previews) and mmstn_runtime: it imports no torch.
 """
 
 from __future__ import annotations
