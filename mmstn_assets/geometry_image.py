@@ -15,7 +15,7 @@ import numpy as np
 from mmstn_format.atomic import atomic_path
 from .contour import ContourCurves
 from .errors import AssetError
-from mmstn_format.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, unsafe_object
+from mmstn_format.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, probe_readable, unsafe_object
 from mmstn_format.schema import MODEL_FORMAT as FORMAT, MODEL_FORMAT_VERSION as FORMAT_VERSION
 
 REQUIRED_ATTRS = ("format", "format_version", "units", "height", "width", "n_identity", "n_expression", "source", "provenance")
@@ -210,7 +210,15 @@ def validate_arrays(image: GeometryImage) -> list[str]:
 
 
 def validate_file(path) -> list[str]:
-    """Schema checks on a file; returns problems (empty when valid). Never raises for bad content."""
+    """Schema checks on a file; returns problems (empty when valid). Never raises for bad content;
+    never hangs on it (the whole file is read once in a child process first)."""
+    import os
+
+    if not os.path.isfile(path):
+        return ["file not found"]
+    problem = probe_readable(path)
+    if problem is not None:
+        return [problem]
     try:
         f = h5py.File(path, "r")
     except FileNotFoundError:

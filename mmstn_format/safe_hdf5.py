@@ -10,12 +10,14 @@ later is covered without naming it). mmstn_assets and mmstn_runtime both use the
 from __future__ import annotations
 
 import hashlib
+import os
+import time
 from typing import Optional
 
 import h5py
 import numpy as np
 
-__all__ = ["unsafe_object", "datasets_sha256", "CHECKSUM_ATTR"]
+__all__ = ["unsafe_object", "datasets_sha256", "CHECKSUM_ATTR", "probe_readable", "PROBE_SECONDS"]
 
 CHECKSUM_ATTR = "datasets_sha256"
 
@@ -79,3 +81,94 @@ def datasets_sha256(f: h5py.Group) -> str:
             digest.update(values.dtype.str.encode() + repr(ds.shape).encode() + b"\0")
             digest.update(values.tobytes())
     return digest.hexdigest()
+
+
+#: how long a complete read of a model-sized file may take in the probe (a 12 MB model file
+#: reads in about 0.05 s here); past it the file is taken as damaged
+PROBE_SECONDS = 20.0
+
+
+def _read_everything(path: str) -> str:
+    """Open ``path`` and read every attribute and dataset the readers could touch; "" when it
+    all reads, else the problem in a few words. Runs in the probe's child process."""
+    size = os.path.getsize(path)
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        return f"not an HDF5 file ({str(e).splitlines()[0] if str(e) else type(e).__name__})"
+    with f:
+        unsafe = unsafe_object(f)
+        if unsafe:
+            return unsafe
+        limit = 64 * size + (64 << 20)  # what a file of this size can hold, generously
+        problems = []
+
+        def visit(name, obj):
+            for key in obj.attrs:
+                obj.attrs[key]
+            if isinstance(obj, h5py.Dataset):
+                if obj.size * obj.dtype.itemsize > limit:
+                    problems.append(f"{name} claims {obj.size * obj.dtype.itemsize} bytes, more "
+                                    f"than a {size}-byte file holds")
+                    return 1
+                obj[()]
+            return None
+
+        for key in f.attrs:
+            f.attrs[key]
+        f.visititems(visit)
+        return problems[0] if problems else ""
+
+
+def probe_readable(path, timeout: Optional[float] = None) -> Optional[str]:
+    """Read the whole HDF5 file ``path`` once in a forked child process, so that a damaged
+    file that makes libhdf5 spin (a zeroed block can loop it forever, issue 18) or crash
+    cannot take the caller with it: None when it reads completely within ``timeout`` seconds,
+    else the problem ("reading it did not finish in 20 s", "reading it crashed", or the
+    reader's error). ``timeout`` defaults to :data:`PROBE_SECONDS`. Where ``os.fork`` is missing
+    (Windows) it returns None without probing."""
+    path = os.fspath(path)
+    timeout = PROBE_SECONDS if timeout is None else float(timeout)
+    if not hasattr(os, "fork"):
+        return None
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: read, report, exit without running the parent's cleanup
+        code = 0
+        try:
+            os.close(r)
+            try:
+                msg = _read_everything(path)
+            except BaseException as e:  # noqa: BLE001 - anything the reader raises is the answer
+                text = str(e).splitlines()[0] if str(e) else ""
+                msg = f"{type(e).__name__}{': ' + text if text else ''}"
+            os.write(w, msg.encode("utf-8", "replace")[:4000])
+        except BaseException:  # noqa: BLE001
+            code = 1
+        finally:
+            os._exit(code)
+    os.close(w)
+    deadline = time.monotonic() + timeout
+    status = None
+    try:
+        while True:
+            done, status = os.waitpid(pid, os.WNOHANG)
+            if done:
+                break
+            if time.monotonic() > deadline:
+                os.kill(pid, 9)
+                os.waitpid(pid, 0)
+                return f"reading it did not finish in {timeout:g} s (a damaged file?)"
+            time.sleep(0.002)
+        chunks = []
+        while True:
+            chunk = os.read(r, 4096)
+            if not chunk:
+                break
+            chunks.append(chunk)
+    finally:
+        os.close(r)
+    if os.WIFSIGNALED(status):
+        return f"reading it crashed (signal {os.WTERMSIG(status)}: a damaged file?)"
+    msg = b"".join(chunks).decode("utf-8", "replace")
+    return msg or None

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from mmstn_format.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, unsafe_object
+from mmstn_format.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, probe_readable, unsafe_object
 from mmstn_format.schema import MODEL_FORMAT, MODEL_FORMAT_VERSION
 from mmstn_runtime.core.contour import JawCurves, contour_tensors, read_contour_group
 
@@ -154,6 +154,12 @@ class GeometryImageModel(nn.Module):
         name = os.path.basename(path)
         if not os.path.isfile(path):
             raise ModelFormatError(f"{path}: no such model file")
+        # read it all once in a child process first: a damaged file can make libhdf5 spin
+        # forever or crash, which must end in one line, not a hung command
+        problem = probe_readable(path)
+        if problem is not None:
+            raise ModelFormatError(f"{path}: " + ("not an HDF5 file" if problem.startswith(
+                "not an HDF5 file") else problem))
         try:
             f = h5py.File(path, "r")
         except OSError:

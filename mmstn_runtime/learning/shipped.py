@@ -77,6 +77,11 @@ def model_fingerprint(path) -> str:
     from mmstn_runtime.core.model import ModelFormatError
     from mmstn_format.safe_hdf5 import unsafe_object
 
+    from mmstn_format.safe_hdf5 import probe_readable
+
+    problem = probe_readable(path)
+    if problem is not None:
+        raise ModelFormatError(f"{os.fspath(path)}: {problem}")
     h = hashlib.sha256()
     with h5py.File(os.fspath(path), "r") as f:
         problem = unsafe_object(f)
