@@ -64,7 +64,7 @@ def read_pts(path) -> np.ndarray:
     """
     path = os.fspath(path)
     try:
-        with open(path, "r", encoding="utf-8") as f:
+        with open(path, "r", encoding="utf-8-sig") as f:  # a UTF-8 byte-order mark is accepted
             lines = [ln.strip() for ln in f]
     except UnicodeDecodeError:
         raise ValueError(f"{path}: not a text .pts file") from None

@@ -110,8 +110,14 @@ def gather_faces(images: Sequence[str], landmark_files: Sequence[str] = (), *,
     for path, stem in zip(it, stems):
         pts = os.path.splitext(path)[0] + ".pts"
         if detect != "always" and os.path.isfile(pts):
-            faces.append(PhotoFace(path, stem, _check_points(read_pts(pts), pts, n_landmarks,
-                                                             landmark_set), os.path.abspath(pts)))
+            try:  # a bad .pts beside one photo of a folder skips that photo, as an unreadable image
+                points = _check_points(read_pts(pts), pts, n_landmarks, landmark_set)
+            except ValueError as e:
+                if strict:
+                    raise
+                problems.append((path, str(e)))
+                continue
+            faces.append(PhotoFace(path, stem, points, os.path.abspath(pts)))
             continue
         if landmark_set != "ibug68":
             problem = f"{path}: no {stem}.pts beside it (detection gives iBUG-68 points only)"

@@ -51,11 +51,21 @@ def theta_to_image(theta: torch.Tensor, box, size: int) -> torch.Tensor:
     return th
 
 
+class BadLandmarks(ValueError):
+    """A ``STEM.pts`` beside a photo that cannot be read (the message names it)."""
+
+
 def _pts_beside(path: str, n_landmarks: int):
-    """``STEM.pts`` beside the photo when it has ``n_landmarks`` points, else None."""
+    """``STEM.pts`` beside the photo when it has ``n_landmarks`` points, else None.
+
+    Raises:
+        BadLandmarks: a malformed ``STEM.pts``."""
     pts = os.path.splitext(path)[0] + ".pts"
     if os.path.isfile(pts):
-        p = read_pts(pts)
+        try:
+            p = read_pts(pts)
+        except ValueError as e:
+            raise BadLandmarks(str(e)) from None
         if p.shape[0] == n_landmarks:
             return p
     return None
@@ -246,7 +256,13 @@ def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
                 raise ValueError(text)
             problems.append((path, text))
             continue
-        faces = _faces_of(item, decoded, crop, L, stn.landmark_set, get_detector)
+        try:
+            faces = _faces_of(item, decoded, crop, L, stn.landmark_set, get_detector)
+        except BadLandmarks as e:  # a bad STEM.pts skips its photo, as an unreadable image
+            if strict:
+                raise
+            problems.append((path, str(e)))
+            continue
         if not faces:
             if strict:
                 raise ValueError(f"{path}: no face found")

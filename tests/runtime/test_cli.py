@@ -181,3 +181,22 @@ def test_version():
 
     r = CliRunner().invoke(main, ["--version"])
     assert r.exit_code == 0 and r.output.strip() == f"mmstn, version {version('mmstn')}"
+
+
+def test_a_bad_pts_in_a_folder_skips_its_photo_and_a_bom_is_read(model_path, tmp_path):
+    """A folder run: takeo's .pts with a UTF-8 byte-order mark is read; a malformed .pts beside
+    another photo skips that photo (named, counted) instead of ending the run; --strict fails."""
+    import shutil
+
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    shutil.copy(f"{FACES}/takeo.ppm", folder / "takeo.ppm")
+    (folder / "takeo.pts").write_bytes(b"\xef\xbb\xbf" + open(f"{FACES}/takeo.pts", "rb").read())
+    shutil.copy(f"{FACES}/takeo.ppm", folder / "broken.ppm")
+    (folder / "broken.pts").write_text("version: 1\nn_points: 68\n{\n1 2\n}\n")
+    r = run("fit", model_path, "--image", str(folder), "--out", str(tmp_path / "o"))
+    assert r.exit_code == 0, r.output
+    assert f"skipped {folder / 'broken.pts'}: n_points is 68 but 1 points follow" in r.output
+    assert "fitted 1 face(s)" in r.output and (tmp_path / "o" / "takeo.json").is_file()
+    r = run("fit", model_path, "--image", str(folder), "--out", str(tmp_path / "s"), "--strict")
+    assert r.exit_code == 1 and "broken.pts: n_points is 68" in _error_line(r)

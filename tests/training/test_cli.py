@@ -142,3 +142,22 @@ def test_every_option_has_help_text():
 
     walk(mmstn, ["mmstn"])
     assert not missing, missing
+
+
+def test_normalize_skips_a_photo_with_a_bad_pts(tiny_run, tmp_path):
+    """--crop auto in a folder: a malformed STEM.pts skips that photo (named and counted), the
+    others are normalised; --strict makes it the error."""
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for i in range(2):
+        write_image(photos / f"p{i}.png", (50, 40), seed=i)
+    (photos / "p1.pts").write_text("version: 1\nn_points: 68\n{\n1 2\n}\n")
+    args = ["normalize", "--checkpoint", str(tiny_run / "checkpoint.pt"), str(photos),
+            "--crop", "auto"]
+    r = CliRunner().invoke(cli, args + ["--out", str(tmp_path / "n")])
+    # p0 has no .pts and no detector here: it is skipped too, but for another reason
+    assert f"skipped {photos / 'p1.pts'}: n_points is 68 but 1 points follow" in r.output, r.output
+    strict = ["normalize", "--checkpoint", str(tiny_run / "checkpoint.pt"), str(photos / "p1.png"),
+              "--crop", "auto", "--out", str(tmp_path / "s"), "--strict"]
+    r = CliRunner().invoke(cli, strict)
+    assert r.exit_code == 1 and "p1.pts: n_points is 68" in r.output, r.output
