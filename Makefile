@@ -99,8 +99,9 @@ demo: $(MODEL)
 	$(VENV)/bin/mmstn fit $(MODEL) $(foreach p,$(DEMO_PHOTOS),--image $(FACES)/$(p) --landmarks $(FACES)/$(basename $(p)).pts) --out $(BUILD)/demo
 	$(VENV)/bin/mmstn fit $(MODEL) $(foreach p,$(DEMO_PHOTOS),--image $(FACES)/$(p)) --detect --out $(BUILD)/demo-detected
 
-bench: $(STAMP)
-	$(PY) bench/bench_assets.py
+# every benchmark at a few-minute size, each with its same-run baseline; one table with the commit
+bench: $(STAMP) $(MODEL) $(MODEL_300W)
+	$(PY) bench/run_all.py --out bench/results.md
 
 lint: $(STAMP)
 	$(PY) -m pyflakes mmstn_assets mmstn_runtime data_recipes tests bench

@@ -43,13 +43,13 @@ def _checked(detector, image, faces):
             for f in faces]
 
 
-def scores_300w(detector, root):
+def scores_300w(detector, root, limit=None):
     """``(faces, others)``: per annotated face the (score, passes the check) of each detection
     overlapping it (IoU > 0.3 with the box of its manual points), and the (score, passes) of
     every detection overlapping no annotated face (false ones, or faces nobody annotated)."""
     faces, others = [], []
     pts = sorted(os.path.join(d, f) for d, _, fs in os.walk(root) for f in fs if f.endswith(".pts"))
-    for p in tqdm(pts, desc="300-W test", unit="face"):
+    for p in tqdm(pts[:limit], desc="300-W test", unit="face"):
         stem = os.path.splitext(p)[0]
         img = next(stem + e for e in (".jpg", ".png") if os.path.exists(stem + e))
         decoded = read_image(img, "RGB", WORK_PIXELS)
@@ -73,10 +73,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--floor", type=float, default=-1.0)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--limit", type=int, default=None, help="the first N test faces only")
     a = ap.parse_args(argv)
     detector = FaceDetector(min_score=a.floor, verify=True)
     detector.verify = False  # every candidate returned; the check is applied (and counted) here
-    faces, others = scores_300w(detector, os.path.join(SHARED, "300w", "testset"))
+    faces, others = scores_300w(detector, os.path.join(SHARED, "300w", "testset"), a.limit)
     lines = [f"# dlib detection scores (HOG threshold {a.floor}; CNN check below {VERIFY_BELOW})", "",
              f"300-W common test set: {len(faces)} annotated faces, {kept(faces, a.floor, False)} "
              f"detected at {a.floor} (a detection with IoU > 0.3); {len(others)} other "
