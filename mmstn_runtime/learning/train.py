@@ -115,7 +115,7 @@ def check_run_folder(out_dir, resume: bool, overwrite: bool) -> None:
         raise ValueError(f"{out_dir}: give --resume or --overwrite, not both")
     if resume or overwrite or not os.path.isdir(out_dir):
         return
-    present = sorted(os.listdir(out_dir))
+    present = sorted(n for n in os.listdir(out_dir) if n != LOCK_NAME)  # a lock file alone: empty
     if present:
         raise ValueError(f"{out_dir}: the run folder is not empty ({', '.join(present[:3])}"
                          f"{', ...' if len(present) > 3 else ''}); give --resume to continue "
@@ -168,15 +168,56 @@ def _label(data) -> str:
     return os.fspath(data) if isinstance(data, (str, os.PathLike)) else " + ".join(map(os.fspath, data))
 
 
+LOCK_NAME = ".lock"
+
+
+def lock_run_folder(out_dir):
+    """An exclusive ``flock`` on ``out_dir/.lock`` (the folder created), held until the
+    returned file is closed: two trainings never share a run folder. The lock dies with its
+    process, so a killed run leaves no stale lock (the file stays, empty of meaning).
+
+    Raises:
+        ValueError: another process holds it (one line naming the folder and its pid)."""
+    import fcntl
+
+    os.makedirs(out_dir, exist_ok=True)
+    f = open(os.path.join(out_dir, LOCK_NAME), "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().strip() or "unknown"
+        f.close()
+        raise ValueError(f"{out_dir}: another training is using this run folder (pid {holder}); "
+                         f"wait for it or give another --out") from None
+    f.seek(0)
+    f.truncate()
+    f.write(str(os.getpid()))
+    f.flush()
+    return f
+
+
 def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool = False,
          val=None, progress: Optional[bool] = None, overwrite: bool = False) -> dict:
     """Train; returns the last validation figures (rank 0) and the run summary.
 
     ``out_dir`` must be empty or absent unless ``resume`` (continue from its checkpoint) or
-    ``overwrite`` (remove its checkpoint, metrics, curves and TensorBoard log first)."""
+    ``overwrite`` (remove its checkpoint, metrics, curves and TensorBoard log first); rank 0
+    holds the folder's lock (:func:`lock_run_folder`) for the whole run."""
+    rank = dist_info()[0]
+    check_run_folder(os.fspath(out_dir), resume, overwrite)
+    lock = lock_run_folder(os.fspath(out_dir)) if rank == 0 else None
+    try:
+        return _train(cfg, data, out_dir, max_steps, resume, val, progress, overwrite)
+    finally:
+        if lock is not None:
+            lock.close()
+
+
+def _train(cfg: dict, data, out_dir, max_steps: Optional[int], resume: bool, val,
+           progress: Optional[bool], overwrite: bool) -> dict:
     from mmstn_runtime.learning.evaluate import evaluate
 
-    check_run_folder(os.fspath(out_dir), resume, overwrite)
     rank, world, local_rank = dist_info()
     distributed = world > 1
     device = pick_device(cfg, local_rank)

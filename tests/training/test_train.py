@@ -224,3 +224,22 @@ def test_init_from_starts_from_another_runs_localiser(tmp_path, tiny_config, tin
                                     "localiser.backbone=mobilenet_v2"])
     with pytest.raises(CheckpointError, match="checkpoint.pt: "):
         main(bad, tiny_synth, tmp_path / "d", max_steps=1)
+
+
+def test_two_trainings_never_share_a_run_folder(tmp_path, tiny_config, tiny_synth):
+    """The run folder's lock: a second training into a folder another holds fails with one line
+    (even with --overwrite, which would delete the first's files); a lock left by a finished
+    (or killed) run does not block the next."""
+    import pytest
+
+    from mmstn_runtime.learning.train import lock_run_folder
+
+    held = lock_run_folder(str(tmp_path / "run"))
+    try:
+        with pytest.raises(ValueError, match=r"another training is using this run folder \(pid \d+\)"):
+            main(load_config(tiny_config), tiny_synth, tmp_path / "run", max_steps=1, overwrite=True)
+    finally:
+        held.close()
+    res = main(load_config(tiny_config), tiny_synth, tmp_path / "run", max_steps=1)
+    assert res["step"] == 1 and (tmp_path / "run" / ".lock").exists()
+    main(load_config(tiny_config), tiny_synth, tmp_path / "run", max_steps=2, resume=True)
