@@ -80,7 +80,7 @@ def make_datasets(cfg, data, val=None, n_params: int = 16):
     # data.real_repeat: each real photo's face k times per epoch, a profiled face once (so
     # that the few real faces are not drowned by their many profiled views)
     train_recs = [r for r in train_recs
-                  for _ in range(1 if "source" in r.extra else dc["real_repeat"])]
+                  for _ in range(1 if "source" in r.extra else dc.get("real_repeat", 1))]
     if not train_recs:
         raise DatasetError(f"{data}: no training images")
     kw = dict(size=dc["input_size"], crop=dc["crop"], margin=dc["margin"], n_params=n_params,
