@@ -355,6 +355,14 @@ def _echo_rows(rows):
         click.echo(f"{a:<{width}}  {b}")
 
 
+def _skipped_note(n_skipped: int, scored: bool) -> str:
+    """`` (K unreadable skipped...)`` after the image count, or nothing when none was."""
+    if not n_skipped:
+        return ""
+    return (f" ({n_skipped} unreadable skipped"
+            + ("; their annotated faces count as failures)" if scored else ")"))
+
+
 def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, label,
                      model_path, threads, jaw=None, device="cpu"):
     import functools
@@ -365,7 +373,7 @@ def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_siz
     from mmstn_runtime.learning.data.readers import DatasetError
     from mmstn_runtime.learning.evaluate import evaluate, write_ced_png
     from mmstn_runtime.learning.landmark_metrics import score_landmarks, summary_rows, write_landmark_report
-    from mmstn_runtime.learning.predictions import write_predictions
+    from mmstn_runtime.learning.predictions import check_one_file_per_face, write_predictions
 
     _threads(threads)
     stn, localiser, cfg = _load_checkpoint(checkpoint, model_path, jaw, device)
@@ -375,6 +383,12 @@ def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_siz
         raise _fail(e) from None
     if not recs:
         raise click.ClickException(f"{dataset}: no images")
+    scored = kind == "ibug" and stn.landmark_set == "ibug68"
+    if scored:  # before the evaluation: two images of one face (y.png, y.jpg) are refused now
+        try:
+            check_one_file_per_face(recs, dataset)
+        except DatasetError as e:
+            raise _fail(e) from None
     ds = FaceDataset(recs, cfg["data"]["input_size"], crop or cfg["data"]["crop"],
                      cfg["data"]["margin"] if margin is None else margin,
                      n_landmarks=len(stn.model.landmarks(stn.landmark_set)[0]),
@@ -387,13 +401,18 @@ def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_siz
     except ValueError as e:
         raise _fail(e) from None
     s = res["summary"]
+    for path in res["skipped"]:
+        click.echo(f"skipped {path}: unreadable image", err=True)
+    if not s["n_images"]:
+        raise click.ClickException(f"{dataset}: none of its {len(res['skipped'])} image(s) "
+                                   f"could be read (first: {res['skipped'][0]})")
     out_dir = out_dir or os.path.join(os.path.dirname(os.path.abspath(checkpoint)),
                                       "eval-" + os.path.basename(os.path.normpath(dataset)))
     os.makedirs(out_dir, exist_ok=True)
     names = stn.model.landmark_names(stn.landmark_set)
     extra = {"summary": s, "per_image": res["per_image"], "checkpoint": os.path.abspath(checkpoint),
-             "dataset": os.path.abspath(dataset)}
-    rows = [("images", f"{s['n_images']}")]
+             "dataset": os.path.abspath(dataset), "skipped": res["skipped"]}
+    rows = [("images", f"{s['n_images']}" + _skipped_note(s["n_skipped"], scored))]
     for k, text in (("landmark_px", "landmark error (input px)"),
                     ("landmark_image_px", "landmark error (image px)"), ("nme", "NME (IOD)"),
                     ("yaw_deg", "yaw error (deg)"), ("pitch_deg", "pitch error (deg)"),
@@ -405,13 +424,18 @@ def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_siz
             unit = " %" if k == "nme" else ""
             rows.append((text, f"mean {scale * s[k]:.3f}{unit}"
                          + (f", median {scale * med:.3f}{unit}" if med is not None else "")))
-    annotated = [i for i, r in enumerate(res["records"] or [])
+    # an unreadable image's faces: predicted nowhere (NaN), so an annotated one is a failure
+    all_recs = (res["records"] or []) + (res["skipped_records"] or [])
+    all_pred = np.concatenate([res["pred_image"],
+                               np.full((len(res["skipped_records"] or []),) + res["pred_image"].shape[1:],
+                                       np.nan)])
+    annotated = [i for i, r in enumerate(all_recs)
                  if r.scheme == "ibug68" and r.confidence is not None and r.confidence.sum() > 0]
-    if kind == "ibug" and stn.landmark_set == "ibug68" and annotated:
-        names_all = write_predictions(os.path.join(out_dir, "predictions"), res["records"],
-                                      res["pred_image"], dataset)  # every face, annotated or not
-        recs_a = [res["records"][i] for i in annotated]
-        pred = res["pred_image"][annotated]
+    if scored and annotated:
+        names_all = write_predictions(os.path.join(out_dir, "predictions"), all_recs,
+                                      all_pred, dataset)  # every face, annotated or not
+        recs_a = [all_recs[i] for i in annotated]
+        pred = all_pred[annotated]
         stems = [names_all[i] for i in annotated]
         gt = np.stack([np.where(r.confidence[:, None] > 0, r.landmarks, np.nan) for r in recs_a])
         scores = score_landmarks(pred, gt)

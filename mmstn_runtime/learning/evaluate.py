@@ -72,7 +72,9 @@ def evaluate(stn, localiser, loader, device=None, scheme: Optional[str] = None) 
         ``{"summary": {name: value}, "per_image": list of dicts, "per_landmark": (L,) mean
         error in input px (NaN where never usable), "pred_image": (N, L, 2) the predicted
         landmarks in the original image's pixels (mapped back through each crop; NaN where the
-        model does not define the point), "records": the N records (or None)}``.
+        model does not define the point), "records": the N records (or None), "skipped": the
+        paths of the unreadable images (sorted, each once), "skipped_records": their records
+        (or None)}``; ``summary["n_skipped"]`` counts the paths.
     """
     device = device or next(localiser.parameters()).device
     was_training = localiser.training
@@ -85,8 +87,10 @@ def evaluate(stn, localiser, loader, device=None, scheme: Optional[str] = None) 
     per_image: List[Dict] = []
     pred_image: List[np.ndarray] = []
     lm_sum, lm_cnt = None, None
+    skipped = set()
     try:
         for batch in loader:
+            skipped.update(batch.get("skipped", ()))
             if batch["n"] == 0:
                 continue
             images = batch["images"].to(device)
@@ -145,7 +149,7 @@ def evaluate(stn, localiser, loader, device=None, scheme: Optional[str] = None) 
         localiser.train(was_training)
     keys = ["landmark_px", "landmark_image_px", "nme", "yaw_deg", "pitch_deg", "roll_deg",
             "alpha", "texture"]
-    summary = {"n_images": len(per_image)}
+    summary = {"n_images": len(per_image), "n_skipped": len(skipped)}
     for k in keys:
         vals = np.array([r[k] for r in per_image if k in r], dtype=np.float64)
         vals = vals[np.isfinite(vals)]
@@ -158,7 +162,10 @@ def evaluate(stn, localiser, loader, device=None, scheme: Optional[str] = None) 
         per_landmark[lm_cnt.numpy() == 0] = np.nan
     return {"summary": summary, "per_image": per_image, "per_landmark": per_landmark,
             "pred_image": np.stack(pred_image) if pred_image else np.zeros((0, len(avail), 2)),
-            "records": [records[r["index"]] for r in per_image] if records is not None else None}
+            "records": [records[r["index"]] for r in per_image] if records is not None else None,
+            "skipped": sorted(skipped),
+            "skipped_records": ([r for r in records if r.path in skipped]
+                                if records is not None else None)}
 
 
 def _euler_of(r: torch.Tensor) -> torch.Tensor:

@@ -234,3 +234,68 @@ def test_eval_predictions_reports_yaw_bins_with_a_yaw_file(tmp_path):
     assert [b["n_faces"] for b in bins] == [1, 0, 0] and doc["by_yaw_68_box"]["n_without_yaw"] == 2
     np.testing.assert_allclose(bins[0]["mean"], 2 / box["solo"], rtol=1e-6)
     assert "NME 68 / box by |yaw|" in r.output and (tmp_path / "e" / "ced_yaw.png").is_file()
+
+
+def test_eval_predictions_never_share_one_file_between_faces(tmp_path):
+    """Issue 18: lfpw/x.pts and helen/x.pts are two faces: the top-level x.pts fallback scores
+    neither (it scored both with one file); y.png and y.jpg beside one y.pts are one face
+    counted twice: refused, naming both images."""
+    base = hand_face() / 2.5
+    data = tmp_path / "data"
+    for sub, shift in (("helen", 0), ("lfpw", 3)):
+        (data / sub).mkdir(parents=True)
+        write_image(data / sub / "x.png", (80, 60), seed=1)
+        write_pts(data / sub / "x.pts", base + shift)
+    (tmp_path / "pred").mkdir()
+    write_pts(tmp_path / "pred" / "x.pts", base)
+    r = _run(["--predictions", tmp_path / "pred", data, "--out", tmp_path / "e"])
+    assert r.exit_code == 1 and r.output.strip() == (
+        f"Error: {tmp_path / 'pred'}: no prediction for 2 of 2 faces (first: helen/x.pts)")
+    (tmp_path / "pred" / "lfpw").mkdir()  # one face found by its own path, the other by none
+    write_pts(tmp_path / "pred" / "lfpw" / "x.pts", base + 3)
+    r = _run(["--predictions", tmp_path / "pred", data, "--out", tmp_path / "e"])
+    assert r.exit_code == 1 and "no prediction for 1 of 2 faces (first: helen/x.pts)" in r.output
+    gt = _faces_folder(tmp_path / "single")  # a base-name fallback that is unambiguous still works
+    for name, p in gt.items():
+        write_pts(tmp_path / "flat" / f"{name}.pts", p)
+    assert _run(["--predictions", tmp_path / "flat", tmp_path / "single", "--out",
+                 tmp_path / "e1"]).exit_code == 0
+    write_image(tmp_path / "single" / "solo.jpg", (70, 90), seed=2)  # beside solo.png and solo.pts
+    r = _run(["--predictions", tmp_path / "flat", tmp_path / "single", "--out", tmp_path / "e2"])
+    assert r.exit_code == 1 and r.output.strip() == (
+        f"Error: {tmp_path / 'single' / 'solo.jpg'} and {tmp_path / 'single' / 'solo.png'}: both "
+        f"map to the prediction solo.pts (one face would be scored twice): keep one image")
+    assert not (tmp_path / "e2").exists()
+
+
+def test_eval_checkpoint_refuses_two_images_of_one_face_before_evaluating(tiny_run, tmp_path,
+                                                                          monkeypatch):
+    import mmstn_runtime.learning.evaluate as evaluate_module
+
+    _faces_folder(tmp_path / "data")
+    write_image(tmp_path / "data" / "solo.jpg", (70, 90), seed=2)
+
+    def no_evaluation(*args, **kwargs):
+        raise AssertionError("evaluated before the check")
+
+    monkeypatch.setattr(evaluate_module, "evaluate", no_evaluation)
+    r = _run(["--checkpoint", tiny_run / "checkpoint.pt", tmp_path / "data", "--out", tmp_path / "ev"])
+    assert r.exit_code == 1 and r.output.strip().endswith(
+        "solo.png: both map to the prediction solo.pts (one face would be scored twice): keep one image")
+    assert not (tmp_path / "ev").exists()
+
+
+def test_eval_checkpoint_names_an_unreadable_image_and_counts_its_face_as_a_failure(tiny_run, tmp_path):
+    _faces_folder(tmp_path / "data")
+    (tmp_path / "data" / "solo.png").write_bytes(b"not a png")
+    out = tmp_path / "ev"
+    r = _run(["--checkpoint", tiny_run / "checkpoint.pt", tmp_path / "data", "--out", out])
+    assert r.exit_code == 0, r.output
+    assert r.stderr.strip() == f"skipped {tmp_path / 'data' / 'solo.png'}: unreadable image"
+    assert " 2 (1 unreadable skipped; their annotated faces count as failures)" in r.stdout
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["skipped"] == [str(tmp_path / "data" / "solo.png")]
+    lm = doc["landmarks_300w"]
+    for sub in ("68", "51"):  # the unreadable face is a failure, never a smaller denominator
+        assert lm["n_faces"] == 3 and lm["subsets"][sub]["incomplete_faces"] == 1
+    assert np.isnan(read_pts(out / "predictions" / "solo.pts")).all()
