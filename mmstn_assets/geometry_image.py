@@ -15,6 +15,7 @@ import numpy as np
 from mmstn_format.atomic import atomic_path
 from .contour import ContourCurves
 from .errors import AssetError
+from mmstn_format.files import not_a_regular_file
 from mmstn_format.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, probe_readable, unsafe_object
 from mmstn_format.schema import MODEL_FORMAT as FORMAT, MODEL_FORMAT_VERSION as FORMAT_VERSION
 
@@ -212,10 +213,9 @@ def validate_arrays(image: GeometryImage) -> list[str]:
 def validate_file(path) -> list[str]:
     """Schema checks on a file; returns problems (empty when valid). Never raises for bad content;
     never hangs on it (the whole file is read once in a child process first)."""
-    import os
-
-    if not os.path.isfile(path):
-        return ["file not found"]
+    not_regular = not_a_regular_file(path)  # never opened: a FIFO would block the reader
+    if not_regular is not None:
+        return ["file not found" if not_regular == "no such file" else not_regular]
     problem = probe_readable(path)
     if problem is not None:
         return [problem]

@@ -17,6 +17,8 @@ from typing import Optional
 import h5py
 import numpy as np
 
+from mmstn_format.files import not_a_regular_file
+
 __all__ = ["unsafe_object", "datasets_sha256", "CHECKSUM_ATTR", "probe_readable", "PROBE_SECONDS"]
 
 CHECKSUM_ATTR = "datasets_sha256"
@@ -125,10 +127,13 @@ def probe_readable(path, timeout: Optional[float] = None) -> Optional[str]:
     file that makes libhdf5 spin (a zeroed block can loop it forever, issue 18) or crash
     cannot take the caller with it: None when it reads completely within ``timeout`` seconds,
     else the problem ("reading it did not finish in 20 s", "reading it crashed", or the
-    reader's error). ``timeout`` defaults to :data:`PROBE_SECONDS`. Where ``os.fork`` is missing
+    reader's error; "not a regular file (a FIFO)" without opening anything). ``timeout`` defaults to :data:`PROBE_SECONDS`. Where ``os.fork`` is missing
     (Windows) it returns None without probing."""
     path = os.fspath(path)
     timeout = PROBE_SECONDS if timeout is None else float(timeout)
+    not_regular = not_a_regular_file(path)
+    if not_regular is not None:  # a FIFO is never opened (it would block the child's open)
+        return not_regular
     if not hasattr(os, "fork"):
         return None
     r, w = os.pipe()

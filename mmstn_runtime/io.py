@@ -36,6 +36,7 @@ import torch
 from PIL import Image
 
 from mmstn_format.atomic import atomic_path, save_pil
+from mmstn_format.files import not_a_regular_file
 
 __all__ = ["read_pts", "write_pts", "read_image", "load_image", "save_image", "DecodedImage",
            "ImageReadError", "image_to_tensor", "tensor_to_image", "MAX_DECODE_PIXELS", "WORK_PIXELS",
@@ -60,9 +61,13 @@ def read_pts(path) -> np.ndarray:
     back: ``write_pts(p, read_pts(f))`` writes ``f``'s values.
 
     Raises:
-        ValueError: a malformed file; the message names the file and the line.
+        ValueError: a malformed file (or a FIFO, a device: never opened); the message names
+            the file and the line.
     """
     path = os.fspath(path)
+    problem = not_a_regular_file(path)
+    if problem is not None and problem != "no such file":  # a FIFO would block the open forever
+        raise ValueError(f"{path}: {problem}")
     try:
         with open(path, "r", encoding="utf-8-sig") as f:  # a UTF-8 byte-order mark is accepted
             lines = [ln.strip() for ln in f]
@@ -166,6 +171,9 @@ def read_image(path, mode: str = "RGB", work_pixels=None) -> DecodedImage:
         ImageReadError: not an image Pillow can read, or too large; the message names the file.
     """
     path = os.fspath(path)
+    problem = not_a_regular_file(path)
+    if problem is not None and problem != "no such file":  # a FIFO would block the open forever
+        raise ImageReadError(f"{path}: {problem}")
     try:
         with warnings.catch_warnings():
             # the size limit is ours (MAX_DECODE_PIXELS); Pillow's bomb *error* is still caught

@@ -69,3 +69,26 @@ def test_damaged_model_files_end_in_one_line_in_bounded_time(tmp_path):
     spun = by_name["zero4096"]  # the block the hostile probe zeroed
     assert "did not finish" in spun["runtime"] and "did not finish" in spun["assets"], spun
     assert by_name["zero0"]["runtime"].endswith("not an HDF5 file")
+
+
+def test_a_fifo_given_as_a_model_is_one_line_without_opening_it(tmp_path):
+    """Issue 18: a FIFO given as MODEL; it is never opened (an open would block), and the line
+    says what it is (it said "file not found" / "no such model file")."""
+    import os
+
+    import pytest
+
+    from mmstn_assets.geometry_image import validate_file
+    from mmstn_format.safe_hdf5 import probe_readable
+    from mmstn_runtime.core.model import GeometryImageModel, ModelFormatError
+
+    if not hasattr(os, "mkfifo"):
+        pytest.skip("no FIFOs on this system")
+    fifo = tmp_path / "model.h5"
+    os.mkfifo(fifo)
+    assert probe_readable(fifo) == "not a regular file (a FIFO)"
+    assert validate_file(fifo) == ["not a regular file (a FIFO)"]
+    with pytest.raises(ModelFormatError) as e:
+        GeometryImageModel.from_file(fifo)
+    assert str(e.value) == f"{fifo}: not a regular file (a FIFO)"
+    assert validate_file(tmp_path / "none.h5") == ["file not found"]

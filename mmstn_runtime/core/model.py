@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from mmstn_format.files import not_a_regular_file
 from mmstn_format.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, probe_readable, unsafe_object
 from mmstn_format.schema import MODEL_FORMAT, MODEL_FORMAT_VERSION
 from mmstn_runtime.core.contour import JawCurves, contour_tensors, read_contour_group
@@ -152,8 +153,10 @@ class GeometryImageModel(nn.Module):
         """
         path = os.fspath(path)
         name = os.path.basename(path)
-        if not os.path.isfile(path):
-            raise ModelFormatError(f"{path}: no such model file")
+        not_regular = not_a_regular_file(path)
+        if not_regular is not None:  # never opened: a FIFO would block the reader
+            raise ModelFormatError(f"{path}: " + ("no such model file" if not_regular == "no such file"
+                                                  else not_regular))
         # read it all once in a child process first: a damaged file can make libhdf5 spin
         # forever or crash, which must end in one line, not a hung command
         problem = probe_readable(path)

@@ -167,3 +167,84 @@ def test_reduced_decode_and_face_scaled_round_trip_exactly(tmp_path):
     np.testing.assert_allclose(full.landmarks[0], [43.5, 87.5], atol=1e-9)
     np.testing.assert_allclose(full.box, [43.5, 87.5, 43.5, 87.5], atol=1e-9)
     np.testing.assert_allclose(to_full_resolution(centroid, d.scale), [43.5, 87.5], atol=1e-9)
+
+
+class _Unblocker:
+    """Opens ``fifo`` for writing (then closes it) once a reader waits on it, after ``delay``
+    s: a reader that opened the FIFO (the bug) is released with an empty file instead of
+    hanging the test; ``opened`` says whether any reader did."""
+
+    def __init__(self, fifo, delay=3.0):
+        import threading
+
+        self.fifo, self.delay, self.opened = str(fifo), delay, False
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        import os
+        import time
+
+        self._stop.wait(self.delay)
+        end = time.monotonic() + 30
+        while time.monotonic() < end and not (self._stop.is_set() and not self.opened):
+            try:
+                os.close(os.open(self.fifo, os.O_WRONLY | os.O_NONBLOCK))  # ENXIO: no reader
+                self.opened = True
+                time.sleep(0.05)
+            except OSError:
+                if self._stop.is_set():
+                    return
+                time.sleep(0.05)
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(5)
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "mkfifo"), reason="no FIFOs on this system")
+def test_a_fifo_is_never_opened_as_an_image_or_pts(tmp_path):
+    """Issue 18: a FIFO named x.png (or x.pts) blocked read_image / read_pts in open()."""
+    import os
+
+    for name in ("x.png", "x.pts"):
+        os.mkfifo(tmp_path / name)
+    guard = _Unblocker(tmp_path / "x.png")
+    try:
+        with pytest.raises(ImageReadError) as e:
+            read_image(tmp_path / "x.png")
+    finally:
+        guard.close()
+    assert str(e.value) == f"{tmp_path / 'x.png'}: not a regular file (a FIFO)" and not guard.opened
+    guard = _Unblocker(tmp_path / "x.pts")
+    try:
+        with pytest.raises(ValueError) as e:
+            mio.read_pts(tmp_path / "x.pts")
+    finally:
+        guard.close()
+    assert str(e.value) == f"{tmp_path / 'x.pts'}: not a regular file (a FIFO)" and not guard.opened
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "mkfifo"), reason="no FIFOs on this system")
+def test_fit_folder_skips_a_fifo_named_like_a_photo(model_path, tmp_path):
+    import os
+
+    from click.testing import CliRunner
+
+    from mmstn_runtime.cli.main import main
+
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    os.mkfifo(folder / "x.png")
+    Image.fromarray(_asymmetric(60, 60)).save(folder / "a.png")
+    pts = np.random.default_rng(0).uniform(15, 45, (68, 2))
+    mio.write_pts(folder / "a.pts", pts)
+    guard = _Unblocker(folder / "x.png")
+    try:
+        r = CliRunner().invoke(main, ["fit", model_path, "--image", str(folder), "--out", str(tmp_path / "o")])
+    finally:
+        guard.close()
+    assert not guard.opened, r.output
+    assert f"skipped {folder / 'x.png'}: not a regular file (a FIFO)" in r.output
+    assert r.exit_code == 0 and "fitted 1 face(s)" in r.output, r.output
