@@ -143,11 +143,11 @@ margin_option = click.option("--margin", default=None, type=float,
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Output folder (images/ + labels.h5).")
 @click.option("--seed", default=0, show_default=True, help="Render i uses rng([seed, i]).")
-@click.option("--size", default=128, show_default=True, type=click.IntRange(min=8),
+@click.option("--size", default=128, show_default=True, type=click.IntRange(min=8, max=1024),
               help="Image side in pixels.")
-@click.option("--vis-size", default=0, show_default=True,
+@click.option("--vis-size", default=0, show_default=True, type=click.IntRange(min=0, max=1024),
               help="Grid side of the stored uv visibility (0 = the model grid).")
-@click.option("--render-size", default=0, show_default=True,
+@click.option("--render-size", default=0, show_default=True, type=click.IntRange(min=0, max=1024),
               help="Grid side of the ray-cast mesh (0 = the model grid; smaller is faster).")
 @click.option("--max-yaw", default=75.0, show_default=True, help="Yaw range ± (degrees).")
 @click.option("--max-pitch", default=30.0, show_default=True, help="Pitch range ± (degrees).")
@@ -159,10 +159,13 @@ margin_option = click.option("--margin", default=None, type=float,
 @click.option("--contour/--no-contour", default=True, show_default=True,
               help="Label the jaw by the model's marching contour (a model with jaw curves); "
                    "--no-contour labels only the fixed points, as before the contour existed.")
+@click.option("--overwrite", is_flag=True,
+              help="Replace a non-empty output folder (default: refused). The renders go to a "
+                   "hidden sibling folder first, renamed into place when all are done.")
 @click.option("--progress/--no-progress", default=True, help="tqdm progress bar.")
 @_one_line_os_errors
 def synth_cmd(model_path, n, out_dir, seed, size, vis_size, render_size, max_yaw, max_pitch,
-              max_roll, photo_textures, photo_fraction, contour, progress):
+              max_roll, photo_textures, photo_fraction, contour, overwrite, progress):
     """Render synthetic faces of MODEL by ray casting, with exact labels.
 
     Random identity/expression alpha ~ N(0, I), pose, scale, translation, procedural symmetric
@@ -180,7 +183,7 @@ def synth_cmd(model_path, n, out_dir, seed, size, vis_size, render_size, max_yaw
                        photo_fraction=photo_fraction if photo_textures else 0.0, contour=contour)
     try:
         info = synthesize(model, n, out_dir, seed=seed, settings=st, progress=progress,
-                          photo_textures=photo_textures)
+                          photo_textures=photo_textures, overwrite=overwrite)
     except ValueError as e:
         raise _fail(e) from None
     click.echo(f"rendered {info['n']} faces to {out_dir} in {info['seconds']:.1f} s "

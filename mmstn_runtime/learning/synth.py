@@ -221,6 +221,8 @@ def load_photo_textures(folder, height: int, width: int) -> list:
     """
     from PIL import Image
 
+    from mmstn_runtime.io import read_image
+
     folder = os.fspath(folder)
     out = []
     for name in sorted(os.listdir(folder)):
@@ -229,8 +231,10 @@ def load_photo_textures(folder, height: int, width: int) -> list:
         mask_path = os.path.join(folder, name[: -len("_texture.png")] + "_mask.png")
         if not os.path.isfile(mask_path):
             raise ValueError(f"{mask_path}: missing (every STEM_texture.png of `mmstn fit` needs its STEM_mask.png)")
-        texture = np.asarray(Image.open(os.path.join(folder, name)).convert("RGB").resize((width, height), Image.BILINEAR), np.float64) / 255.0
-        known = np.asarray(Image.open(mask_path).convert("L").resize((width, height), Image.NEAREST)) > 127
+        # the one decoder (ImageReadError, a ValueError, for a bomb or a broken file)
+        texture = np.asarray(read_image(os.path.join(folder, name), "RGB").image
+                             .resize((width, height), Image.BILINEAR), np.float64) / 255.0
+        known = np.asarray(read_image(mask_path, "L").image.resize((width, height), Image.NEAREST)) > 127
         mirrored = ~known & known[:, ::-1]
         texture = np.where(mirrored[..., None], texture[:, ::-1], texture)
         out.append((texture, known | mirrored))
@@ -437,28 +441,98 @@ def render_one(arrays: _ModelArrays, rng, settings: SynthSettings,
     return Render(image, theta, np.array([yaw, pitch, roll]), vis, lms, lms_3d)
 
 
+#: the largest render side, px (a 1024 px render is 3 MB; the renders are face crops)
+MAX_SIZE = 1024
+
+
+def _check_output(out_dir: str, overwrite: bool) -> None:
+    """Refuse ``out_dir`` when it is a file, or a folder with entries and not ``overwrite``
+    (renders of another run would stay beside the new ones and be read as part of it)."""
+    if os.path.lexists(out_dir) and not os.path.isdir(out_dir):
+        raise ValueError(f"{out_dir}: exists and is not a folder")
+    if os.path.isdir(out_dir) and os.listdir(out_dir) and not overwrite:
+        raise ValueError(f"{out_dir}: holds files already (a data set?); give --overwrite to "
+                         f"replace it, or another folder")
+
+
+def _publish(work: str, out_dir: str, overwrite: bool) -> None:
+    """Rename the finished folder ``work`` to ``out_dir`` (absent or empty: one rename; with
+    ``overwrite`` an old folder is renamed aside first, then removed). Another run that filled
+    ``out_dir`` meanwhile makes the rename fail: nothing of the two runs is mixed."""
+    import shutil
+
+    old = None
+    if overwrite and os.path.isdir(out_dir) and os.listdir(out_dir):
+        old = f"{work}.old"
+        os.rename(out_dir, old)
+    try:
+        os.rename(work, out_dir)
+    except OSError as e:
+        if old is not None and not os.path.exists(out_dir):
+            os.rename(old, out_dir)
+        raise ValueError(f"{out_dir}: filled by another writer during this run ({e.strerror}); "
+                         f"nothing written there") from None
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
 def synthesize(model: GeometryImageModel, n: int, out_dir, seed: int = 0,
                settings: SynthSettings = SynthSettings(), progress: bool = True,
-               start: int = 0, photo_textures=None) -> dict:
+               start: int = 0, photo_textures=None, overwrite: bool = False) -> dict:
     """Render ``n`` faces into ``out_dir`` (``images/`` + ``labels.h5``); deterministic for a seed.
 
     ``photo_textures``: an ``mmstn fit`` output folder; ``settings.photo_fraction`` of the renders
     then wear one of its textures (see :func:`load_photo_textures`).
 
+    The renders are written to a hidden sibling folder and renamed to ``out_dir`` when all are
+    done, so ``out_dir`` holds one whole run or nothing. A non-empty ``out_dir`` is refused
+    unless ``overwrite`` (then it is replaced whole).
+
     Returns:
         a summary dict (counts, seconds, settings).
+
+    Raises:
+        ValueError: a bad count or size, a non-empty ``out_dir`` without ``overwrite``, an
+        unreadable photo texture; nothing is written then.
     """
+    import shutil
+    import tempfile
+
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    if not 8 <= settings.size <= MAX_SIZE:
+        raise ValueError(f"size must be 8 to {MAX_SIZE} pixels, got {settings.size}")
+    out_dir = os.fspath(out_dir)
+    _check_output(out_dir, overwrite)
+    parent = os.path.dirname(os.path.abspath(out_dir))
+    os.makedirs(parent, exist_ok=True)
+    work = tempfile.mkdtemp(prefix=f".{os.path.basename(os.path.abspath(out_dir))}.", suffix=".tmp",
+                            dir=parent)
+    try:
+        info = _render_into(model, n, work, seed, settings, progress, start, photo_textures)
+        os.chmod(work, 0o777 & ~_umask())  # mkdtemp's 0700 -> what os.makedirs would give
+        _publish(work, out_dir, overwrite)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return info
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _render_into(model: GeometryImageModel, n: int, out_dir: str, seed: int,
+                 settings: SynthSettings, progress: bool, start: int, photo_textures) -> dict:
+    """:func:`synthesize`'s work, in the (temporary) folder ``out_dir``."""
     import time
 
     import h5py
     from PIL import Image
     from tqdm import tqdm
 
-    if n < 1:
-        raise ValueError(f"n must be >= 1, got {n}")
-    if settings.size < 8:
-        raise ValueError(f"size must be >= 8 pixels, got {settings.size}")
-    out_dir = os.fspath(out_dir)
     os.makedirs(os.path.join(out_dir, "images"), exist_ok=True)
     A = _ModelArrays(model, settings.vis_size, settings.render_size, photo_textures, settings.contour)
     names, thetas, poses, vis = [], [], [], []

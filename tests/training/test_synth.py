@@ -5,6 +5,7 @@ import filecmp
 import os
 
 import h5py
+import pytest
 import numpy as np
 import torch
 
@@ -81,3 +82,65 @@ def test_visibility_stored(tiny_synth):
         assert f["landmarks/ibug68/points"].shape == (12, 68, 2)
         assert f["landmarks/aflw21/visible"].shape == (12, 21)
         assert 0.3 < f["visibility"][()].mean() <= 1.0
+
+
+def _cli_synth(args):
+    from click.testing import CliRunner
+
+    from mmstn_runtime.cli.main import main
+
+    return CliRunner().invoke(main, ["synth"] + [str(a) for a in args] + ["--no-progress"])
+
+
+def test_synth_refuses_a_used_folder_and_overwrite_replaces_it_whole(tmp_path, tiny_model_path):
+    """Issue 18: 5 renders into a folder of 8 left 3 orphan images read as part of the data."""
+    out = tmp_path / "synth"
+    assert _cli_synth([tiny_model_path, "-n", 8, "-o", out, "--size", 16]).exit_code == 0
+    before = {f: (out / f).read_bytes() for f in _files(out)}
+    r = _cli_synth([tiny_model_path, "-n", 5, "-o", out, "--size", 16, "--seed", 1])
+    assert r.exit_code == 1 and r.output.strip() == (
+        f"Error: {out}: holds files already (a data set?); give --overwrite to replace it, or "
+        f"another folder")
+    assert {f: (out / f).read_bytes() for f in _files(out)} == before
+    r = _cli_synth([tiny_model_path, "-n", 5, "-o", out, "--size", 16, "--seed", 1, "--overwrite"])
+    assert r.exit_code == 0, r.output
+    assert _files(out) == ["images/" + f"{i:06d}.png" for i in range(5)] + ["labels.h5"]
+    with h5py.File(out / "labels.h5") as f:
+        assert len(f["images"]) == 5 and f.attrs["seed"] == 1
+    assert sorted(os.listdir(tmp_path)) == ["synth"]  # no temporary folder left beside it
+    (tmp_path / "empty").mkdir()  # an empty folder is fine
+    assert _cli_synth([tiny_model_path, "-n", 2, "-o", tmp_path / "empty", "--size", 16]).exit_code == 0
+
+
+def test_two_synth_runs_into_one_folder_never_mix(tmp_path, tiny_model_path, monkeypatch):
+    """A run that finds the folder filled by another run when it finishes fails, writing
+    nothing there (it wrote its images into the other run's folder)."""
+    import mmstn_runtime.learning.synth as synth
+
+    m = GeometryImageModel.from_file(tiny_model_path)
+    out = tmp_path / "synth"
+    render = synth.render_one
+    other = []
+
+    def render_while_another_run_writes(*args, **kwargs):
+        if not other:  # the first render of the first run: the second run starts and ends now
+            other.append(1)
+            synthesize(m, 2, out, seed=7, settings=SynthSettings(size=16), progress=False)
+        return render(*args, **kwargs)
+
+    monkeypatch.setattr(synth, "render_one", render_while_another_run_writes)
+    with pytest.raises(ValueError, match="filled by another writer during this run"):
+        synthesize(m, 3, out, seed=0, settings=SynthSettings(size=16), progress=False)
+    assert _files(out) == ["images/000000.png", "images/000001.png", "labels.h5"]
+    with h5py.File(out / "labels.h5") as f:
+        assert f.attrs["seed"] == 7
+    assert sorted(os.listdir(tmp_path)) == ["synth"]
+
+
+def test_synth_size_has_an_upper_limit(tmp_path, tiny_model_path):
+    r = _cli_synth([tiny_model_path, "-n", 1, "-o", tmp_path / "s", "--size", 100000])
+    assert r.exit_code == 2 and "100000 is not in the range 8<=x<=1024" in r.output
+    with pytest.raises(ValueError, match="size must be 8 to 1024 pixels, got 100000"):
+        synthesize(GeometryImageModel.from_file(tiny_model_path), 1, tmp_path / "s",
+                   settings=SynthSettings(size=100000), progress=False)
+    assert not (tmp_path / "s").exists()

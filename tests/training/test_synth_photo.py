@@ -53,3 +53,18 @@ def test_renders_wear_the_photo_texture(tmp_path, tiny_model_path):
         green_minus_red = (a[centre][..., 1] - a[centre][..., 0]).mean()
         assert green_minus_red > 40.0, green_minus_red
         assert (b[centre][..., 1] - b[centre][..., 0]).mean() < green_minus_red - 40.0
+
+
+def test_a_bomb_among_the_photo_textures_is_one_line(tmp_path, tiny_model_path, monkeypatch):
+    """Issue 18: textures were decoded by Image.open, so a decompression bomb was a traceback."""
+    from click.testing import CliRunner
+
+    from mmstn_runtime.cli.main import main
+
+    folder = _write_fit_output(tmp_path / "fit", (20, 230, 20), size=64)
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 1000)  # 4096 px > 2 x 1000: a bomb
+    r = CliRunner().invoke(main, ["synth", tiny_model_path, "-n", "2", "-o", str(tmp_path / "s"),
+                                  "--size", "16", "--photo-textures", str(folder), "--no-progress"])
+    assert r.exit_code == 1 and r.output.strip() == (
+        f"Error: {folder / 'face_texture.png'}: not a readable image (too large, a decompression bomb)")
+    assert not (tmp_path / "s").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["fit"]
