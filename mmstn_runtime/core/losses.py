@@ -14,11 +14,12 @@ normalisations of the image losses (``normalisation=``):
 - ``"original"`` (the default): gradient-equal to the original's backward. Intensities are
   multiplied by :data:`INTENSITY_SCALE` (255) and the squared differences are *summed* over the
   masked-in texels of the batch, not divided by their count. Where the original's backward is
-  not the gradient of its forward, we follow the correct gradient (documented in
+  not the gradient of its forward, we follow the correct gradient by default (documented in
   docs/runtime.md): the Siamese backward gives the flipped image the same sign as the image
-  (``repelem``); ours gives it the opposite sign. The symmetry backward is half the true
-  gradient of its forward; our symmetry loss is half the sum, so its gradient *is* the
-  original's backward.
+  (``repelem``); ours gives it the opposite sign, unless ``siamese_loss(..., sign="original")``
+  (the config's ``loss.siamese_sign``) asks for the original's. The symmetry backward is half
+  the true gradient of its forward; our symmetry loss is half the sum, so its gradient *is*
+  the original's backward.
 - ``"mean"``: a per-texel mean on [0, 1] intensities (the forward value the original logs).
   About 255² x (masked texel count) smaller than ``"original"``: it needs its own weights
   (docs/runtime.md).
@@ -34,13 +35,15 @@ from typing import Optional
 import torch
 
 __all__ = ["symmetry_loss", "siamese_loss", "landmark_loss", "prior_loss", "PAPER_WEIGHTS",
-           "NORMALISATIONS", "INTENSITY_SCALE"]
+           "NORMALISATIONS", "INTENSITY_SCALE", "SIAMESE_SIGNS"]
 
 PAPER_WEIGHTS = {"landmark": 0.8998, "prior": 0.1, "siamese": 1e-4, "symmetry": 1e-4}
 #: how the image losses are normalised (see the module docstring)
 NORMALISATIONS = ("original", "mean")
 #: intensity units of the "original" normalisation: [0, 1] textures times 255
 INTENSITY_SCALE = 255.0
+#: the sign of the Siamese gradient on the flipped texture (see :func:`siamese_loss`)
+SIAMESE_SIGNS = ("true", "original")
 
 
 def _check_texture(texture: torch.Tensor, mask: Optional[torch.Tensor], name: str = "texture"):
@@ -59,6 +62,27 @@ def _check_normalisation(normalisation: str) -> None:
     if normalisation not in NORMALISATIONS:
         raise ValueError(f"normalisation must be one of {', '.join(NORMALISATIONS)}, "
                          f"got {normalisation!r}")
+
+
+class _RepelemDifference(torch.autograd.Function):
+    """``a - b`` whose backward gives ``b`` the gradient ``a`` receives (not its negative).
+
+    The original's Siamese backward (``layer/vl_nnsiamese.m`` lines 9-10 of anilbas/3DMMasSTN:
+    ``y = 2*p*((x1 - x2) .* mask); y = repelem(y,1,1,1,2)``) hands the same derivative to both
+    images of a pair; the true derivative of ``(a - b)²`` w.r.t. ``b`` is the negative."""
+
+    @staticmethod
+    def forward(ctx, a, b):
+        return a - b
+
+    @staticmethod
+    def backward(ctx, grad):
+        return grad, grad
+
+
+def _check_sign(sign: str) -> None:
+    if sign not in SIAMESE_SIGNS:
+        raise ValueError(f"sign must be one of {', '.join(SIAMESE_SIGNS)}, got {sign!r}")
 
 
 def symmetry_loss(texture: torch.Tensor, mask: Optional[torch.Tensor] = None,
@@ -92,7 +116,8 @@ def symmetry_loss(texture: torch.Tensor, mask: Optional[torch.Tensor] = None,
 
 def siamese_loss(texture: torch.Tensor, texture_flipped: torch.Tensor,
                  mask: Optional[torch.Tensor] = None, mask_flipped: Optional[torch.Tensor] = None,
-                 equivariant: bool = False, normalisation: str = "original") -> torch.Tensor:
+                 equivariant: bool = False, normalisation: str = "original",
+                 sign: str = "true") -> torch.Tensor:
     """Siamese flip loss between the texture of an image and that of its horizontal flip.
 
     ``equivariant=False`` (the paper/MATLAB form) compares the two textures directly, grid
@@ -108,19 +133,29 @@ def siamese_loss(texture: torch.Tensor, texture_flipped: torch.Tensor,
 
     - ``"original"``: ``sum((255 d)²)``; its gradient w.r.t. the 0-255 ``a`` is the original's
       backward ``2 (A - B) m_a m_b``, and w.r.t. ``b`` its negative (the original's
-      ``repelem`` gives ``b`` the same sign: a sign error).
+      ``repelem`` gives ``b`` the same sign, not the gradient of its forward: ``sign``).
     - ``"mean"``: ``sum(d²) / (C · (sum(m_a) + sum(m_b)))`` (the original's forward value).
+
+    ``sign`` changes the backward only (the value is the same): ``"true"`` is the gradient of
+    the value; ``"original"`` gives ``b`` the gradient ``a`` receives, the same sign, as the
+    original's ``repelem`` (``layer/vl_nnsiamese.m`` lines 9-10): in ``"original"``
+    normalisation both halves' gradients w.r.t. the 0-255 textures are then the original's
+    backward ``2 (A - B) m_a m_b``. With ``equivariant=True`` it is applied after the mirror
+    (``b``'s gradient is ``a``'s, mirrored back onto ``texture_flipped``). Not a gradient of
+    any loss: gradcheck does not hold for it.
 
     Args:
         texture, texture_flipped: ``(B, C, H, W)`` in [0, 1].
         mask, mask_flipped: ``(B, 1, H, W)``; None = all ones.
         equivariant: mirror the second texture first.
         normalisation: "original" or "mean".
+        sign: "true" or "original", the sign of ``b``'s gradient.
 
     Returns:
         scalar.
     """
     _check_normalisation(normalisation)
+    _check_sign(sign)
     ma = _check_texture(texture, mask)
     mb = _check_texture(texture_flipped, mask_flipped, "texture_flipped")
     if texture_flipped.shape != texture.shape:
@@ -129,7 +164,8 @@ def siamese_loss(texture: torch.Tensor, texture_flipped: torch.Tensor,
     b = texture_flipped
     if equivariant:
         b, mb = b.flip(-1), mb.flip(-1)
-    delta = (texture - b) * (ma * mb)
+    diff = _RepelemDifference.apply(texture, b) if sign == "original" else texture - b
+    delta = diff * (ma * mb)
     if normalisation == "original":
         return INTENSITY_SCALE ** 2 * (delta ** 2).sum()
     count = ((ma.sum() + mb.sum()) * texture.shape[1]).clamp_min(1)

@@ -59,15 +59,23 @@ class VGG(nn.Module):
     None (then the output is the 4096 ReLU features and the last Dropout is left out, so
     ``classifier`` ends at ``relu7``).
 
+    ``dropout=0`` puts an ``nn.Identity`` where each Dropout was (the same indices, so the same
+    state-dict keys): the network the original trains, whose theta layer takes ``x36``
+    (``dagnn_3dmmasstn_init.m`` lines 5 and 25 of anilbas/3DMMasSTN: MatConvNet's
+    ``vgg-face.mat`` minus fc8 and softmax is 35 layers, conv1_1 to relu7, with no dropout).
+
     Args:
         layout: conv widths and "M", default :data:`VGG16_LAYOUT`.
         num_classes: width of the last layer, or None for no last layer.
-        dropout: probability of the Dropout layers.
+        dropout: probability of the Dropout layers, in [0, 1); 0: none.
     """
 
     def __init__(self, layout: Sequence[Union[int, str]] = VGG16_LAYOUT,
                  num_classes: Optional[int] = 1000, dropout: float = 0.5):
         super().__init__()
+        if not 0.0 <= dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {dropout!r}")
+        drop = (lambda: nn.Dropout(dropout)) if dropout > 0 else nn.Identity  # noqa: E731
         layers: List[nn.Module] = []
         c = 3
         for v in layout:
@@ -79,9 +87,9 @@ class VGG(nn.Module):
         self.features = nn.Sequential(*layers)
         self.avgpool = nn.AdaptiveAvgPool2d((7, 7))
         head: List[nn.Module] = [nn.Linear(c * 7 * 7, 4096), nn.ReLU(inplace=True),
-                                 nn.Dropout(dropout), nn.Linear(4096, 4096), nn.ReLU(inplace=True)]
+                                 drop(), nn.Linear(4096, 4096), nn.ReLU(inplace=True)]
         if num_classes is not None:
-            head += [nn.Dropout(dropout), nn.Linear(4096, num_classes)]
+            head += [drop(), nn.Linear(4096, num_classes)]
         self.classifier = nn.Sequential(*head)
         self.out_features = 4096 if num_classes is None else num_classes
         for m in self.modules():  # torchvision's initialisation
@@ -290,13 +298,15 @@ _CONSTRUCTORS: Dict[str, Callable[..., nn.Module]] = {"vgg16": vgg16, "resnet18"
                                                       "mobilenet_v2": mobilenet_v2}
 
 
-def build_backbone(name: str, weights: Optional[str] = None) -> nn.Module:
+def build_backbone(name: str, weights: Optional[str] = None, dropout: float = 0.5) -> nn.Module:
     """The network ``name`` (one of :data:`BACKBONE_FEATURES`) without its classification
     layer, ``out_features`` wide, with the weights of the file ``weights`` when given
-    (:func:`load_backbone_weights`)."""
+    (:func:`load_backbone_weights`). ``dropout``: the vgg16's Dropout between fc6 and fc7
+    (0: none, the original's network); the other backbones have no Dropout before their
+    features and ignore it."""
     if name not in _CONSTRUCTORS:
         raise ValueError(f"backbone must be one of {', '.join(_CONSTRUCTORS)}, got {name!r}")
-    net = _CONSTRUCTORS[name](num_classes=None)
+    net = _CONSTRUCTORS[name](num_classes=None, **({"dropout": dropout} if name == "vgg16" else {}))
     net.backbone_name = name
     if weights is not None:
         load_backbone_weights(net, weights, name)

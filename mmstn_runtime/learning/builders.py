@@ -43,6 +43,9 @@ def build_localiser(cfg, model) -> Localiser:
     return Localiser.for_model(model, cfg["data"]["input_size"], backbone=lc["backbone"],
                                weights=lc["weights"] or None, fill=lc["fill"],
                                init_std=lc["init_std"],
+                               # checkpoints written before these keys: today's defaults
+                               head_init=lc.get("head_init", "normal"),
+                               dropout=lc.get("dropout", 0.5),
                                # checkpoints written before the key existed used "avg"
                                pool=lc.get("pool", "avg"),
                                # ... and before these, no input normalisation (the identity)

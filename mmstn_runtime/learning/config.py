@@ -10,9 +10,10 @@ import copy
 import os
 from typing import Dict
 
-from mmstn_runtime.core.losses import NORMALISATIONS
+from mmstn_runtime.core.losses import NORMALISATIONS, SIAMESE_SIGNS
 from mmstn_runtime.core.model import JAW_CONVENTIONS
-from mmstn_runtime.learning.localiser import BACKBONES, CHANNEL_ORDERS, COMPACT_POOLS, INPUT_RANGES
+from mmstn_runtime.learning.localiser import (BACKBONES, CHANNEL_ORDERS, COMPACT_POOLS, HEAD_INITS,
+                                              INPUT_RANGES)
 
 __all__ = ["ConfigError", "DEFAULT_CONFIG", "merge_config", "load_config", "parse_override"]
 
@@ -28,13 +29,20 @@ DEFAULT_CONFIG: Dict[str, dict] = {
                 "occlusion": 0.3, "occlusion_size": 0.4},
     "localiser": {"backbone": "compact", "weights": "", "init_from": "", "fill": 0.6, "init_std": 1e-3,
                   "pool": "spatial",
+                  # switches to the original's localiser (docs/training.md, "Localiser"): the
+                  # vgg16 backbone's Dropout between fc6 and fc7 (0: none, as the original's
+                  # x36), and the head's initial weights ("original": xavier x 0.001)
+                  "dropout": 0.5, "head_init": "normal",
                   # what the backbone's weights expect (identity: the images as the STN samples
                   # them, RGB in [0, 1]); mean / std in input_range units, backbone channel order
                   "channel_order": "rgb", "input_range": 1.0, "input_mean": [0.0, 0.0, 0.0],
                   "input_std": [1.0, 1.0, 1.0]},
     "loss": {"normalisation": "original", "landmark": 0.8998, "prior": 0.1, "siamese": 1e-4,
              "symmetry": 1e-4,
-             "equivariant_siamese": False},
+             "equivariant_siamese": False,
+             # "original": the flipped image's gradient has the image's sign, as the original's
+             # repelem (layer/vl_nnsiamese.m; docs/runtime.md)
+             "siamese_sign": "true"},
     "optim": {"name": "adam", "lr": 1e-4, "momentum": 0.9, "weight_decay": 0.0,
               "head_lr_mult": 4.0, "head_bias_lr_mult": 8.0, "batch_size": 32, "epochs": 30,
               "max_steps": 0, "schedule": "cosine", "warmup_steps": 0, "grad_clip": 0.0},
@@ -52,6 +60,8 @@ _CHOICES = {
     # model imported from the original code's model.mat by mmstn-assets import-matlab)
     ("model", "source"): ("", "sfm", "generic", "bfm2009", "bfm2017", "matlab"),
     ("loss", "normalisation"): NORMALISATIONS,
+    ("loss", "siamese_sign"): SIAMESE_SIGNS,
+    ("localiser", "head_init"): HEAD_INITS,
     ("data", "kind"): ("auto", "ibug", "aflw", "unlabelled", "synthetic"),
     ("data", "crop"): ("auto", "rect", "landmarks", "none"),
     ("localiser", "backbone"): BACKBONES,
@@ -68,6 +78,7 @@ _CHOICES = {
 _MINIMUM = {
     ("model", "grid_size"): 0, ("data", "input_size"): 16, ("data", "num_workers"): 0,
     ("data", "val_fraction"): 0.0, ("data", "real_repeat"): 1, ("localiser", "init_std"): 0.0,
+    ("localiser", "dropout"): 0.0,
     ("loss", "landmark"): 0.0, ("loss", "prior"): 0.0, ("loss", "siamese"): 0.0,
     ("loss", "symmetry"): 0.0, ("optim", "momentum"): 0.0, ("optim", "weight_decay"): 0.0,
     ("optim", "batch_size"): 1, ("optim", "epochs"): 1, ("optim", "max_steps"): 0,
@@ -77,7 +88,7 @@ _MINIMUM = {
 }
 _POSITIVE = {("data", "margin"), ("localiser", "fill"), ("optim", "lr"), ("optim", "head_lr_mult"),
              ("optim", "head_bias_lr_mult")}
-_BELOW_ONE = {("data", "val_fraction"), ("optim", "momentum")}
+_BELOW_ONE = {("data", "val_fraction"), ("optim", "momentum"), ("localiser", "dropout")}
 
 
 class ConfigError(ValueError):

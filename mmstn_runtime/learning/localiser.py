@@ -20,9 +20,14 @@ from torch import nn
 from mmstn_runtime.learning.backbones import build_backbone
 
 __all__ = ["Localiser", "InputNormalisation", "compact_backbone", "theta_bias", "BACKBONES",
-           "COMPACT_POOLS", "CHANNEL_ORDERS", "INPUT_RANGES", "KNOWN_INPUT_NORMALISATIONS"]
+           "COMPACT_POOLS", "CHANNEL_ORDERS", "INPUT_RANGES", "KNOWN_INPUT_NORMALISATIONS",
+           "HEAD_INITS", "original_head_std"]
 
 BACKBONES = ("compact", "vgg16", "resnet18", "resnet50", "mobilenet_v2")
+
+#: the last layer's initial weights: "normal" N(0, init_std²); "original" the original's
+#: xavier x 0.001 (:func:`original_head_std`)
+HEAD_INITS = ("normal", "original")
 
 #: channel order the backbone's weights expect ("bgr": Caffe-converted weights)
 CHANNEL_ORDERS = ("rgb", "bgr")
@@ -167,6 +172,13 @@ def theta_bias(n_basis: int, input_size, model_width_mm: float, fill: float = 0.
     return b
 
 
+def original_head_std(in_features: int) -> float:
+    """The std of the original's theta layer at initialisation: ``xavier(1, 1, 4096, 16)`` of
+    MatConvNet (``randn * sqrt(2 / (h w in))``) times 0.001 (``dagnn_3dmmasstn_init.m`` lines 7-8
+    of anilbas/3DMMasSTN), for ``in_features`` inputs: ``sqrt(2 / in) · 1e-3`` (2.2e-5 at 4096)."""
+    return math.sqrt(2.0 / in_features) * 1e-3
+
+
 class Localiser(nn.Module):
     """Backbone -> linear layer with ``6 + D`` outputs.
 
@@ -178,7 +190,14 @@ class Localiser(nn.Module):
         weights: optional ``.pth`` state dict with torchvision's names for the vgg16 / resnet
             backbones, loaded strictly (:func:`~mmstn_runtime.learning.backbones.load_backbone_weights`).
         in_channels: image channels (compact backbone; the others take 3).
-        init_std: standard deviation of the last layer's initial weights.
+        init_std: standard deviation of the last layer's initial weights (``head_init="normal"``).
+        head_init: "normal" (weights N(0, init_std²)) or "original" (the original's xavier x
+            0.001: N(0, (sqrt(2 / features) 1e-3)²), :func:`original_head_std`; ``init_std`` is
+            not used). The bias is :func:`theta_bias` either way (the original's bias is 0
+            but for t = 112 at 224 px, ``dagnn_3dmmasstn_init.m`` line 9; in our
+            parameterisation, with log s and not the original's 0.99^logs, the same frontal
+            start at the image centre is ``theta_bias``).
+        dropout: the vgg16 backbone's Dropout between fc6 and fc7; 0: none (the original's).
         pool: the compact backbone's pooling, one of ``COMPACT_POOLS``.
         input_mean, input_std: ``(C,)`` per-channel mean and std of :class:`InputNormalisation`
             in ``input_range`` units and the backbone's channel order (None: 0 and 1).
@@ -191,10 +210,12 @@ class Localiser(nn.Module):
                  init_std: float = 1e-3, fill: float = 0.6, pool: str = "avg",
                  input_mean: Optional[Sequence[float]] = None,
                  input_std: Optional[Sequence[float]] = None, channel_order: str = "rgb",
-                 input_range: float = 1.0):
+                 input_range: float = 1.0, head_init: str = "normal", dropout: float = 0.5):
         super().__init__()
         if backbone not in BACKBONES:
             raise ValueError(f"backbone must be one of {', '.join(BACKBONES)}, got {backbone!r}")
+        if head_init not in HEAD_INITS:
+            raise ValueError(f"head_init must be one of {', '.join(HEAD_INITS)}, got {head_init!r}")
         if backbone == "compact":
             if weights is not None:
                 raise ValueError("weights apply to the vgg16 and resnet backbones only; load a "
@@ -206,10 +227,11 @@ class Localiser(nn.Module):
         if backbone == "compact":
             self.backbone = compact_backbone(in_channels, pool=pool)
         else:
-            self.backbone = build_backbone(backbone, weights)
+            self.backbone = build_backbone(backbone, weights, dropout)
         self.head = nn.Linear(self.backbone.out_features, 6 + n_basis)
+        std = original_head_std(self.backbone.out_features) if head_init == "original" else init_std
         with torch.no_grad():
-            self.head.weight.normal_(0.0, init_std)
+            self.head.weight.normal_(0.0, std)
             self.head.bias.copy_(theta_bias(n_basis, input_size, model_width_mm, fill))
         self.n_basis = n_basis
 

@@ -3,7 +3,9 @@ batch of B images followed by their B flips.
 
 ``w_l landmark + w_p prior + w_si siamese + w_sy symmetry`` with the functions of
 :mod:`mmstn_runtime.core.losses` and ``loss.normalisation`` ("original": sums in 0-255 units,
-gradient-equal to the original MatConvNet code; "mean": per-texel means). Under DDP each rank's
+gradient-equal to the original MatConvNet code on the image half of the Siamese term and on the
+symmetry term, and on the flip half too with ``loss.siamese_sign = "original"``; "mean":
+per-texel means). Under DDP each rank's
 loss is rescaled so that the averaged gradient equals the gradient of the one-process loss over
 the global batch: sums (landmark, prior, and the image losses under "original") are multiplied
 by W; per-texel means use the all-reduced mask count of the global batch.
@@ -63,8 +65,10 @@ def loss_terms(out, batch, landmark_available: torch.Tensor, loss_cfg: dict) -> 
     sym = symmetry_loss(out.texture, m, norm)
     n_sym = (m.sum() * C).clamp_min(1).detach()
     if out.texture.shape[0] == 2 * B:
+        # configs written before loss.siamese_sign existed trained with the true sign
         si = siamese_loss(out.texture[:B], out.texture[B:], m[:B], m[B:],
-                          loss_cfg["equivariant_siamese"], norm)
+                          loss_cfg["equivariant_siamese"], norm,
+                          sign=loss_cfg.get("siamese_sign", "true"))
         n_si = ((m[:B].sum() + m[B:].sum()) * C).clamp_min(1).detach()
     else:
         si, n_si = out.texture.new_zeros(()), out.texture.new_ones(())

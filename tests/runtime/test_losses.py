@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from mmstn_runtime.core.losses import landmark_loss, prior_loss, siamese_loss, symmetry_loss
+from mmstn_runtime.core.losses import (PAPER_WEIGHTS, landmark_loss, prior_loss, siamese_loss,
+                                       symmetry_loss)
 
 D64 = torch.float64
 
@@ -152,6 +153,75 @@ class TestSiamese:
         b, mb = _tex(5)
         assert torch.autograd.gradcheck(lambda x, y: siamese_loss(x, y, ma, mb, equivariant, norm),
                                         (a.requires_grad_(), b.requires_grad_()))
+
+
+class TestSiameseOriginalSign:
+    """``sign="original"``: the backward of ``layer/vl_nnsiamese.m`` (``repelem``), both halves."""
+
+    @pytest.mark.parametrize("p", [1.0, 1e-4])
+    def test_both_halves_are_the_matlab_backward(self, p):
+        t, m = _pairs(3)
+        B = t.shape[0] // 2
+        t.requires_grad_(True)
+        (p * siamese_loss(t[:B], t[B:], m[:B], m[B:], sign="original")).backward()
+        ours = t.grad.numpy() / 255.0  # d/dX, X the 0-255 texture
+        ref = _from_matlab(matlab_siamese_backward(_to_matlab(t), p))
+        np.testing.assert_allclose(ours, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+        assert np.abs(ref[B:]).max() > 0 and not np.allclose(ref[:B], 0)
+
+    @pytest.mark.parametrize("equivariant", [False, True])
+    @pytest.mark.parametrize("norm", ["original", "mean"])
+    def test_same_value_and_the_flip_gets_the_images_gradient(self, equivariant, norm):
+        """The value is that of "true"; b's gradient is a's (after the equivariant mirror),
+        where "true" gives its negative."""
+        a, ma = _tex(4)
+        b, mb = _tex(5)
+        grads = {}
+        for sign in ("true", "original"):
+            x, y = a.clone().requires_grad_(True), b.clone().requires_grad_(True)
+            v = siamese_loss(x, y, ma, mb, equivariant, norm, sign=sign)
+            v.backward()
+            grads[sign] = (float(v.detach()), x.grad, y.grad)
+        assert grads["true"][0] == grads["original"][0]
+        back = (lambda g: g.flip(-1)) if equivariant else (lambda g: g)  # noqa: E731
+        ga = grads["true"][1]
+        assert torch.equal(grads["original"][1], ga)
+        assert torch.allclose(grads["true"][2], -back(ga), rtol=1e-14, atol=0)
+        assert torch.allclose(grads["original"][2], back(ga), rtol=1e-14, atol=0)
+        assert float(ga.abs().max()) > 0
+
+    def test_flip_consistent_fit_cancels_on_the_flip_half(self):
+        """The issue's measure, exact: textures of a flip-consistent localiser (the flip's
+        texture is the image's mirror, masks too), paper weights (Siamese = symmetry) in the
+        original's normalisation.
+        The original's sign cancels the symmetry gradient on the flipped half; the true sign
+        doubles it there, as on the image half."""
+        x, m = _tex(8, B=3, W=6)
+        t0 = torch.cat([x, x.flip(-1)])
+        mm = torch.cat([m, m.flip(-1)])
+        B = x.shape[0]
+        g = {}
+        for sign in ("none", "true", "original"):
+            t = t0.clone().requires_grad_(True)
+            loss = PAPER_WEIGHTS["symmetry"] * symmetry_loss(t, mm)
+            if sign != "none":
+                loss = loss + PAPER_WEIGHTS["siamese"] * siamese_loss(
+                    t[:B], t[B:], mm[:B], mm[B:], sign=sign)
+            loss.backward()
+            g[sign] = t.grad
+        n = lambda v: float(v.norm())  # noqa: E731
+        sym_image = n(g["none"][:B])
+        assert sym_image > 0 and n(g["none"][B:]) == pytest.approx(sym_image, rel=1e-12)
+        # equal weights and the same sums: on the image half the two terms' gradients agree
+        for sign in ("true", "original"):
+            assert n(g[sign][:B]) == pytest.approx(2 * sym_image, rel=1e-12)
+        assert n(g["true"][B:]) == pytest.approx(2 * sym_image, rel=1e-12)
+        assert n(g["original"][B:]) <= 1e-12 * n(g["original"][:B])
+        torch.testing.assert_close(g["true"][B:], -g["true"][:B], rtol=1e-12, atol=0)
+
+    def test_unknown_sign(self):
+        with pytest.raises(ValueError, match=r"^sign must be one of true, original, got 'repelem'$"):
+            siamese_loss(torch.zeros(1, 3, 4, 6), torch.zeros(1, 3, 4, 6), sign="repelem")
 
 
 class TestLandmark:

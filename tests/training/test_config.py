@@ -22,7 +22,10 @@ def test_paper_defaults():
     """The defaults are the paper's recipe, in the original's normalisation."""
     assert DEFAULT_CONFIG["loss"] == {"normalisation": "original", "landmark": 0.8998,
                                       "prior": 0.1, "siamese": 1e-4, "symmetry": 1e-4,
-                                      "equivariant_siamese": False}
+                                      "equivariant_siamese": False, "siamese_sign": "true"}
+    # the switches to the original's localiser are off by default (today's behaviour)
+    assert DEFAULT_CONFIG["localiser"]["dropout"] == 0.5
+    assert DEFAULT_CONFIG["localiser"]["head_init"] == "normal"
     assert DEFAULT_CONFIG["optim"]["head_lr_mult"] == 4.0
     assert DEFAULT_CONFIG["optim"]["batch_size"] == 32
 
@@ -34,6 +37,12 @@ def test_paper_defaults():
     ("[optim]\nbatch_size = 3.5\n", "optim.batch_size must be int, got 3.5"),
     ("[localiser]\nbackbone = 'vgg19'\n", "localiser.backbone must be one of compact, vgg16"),
     ("[localiser]\npool = 'max'\n", "localiser.pool must be one of avg, spatial, got 'max'"),
+    ("[loss]\nsiamese_sign = 'repelem'\n",
+     "loss.siamese_sign must be one of true, original, got 'repelem'"),
+    ("[localiser]\nhead_init = 'xavier'\n",
+     "localiser.head_init must be one of normal, original, got 'xavier'"),
+    ("[localiser]\ndropout = 1.0\n", "localiser.dropout must be < 1, got 1.0"),
+    ("[localiser]\ndropout = -0.1\n", "localiser.dropout must be >= 0.0, got -0.1"),
     ("[data\n", "not valid TOML"),
 ])
 def test_errors_name_key_and_file(tmp_path, text, message):

@@ -216,3 +216,44 @@ def test_padding_of_the_crops_is_not_in_the_image_terms(setup, normalisation):
     for k in ("symmetry", "siamese"):
         assert want[k] < 0.9 * unmasked[k], k  # the padded texels are gone
     assert want["landmark"] == unmasked["landmark"]
+
+
+class _Recorder:
+    """The STN, keeping its last output's texture gradient."""
+
+    def __init__(self, stn):
+        self.stn, self.landmark_available = stn, stn.landmark_available
+
+    def __call__(self, *args):
+        self.out = self.stn(*args)
+        self.out.texture.retain_grad()
+        return self.out
+
+
+@pytest.mark.parametrize("sign", ["true", "original"])
+def test_siamese_sign_reaches_the_texture_gradient(setup, sign):
+    """loss.siamese_sign, through step_losses: the gradient on the STN's texture (0-255 units)
+    is the transcribed ``vl_nnsiamese.m`` backward on the images; on their flips the same
+    ("original") or its negative ("true"). The loss value does not depend on it."""
+    from tests.runtime.test_losses import _from_matlab, _to_matlab, matlab_siamese_backward
+
+    path, stn, loc = setup
+    batch = _batch()
+    batch["images"] = batch["images"].double()
+    w = {"landmark": 0.0, "prior": 0.0, "symmetry": 0.0, "siamese": 5e-6}
+    cfg = merge_config({"model": {"path": path}, "loss": {**w, "siamese_sign": sign}})
+    rec = _Recorder(stn)
+    loss, got, _ = step_losses(rec, loc, batch, cfg, 1)
+    loss.backward()
+    loc.zero_grad(set_to_none=True)
+    tex, mask = rec.out.texture, rec.out.mask
+    assert torch.equal((tex != 0).all(1, keepdim=True), mask.bool())  # the original's mask is ours
+    ours = tex.grad.numpy() / 255.0
+    ref = _from_matlab(matlab_siamese_backward(_to_matlab(tex), w["siamese"]))
+    tol = 1e-12 * np.abs(ref).max()
+    np.testing.assert_allclose(ours[:B], ref[:B], rtol=1e-10, atol=tol)
+    np.testing.assert_allclose(ours[B:], ref[B:] if sign == "original" else -ref[B:],
+                               rtol=1e-10, atol=tol)
+    assert np.abs(ref[B:]).max() > 0
+    want = w["siamese"] * hand_terms(stn, loc, batch)["original"]["siamese"]
+    assert float(loss.detach()) == pytest.approx(want, rel=1e-9)
