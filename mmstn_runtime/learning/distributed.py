@@ -16,10 +16,17 @@ def dist_info():
     """``(rank, world_size, local_rank)`` from torchrun's environment, else ``(0, 1, 0)``.
 
     Raises:
-        ValueError: a non-integer value, WORLD_SIZE < 1, RANK outside 0..WORLD_SIZE-1 or a
-            negative LOCAL_RANK (one line naming the variables).
+        ValueError: one of RANK and WORLD_SIZE without the other (torchrun sets both: a
+            rank run as one silent process would train alone), a non-integer value,
+            WORLD_SIZE < 1, RANK outside 0..WORLD_SIZE-1 or a negative LOCAL_RANK (one line
+            naming the variables).
     """
-    if "RANK" in os.environ and "WORLD_SIZE" in os.environ:
+    given = [n for n in ("RANK", "WORLD_SIZE") if n in os.environ]
+    if len(given) == 1:
+        other = "WORLD_SIZE" if given[0] == "RANK" else "RANK"
+        raise ValueError(f"environment: {given[0]}={os.environ[given[0]]!r} is set but {other} is "
+                         f"not (torchrun sets both; unset {given[0]} for one process)")
+    if given:
         names = ("RANK", "WORLD_SIZE", "LOCAL_RANK")
         raw = [os.environ["RANK"], os.environ["WORLD_SIZE"], os.environ.get("LOCAL_RANK", "0")]
         try:

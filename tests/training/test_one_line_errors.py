@@ -58,8 +58,15 @@ def test_train_with_batch_size_zero_is_one_line(tmp_path, tiny_config, tiny_synt
     ({"RANK": "0", "WORLD_SIZE": "0"}, "environment: WORLD_SIZE=0 must be at least 1"),
     ({"RANK": "5", "WORLD_SIZE": "2"}, "environment: RANK=5 must be in 0..1 (WORLD_SIZE=2)"),
     ({"RANK": "x", "WORLD_SIZE": "2"}, "environment: RANK='x', WORLD_SIZE='2', LOCAL_RANK='0': expected integers"),
+    # issue 18: one without the other ran silently as a single process
+    ({"RANK": "1"}, "environment: RANK='1' is set but WORLD_SIZE is not (torchrun sets both; "
+                    "unset RANK for one process)"),
+    ({"WORLD_SIZE": "2"}, "environment: WORLD_SIZE='2' is set but RANK is not (torchrun sets "
+                          "both; unset WORLD_SIZE for one process)"),
 ])
 def test_a_bad_torchrun_environment_is_one_line(env, message, tmp_path, tiny_config, tiny_synth, monkeypatch):
+    for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK"):
+        monkeypatch.delenv(k, raising=False)
     for k, v in env.items():
         monkeypatch.setenv(k, v)
     line = _one_error(CliRunner().invoke(mmstn, ["train", tiny_config, "--data", tiny_synth, "--out",
