@@ -422,6 +422,8 @@ def _train(cfg: dict, data, out_dir, max_steps: Optional[int], resume: bool, val
     state["deadline"] = t_start + 60.0 * budget if budget > 0 else math.inf
     if not resumed and cfg["log"]["val_at_start"] and val_loader is not None:
         write_row(validate())  # the untrained localiser, for reference
+    # --resume of a run already at its last step: its last row and checkpoint stand as written
+    finished_before = resumed and state["step"] >= state["max_steps"]
     while state["step"] < state["max_steps"]:
         skip = state["batch_in_epoch"] * local_B
         sampler.set_epoch(state["epoch"], skip)
@@ -437,9 +439,14 @@ def _train(cfg: dict, data, out_dir, max_steps: Optional[int], resume: bool, val
                 checkpoint()
         elif not finished:
             break
-    figs = validate()
-    write_row(figs)
-    checkpoint()
+    if finished_before:
+        figs = dict(state["last_val"])
+        if rank == 0:
+            log.info("the run had already reached step %d: nothing to do", state["step"])
+    else:
+        figs = validate()
+        write_row(figs)
+        checkpoint()
     wall = time.perf_counter() - t_start
     if bar is not None:
         bar.close()

@@ -243,3 +243,19 @@ def test_two_trainings_never_share_a_run_folder(tmp_path, tiny_config, tiny_synt
     res = main(load_config(tiny_config), tiny_synth, tmp_path / "run", max_steps=1)
     assert res["step"] == 1 and (tmp_path / "run" / ".lock").exists()
     main(load_config(tiny_config), tiny_synth, tmp_path / "run", max_steps=2, resume=True)
+
+
+def test_resume_of_a_finished_run_writes_no_row_twice(tmp_path, tiny_config, tiny_synth):
+    """Issue 18: --resume on a run already at its last step validated again and appended the
+    last metrics row a second time; now the run stands as it was (rows and checkpoint)."""
+    run = tmp_path / "run"
+    res = main(load_config(tiny_config), tiny_synth, run, max_steps=2)
+    rows = (run / "metrics.csv").read_text()
+    ckpt = (run / "checkpoint.pt").read_bytes()
+    again = main(load_config(tiny_config), tiny_synth, run, max_steps=2, resume=True)
+    assert (run / "metrics.csv").read_text() == rows
+    assert [r["step"] for r in _rows(run)].count("2") == 1
+    assert (run / "checkpoint.pt").read_bytes() == ckpt
+    assert again["step"] == 2 and again["val"] == res["val"]
+    more = main(load_config(tiny_config), tiny_synth, run, max_steps=3, resume=True)  # still goes on
+    assert more["step"] == 3 and [r["step"] for r in _rows(run)][-1] == "3"
