@@ -495,6 +495,7 @@ def synthesize(model: GeometryImageModel, n: int, out_dir, seed: int = 0,
         ValueError: a bad count or size, a non-empty ``out_dir`` without ``overwrite``, an
         unreadable photo texture; nothing is written then.
     """
+    import contextlib
     import shutil
     import tempfile
 
@@ -505,7 +506,8 @@ def synthesize(model: GeometryImageModel, n: int, out_dir, seed: int = 0,
     out_dir = os.fspath(out_dir)
     _check_output(out_dir, overwrite)
     parent = os.path.dirname(os.path.abspath(out_dir))
-    os.makedirs(parent, exist_ok=True)
+    created = not os.path.isdir(out_dir)
+    os.makedirs(out_dir, exist_ok=True)  # empty until the rename (a path below a file fails here)
     work = tempfile.mkdtemp(prefix=f".{os.path.basename(os.path.abspath(out_dir))}.", suffix=".tmp",
                             dir=parent)
     try:
@@ -514,6 +516,9 @@ def synthesize(model: GeometryImageModel, n: int, out_dir, seed: int = 0,
         _publish(work, out_dir, overwrite)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
+        if created:
+            with contextlib.suppress(OSError):  # only if still empty (never another run's files)
+                os.rmdir(out_dir)
         raise
     return info
 
