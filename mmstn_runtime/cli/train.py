@@ -120,7 +120,7 @@ jaw_option = click.option(
     "--jaw", default=None, type=click.Choice(JAW_CONVENTIONS),
     help="Jaw convention of the landmarks: contour = the visible silhouette (300-W), 3d = fixed "
          "3D points, hidden or not (AFLW2000-3D, 300W-LP). Default: the config's model.jaw (contour).")
-threads_option = click.option("--threads", default=0, show_default=True, type=click.IntRange(min=0),
+threads_option = click.option("--threads", default=0, show_default=True, type=click.IntRange(min=0, max=256),
                               help="torch CPU threads (0 = torch's default).")
 device_option = click.option("--device", default="cpu", show_default=True,
                              type=click.Choice(["cpu", "cuda"]),

@@ -89,6 +89,16 @@ _MINIMUM = {
 _POSITIVE = {("data", "margin"), ("localiser", "fill"), ("optim", "lr"), ("optim", "head_lr_mult"),
              ("optim", "head_bias_lr_mult")}
 _BELOW_ONE = {("data", "val_fraction"), ("optim", "momentum"), ("localiser", "dropout")}
+#: largest allowed value (inclusive): past these a run allocates without bound (a 100000 px grid
+#: or input asked for 240 GB), starts thousands of threads, or overflows at step 1 (lr 1e300)
+_MAXIMUM = {
+    ("model", "grid_size"): 1024, ("data", "input_size"): 1024, ("data", "num_workers"): 64,
+    ("data", "real_repeat"): 1000, ("run", "threads"): 256, ("optim", "batch_size"): 4096,
+    ("optim", "lr"): 10.0, ("optim", "head_lr_mult"): 1e4, ("optim", "head_bias_lr_mult"): 1e4,
+    ("loss", "landmark"): 1e12, ("loss", "prior"): 1e12, ("loss", "siamese"): 1e12,
+    ("loss", "symmetry"): 1e12, ("localiser", "init_std"): 10.0, ("data", "margin"): 100.0,
+    ("localiser", "fill"): 100.0,
+}
 
 
 class ConfigError(ValueError):
@@ -151,6 +161,9 @@ def _check_range(section: str, key: str, value, source: str) -> None:
         raise ConfigError(f"{source}: {name} must be > 0, got {value!r}")
     if (section, key) in _BELOW_ONE and not value < 1:
         raise ConfigError(f"{source}: {name} must be < 1, got {value!r}")
+    high = _MAXIMUM.get((section, key))
+    if high is not None and value > high:
+        raise ConfigError(f"{source}: {name} must be <= {high:g}, got {value!r}")
 
 
 def parse_override(text: str) -> tuple:

@@ -209,9 +209,25 @@ def main(cfg: dict, data, out_dir, max_steps: Optional[int] = None, resume: bool
     lock = lock_run_folder(os.fspath(out_dir)) if rank == 0 else None
     try:
         return _train(cfg, data, out_dir, max_steps, resume, val, progress, overwrite)
+    except BaseException:
+        if rank == 0 and not resume and not overwrite:  # the folder was empty at the start
+            _remove_failed_start(os.fspath(out_dir))
+        raise
     finally:
         if lock is not None:
             lock.close()
+
+
+def _remove_failed_start(out_dir) -> None:
+    """After a run into an empty folder failed before its first checkpoint: remove what it
+    wrote (config.json, metrics.csv, ...), which would refuse the retry and cannot be resumed.
+    A run that wrote a checkpoint keeps everything (``--resume`` continues it)."""
+    if not os.path.isdir(out_dir) or os.path.lexists(os.path.join(out_dir, "checkpoint.pt")):
+        return
+    try:
+        _remove_previous_outputs(out_dir)
+    except OSError as e:  # the run's own error is the one to report
+        log.warning("could not remove the failed run's outputs in %s: %s", out_dir, e)
 
 
 def _train(cfg: dict, data, out_dir, max_steps: Optional[int], resume: bool, val,

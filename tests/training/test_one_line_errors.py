@@ -31,6 +31,12 @@ def _one_error(result):
     ("optim", "lr", 0.0, "optim.lr must be > 0, got 0.0"),
     ("optim", "lr", float("nan"), "optim.lr must be finite, got nan"),
     ("data", "val_fraction", 1.0, "data.val_fraction must be < 1, got 1.0"),
+    # issue 18: tracebacks (a 240 GB allocation, thousands of threads, an overflow at step 1)
+    ("optim", "lr", 1e300, "optim.lr must be <= 10, got 1e+300"),
+    ("model", "grid_size", 100000, "model.grid_size must be <= 1024, got 100000"),
+    ("data", "input_size", 100000, "data.input_size must be <= 1024, got 100000"),
+    ("run", "threads", 100000, "run.threads must be <= 256, got 100000"),
+    ("loss", "siamese", 1e300, "loss.siamese must be <= 1e+12, got 1e+300"),
 ])
 def test_config_values_out_of_range(section, key, value, message):
     with pytest.raises(ConfigError) as e:
@@ -106,7 +112,8 @@ def test_negative_threads_and_zero_batch_are_refused(command, tmp_path):
     ck = tmp_path / "c.pt"
     ck.write_bytes(b"x")
     out = ["--out", str(tmp_path / ("o.png" if command == "average" else "o"))]
-    for option, value, text in (("--threads", "-1", "-1 is not in the range x>=0"),
+    for option, value, text in (("--threads", "-1", "-1 is not in the range 0<=x<=256"),
+                                ("--threads", "100000", "100000 is not in the range 0<=x<=256"),
                                 ("--batch-size", "0", "0 is not in the range x>=1")):
         result = CliRunner().invoke(mmstn, [command, "--checkpoint", str(ck), str(tmp_path), *out, option, value])
         assert result.exit_code == 2 and text in result.output, result.output
@@ -155,3 +162,37 @@ def test_a_one_pixel_photo_is_skipped_by_normalize(tmp_path, trained):
     strict = CliRunner().invoke(mmstn, ["normalize", "--checkpoint", str(trained), str(photos),
                                         "--out", str(tmp_path / "norm2"), "--strict", "--crop", "none"])
     assert _one_error(strict) == f"Error: {photos / 'dot.png'}: the image is 1x1 px, too small to sample (at least 2x2)"
+
+
+def test_a_run_that_fails_before_its_first_checkpoint_leaves_nothing_that_blocks_a_retry(
+        tmp_path, tiny_config, tiny_synth, monkeypatch):
+    """Issue 18: a run that failed at step 1 left config.json and metrics.csv, so the retry was
+    refused ('the run folder is not empty'); a run with a checkpoint keeps its files."""
+    import mmstn_runtime.learning.train as train
+
+    real = train.step_losses
+    calls = []
+
+    def fail_at_step_2(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("value cannot be converted to type float without overflow")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(train, "step_losses", fail_at_step_2)
+    run = tmp_path / "run"
+    args = ["train", tiny_config, "--data", tiny_synth, "--out", str(run), "--max-steps", "4"]
+    r = CliRunner().invoke(mmstn, args)
+    assert r.exit_code != 0 and "overflow" in repr(r.exception)
+    assert sorted(p.name for p in run.iterdir()) == [".lock"]
+    monkeypatch.setattr(train, "step_losses", real)
+    r = CliRunner().invoke(mmstn, args)
+    assert r.exit_code == 0, r.output
+    assert "trained to step 4" in r.output
+    calls.clear()
+    monkeypatch.setattr(train, "step_losses", fail_at_step_2)  # a checkpoint at step 1, then the failure
+    r = CliRunner().invoke(mmstn, ["train", tiny_config, "--data", tiny_synth, "--out",
+                                   str(tmp_path / "kept"), "--max-steps", "8", "--set",
+                                   "log.checkpoint_every=1"])
+    assert r.exit_code != 0
+    assert {"checkpoint.pt", "config.json", "metrics.csv"} <= {p.name for p in (tmp_path / "kept").iterdir()}
