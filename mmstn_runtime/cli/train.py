@@ -601,7 +601,10 @@ def report_cmd(run_dir, extra_dirs):
     """
     from mmstn_runtime.learning.report import write_report
 
-    click.echo(f"wrote {write_report(run_dir, extra_dirs)}")
+    try:
+        click.echo(f"wrote {write_report(run_dir, extra_dirs)}")
+    except ValueError as e:
+        raise _fail(e) from None
 
 
 COMMANDS = [synth_cmd, train_cmd, eval_cmd, normalize_cmd, average_cmd, report_cmd]

@@ -54,14 +54,45 @@ def _flat(d: dict, prefix: str = "") -> List[tuple]:
     return out
 
 
-def _last_validation(metrics_csv: str) -> Optional[dict]:
-    with open(metrics_csv, newline="") as f:
-        rows = [r for r in csv.DictReader(f) if r.get("val_landmark_px")]
-    return rows[-1] if rows else None
+def _last_validation(metrics_csv: str) -> Optional[List[tuple]]:
+    """``[(figure, value)]`` of the last row with validation figures (NME in %), or None.
+
+    Raises:
+        ValueError: a metrics.csv that is not text, not CSV, or holds a non-number (one line).
+    """
+    try:
+        with open(metrics_csv, newline="", encoding="utf-8") as f:
+            rows = [r for r in csv.DictReader(f) if r.get("val_landmark_px")]
+        if not rows:
+            return None
+        # one unit: NME (a fraction in metrics.csv) in %, like the curves
+        return [(f"{k} (%)", 100 * float(v)) if "nme" in k else (k, float(v))
+                for k, v in rows[-1].items() if k is not None and v not in ("", None)]
+    except (csv.Error, UnicodeDecodeError, ValueError, TypeError) as e:
+        raise ValueError(f"{metrics_csv}: not a readable metrics.csv ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0][:120] if str(e) else ''})") from None
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: the largest PNG inlined (a run's pictures are a few MB)
+MAX_PNG_BYTES = 64 << 20
+
+
+def _is_own_png(path: str, folder: str) -> bool:
+    """A regular file inside ``folder`` (after symlinks: ``leak.png -> /etc/hostname`` is not)
+    that starts with the PNG signature and is at most :data:`MAX_PNG_BYTES`."""
+    real, root = os.path.realpath(path), os.path.realpath(folder)
+    if os.path.commonpath([real, root]) != root or not os.path.isfile(real):
+        return False
+    if os.path.getsize(real) > MAX_PNG_BYTES:
+        return False
+    with open(real, "rb") as f:
+        return f.read(len(PNG_SIGNATURE)) == PNG_SIGNATURE
 
 
 def _pngs(folder: str) -> List[str]:
-    names = sorted(n for n in os.listdir(folder) if n.lower().endswith(".png"))
+    names = sorted(n for n in os.listdir(folder) if n.lower().endswith(".png")
+                   and _is_own_png(os.path.join(folder, n), folder))
 
     def rank(n):
         low = n.lower()
@@ -71,7 +102,12 @@ def _pngs(folder: str) -> List[str]:
 
 
 def write_report(run_dir, extra_dirs: Iterable = (), title: Optional[str] = None) -> str:
-    """Write ``run_dir/report.html`` (atomically) and return its path."""
+    """Write ``run_dir/report.html`` (atomically) and return its path. Only real PNGs inside
+    each folder are inlined (a symlink out of it, or a non-PNG named .png, is left out).
+
+    Raises:
+        ValueError: a malformed metrics.csv or config.json (one line naming it; nothing written).
+    """
     run_dir = os.fspath(run_dir)
     folders = [run_dir] + [os.fspath(d) for d in extra_dirs]
     title = title or f"mmstn run {os.path.basename(os.path.abspath(run_dir))}"
@@ -79,11 +115,8 @@ def write_report(run_dir, extra_dirs: Iterable = (), title: Optional[str] = None
     cfg_path = os.path.join(run_dir, "config.json")
     metrics_csv = os.path.join(run_dir, "metrics.csv")
     if os.path.isfile(metrics_csv):
-        last = _last_validation(metrics_csv)
-        if last:
-            # one unit: NME (a fraction in metrics.csv) in %, like the curves
-            rows = [(f"{k} (%)", 100 * float(v)) if "nme" in k else (k, float(v))
-                    for k, v in last.items() if v not in ("", None)]
+        rows = _last_validation(metrics_csv)
+        if rows:
             parts.append("<h2>Last validation</h2>" + _table(rows))
     for folder in folders:
         for name in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:
@@ -101,8 +134,13 @@ def write_report(run_dir, extra_dirs: Iterable = (), title: Optional[str] = None
                 rel = os.path.relpath(p, os.path.dirname(run_dir.rstrip(os.sep)) or ".")
                 parts.append(_png_tag(p, rel))
     if os.path.isfile(cfg_path):
-        with open(cfg_path) as f:
-            cfg = json.load(f)
+        try:
+            with open(cfg_path, encoding="utf-8") as f:
+                cfg = json.load(f)
+        except (UnicodeDecodeError, ValueError) as e:
+            raise ValueError(f"{cfg_path}: not a readable config.json ({type(e).__name__})") from None
+        if not isinstance(cfg, dict):
+            raise ValueError(f"{cfg_path}: not a readable config.json (not an object)")
         parts.append("<h2>Config</h2>" + _table(_flat(cfg), ("key", "value")))
     style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}"
              "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;"

@@ -44,3 +44,47 @@ def test_a_run_writes_validation_textures_into_its_report(tmp_path, tiny_config,
     assert a[:96].std() > 5 and a[96:].std() > 5  # pictures, not blank cells
     html = (tmp_path / "run" / "report.html").read_text()
     assert "val_textures.png" in html
+
+
+def test_report_inlines_only_real_pngs_inside_the_folder(tmp_path):
+    """Issue 18: leak.png -> a file outside the run folder was inlined as base64; so was a
+    non-PNG named .png."""
+    import os
+
+    run = tmp_path / "run"
+    run.mkdir()
+    secret = tmp_path / "secret.txt"
+    secret.write_text("hostname-and-secrets")
+    os.symlink(secret, run / "leak.png")
+    outside = tmp_path / "outside.png"
+    Image.new("RGB", (4, 4), (1, 2, 3)).save(outside)
+    os.symlink(outside, run / "outside_link.png")  # a real PNG, but outside the folder
+    (run / "fake.png").write_text("not a png")
+    Image.new("RGB", (8, 6), (10, 200, 30)).save(run / "curves.png")
+    os.symlink(run / "curves.png", run / "curves_link.png")  # inside: fine
+    r = CliRunner().invoke(mmstn, ["report", str(run)])
+    assert r.exit_code == 0, r.output
+    html = (run / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == 2
+    for name in ("leak.png", "outside_link.png", "fake.png"):
+        assert name not in html
+    assert base64.b64encode(secret.read_bytes()).decode() not in html
+
+
+def test_report_on_a_malformed_metrics_csv_is_one_line(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.csv").write_text("step,val_landmark_px\n0,abc\n")
+    r = CliRunner().invoke(mmstn, ["report", str(run)])
+    assert r.exit_code == 1 and r.output.strip() == (
+        f"Error: {run / 'metrics.csv'}: not a readable metrics.csv (ValueError: could not convert "
+        f"string to float: 'abc')")
+    (run / "metrics.csv").write_bytes(b"step,val_landmark_px\n0,\xff\xfe\n")
+    r = CliRunner().invoke(mmstn, ["report", str(run)])
+    assert r.exit_code == 1 and "not a readable metrics.csv (UnicodeDecodeError" in r.output
+    (run / "metrics.csv").unlink()
+    (run / "config.json").write_text("{not json")
+    r = CliRunner().invoke(mmstn, ["report", str(run)])
+    assert r.exit_code == 1 and r.output.strip() == (
+        f"Error: {run / 'config.json'}: not a readable config.json (JSONDecodeError)")
+    assert not (run / "report.html").exists()
