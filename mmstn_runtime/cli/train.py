@@ -554,7 +554,10 @@ def average_cmd(inputs, checkpoint, out_path, batch_size, crop, min_score, verif
     loaded = _load_checkpoint(checkpoint, model_path, None, device) if checkpoint else None
     textures, masks, photos = [], [], []
     for d in inputs:
-        t, m = read_normalized(d) if os.path.isdir(d) else ([], [])
+        try:  # a damaged STEM_texture.png / STEM_mask.png: one line naming it
+            t, m = read_normalized(d) if os.path.isdir(d) else ([], [])
+        except ValueError as e:
+            raise _fail(e) from None
         if t:  # a normalize output folder
             textures += t
             masks += m

@@ -196,3 +196,16 @@ def test_a_run_that_fails_before_its_first_checkpoint_leaves_nothing_that_blocks
                                    "log.checkpoint_every=1"])
     assert r.exit_code != 0
     assert {"checkpoint.pt", "config.json", "metrics.csv"} <= {p.name for p in (tmp_path / "kept").iterdir()}
+
+
+def test_average_of_a_folder_with_a_damaged_texture_is_one_line(tmp_path):
+    """Issue 18: a broken STEM_texture.png in a `mmstn normalize` folder was a traceback."""
+    from PIL import Image
+
+    folder = tmp_path / "norm"
+    folder.mkdir()
+    (folder / "a_texture.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
+    Image.new("L", (8, 8), 255).save(folder / "a_mask.png")
+    r = CliRunner().invoke(mmstn, ["average", str(folder), "--out", str(tmp_path / "mean.png")])
+    assert _one_error(r) == f"Error: {folder / 'a_texture.png'}: not a readable image (UnidentifiedImageError)"
+    assert not (tmp_path / "mean.png").exists()
