@@ -40,19 +40,60 @@ def pytest_sessionstart(session):
             raise pytest.UsageError(f"MMSTN_REQUIRE_DATA=1 but shared data is missing: {', '.join(missing)}")
 
 
-def skip_without(*paths) -> None:
-    """In a test or fixture: skip when one of ``paths`` is missing (fail under
-    MMSTN_REQUIRE_DATA=1, which pytest_sessionstart normally reports first)."""
+def require_data() -> bool:
+    """True under MMSTN_REQUIRE_DATA=1 (set by .ci/run): nothing a test needs may be missing."""
     import os
 
+    return os.environ.get("MMSTN_REQUIRE_DATA") == "1"
+
+
+def require(condition, reason: str) -> None:
+    """In a test or fixture: the one gate on a missing dependency or file. When ``condition`` is
+    false the test is skipped with ``reason``, or fails under MMSTN_REQUIRE_DATA=1 (CI), where
+    nothing may be skipped for want of a file, a module or a tool. Skips that are genuinely
+    conditional (a CUDA device, FIFOs on the platform) stay plain ``skipif``."""
+    if condition:
+        return
+    if require_data():
+        pytest.fail(f"MMSTN_REQUIRE_DATA=1 but {reason}", pytrace=False)
+    pytest.skip(reason)
+
+
+def require_module(name: str, reason: str | None = None):
+    """``require`` for an importable module: returns the module (``importorskip`` that fails in CI)."""
+    import importlib
+
+    try:
+        return importlib.import_module(name)
+    except ImportError:
+        require(False, reason or f"the module {name} is not installed")
+
+
+def skip_without(*paths) -> None:
+    """``require`` for files: skip when one of ``paths`` is missing (fail under
+    MMSTN_REQUIRE_DATA=1, which pytest_sessionstart normally reports first)."""
     missing = [str(p) for p in paths if not Path(p).exists()]
-    if missing:
-        if os.environ.get("MMSTN_REQUIRE_DATA") == "1":
-            pytest.fail(f"MMSTN_REQUIRE_DATA=1 but {', '.join(missing)} is missing")
-        pytest.skip(f"{', '.join(missing)} is not present")
+    require(not missing, f"{', '.join(missing)} is not present")
 
 
-needs_sfm = pytest.mark.skipif(not (SFM_DIR / "sfm_shape_3448.bin").is_file(), reason="../shared/data/sfm is not present")
+def requires(condition, reason: str):
+    """``require`` as a mark (for a test, a class or a module's ``pytestmark``), checked before
+    the test's fixtures are set up; the condition is evaluated once, at import."""
+    return pytest.mark.requires(bool(condition), reason)
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "requires(condition, reason): skip, or fail under MMSTN_REQUIRE_DATA=1, "
+                                       "when condition is false (tests/conftest.py require)")
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    for mark in item.iter_markers("requires"):
+        require(*mark.args, **mark.kwargs)
+
+
+needs_sfm = requires((SFM_DIR / "sfm_shape_3448.bin").is_file(), "../shared/data/sfm is not present")
 
 
 def symmetric_disk(n: int = 13, hole: bool = True, curved: bool = True):
@@ -86,8 +127,7 @@ def symmetric_disk(n: int = 13, hole: bool = True, curved: bool = True):
 
 def build_sfm(path, n_identity: int = 5, n_expression: int = 5, size: int = 224):
     """Build the real SFM model file at ``path``; returns (path, GeometryImage, PreparedModel)."""
-    if not (SFM_DIR / "sfm_shape_3448.bin").is_file():
-        pytest.skip("../shared/data/sfm is not present")
+    skip_without(SFM_DIR / "sfm_shape_3448.bin")
     from mmstn_assets import geometry_image, pipeline
 
     prepared = pipeline.run_prepare("sfm", n_identity, n_expression, show_progress=False, folder=SFM_DIR)

@@ -16,9 +16,9 @@ from click.testing import CliRunner
 from mmstn_assets import geometry_image, matlab, pipeline
 from mmstn_assets.cli import main
 from tests import bfm_fixtures as bf
-from tests.conftest import symmetric_disk
+from tests.conftest import requires, symmetric_disk
 
-pytestmark = pytest.mark.skipif(not (bf.BFM_DIR / "BFM_UV.mat").is_file(), reason="../shared/data/bfm is not present")
+pytestmark = requires((bf.BFM_DIR / "BFM_UV.mat").is_file(), "../shared/data/bfm is not present")
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -128,7 +128,8 @@ def test_export_and_import_our_build(ours, tmp_path):
     np.testing.assert_allclose(back.landmarks["aflw21"].uv, np.column_stack([snapped % 224, snapped // 224]) / 223.0, atol=1e-7)
 
 
-@pytest.mark.skipif(shutil.which("make") is None or not (REPO / ".venv" / ".installed").is_file(), reason="needs make and an installed .venv")
+@requires(shutil.which("make") is not None and (REPO / ".venv" / ".installed").is_file(),
+          "make or an installed .venv (.venv/.installed, `make venv`) is missing")
 def test_make_model_bfm2009_and_bfm2017(files, tmp_path):
     """`make model SOURCE=bfm2009 BFM=... EXP=... UV=paper` and `SOURCE=bfm2017 BFM=...` build and inspect."""
     build = tmp_path / "build"

@@ -9,6 +9,7 @@ from mmstn_assets import anl, geometry_image, matlab
 from mmstn_assets.cli import main
 from mmstn_assets.errors import AssetError
 from tests import bfm_fixtures as bf
+from tests.conftest import requires
 
 RES = 32
 
@@ -103,7 +104,7 @@ def test_anl_reader(tmp_path):
         anl.read_anl(path, 10)
 
 
-@pytest.mark.skipif(not (bf.BFM_DIR / "Landmarks68_BFM.anl").is_file(), reason="../shared/data/bfm is not present")
+@requires((bf.BFM_DIR / "Landmarks68_BFM.anl").is_file(), "../shared/data/bfm is not present")
 def test_the_original_bfm_anl_files():
     index, available = anl.read_anl(bf.BFM_DIR / "Landmarks68_BFM.anl", 53490)
     assert len(index) == 68 and available.all() and index[30] == 8319  # 1-based 8320: the nose tip

@@ -12,9 +12,9 @@ from mmstn_assets.cli import main
 from mmstn_assets.errors import AssetError
 from mmstn_assets.sources import read_bfm2009, read_bfm2017, tddfa
 from tests import bfm_fixtures as bf
-from tests.conftest import symmetric_disk
+from tests.conftest import requires, symmetric_disk
 
-pytestmark = pytest.mark.skipif(not (bf.BFM_DIR / "BFM_UV.mat").is_file(), reason="../shared/data/bfm is not present")
+pytestmark = requires((bf.BFM_DIR / "BFM_UV.mat").is_file(), "../shared/data/bfm is not present")
 
 
 @pytest.fixture(scope="module")

@@ -12,19 +12,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import FACES_DIR, skip_without
+from tests.conftest import FACES_DIR, require_module, skip_without
 
 REPO = Path(__file__).resolve().parents[1]
 PHOTOS = ["image_0010.png", "einstein.jpg", "breakingbad.jpg", "takeo.ppm"]
 
 
 def _needs_dlib():
-    import importlib.util
-
-    if importlib.util.find_spec("dlib") is None:
-        if os.environ.get("MMSTN_REQUIRE_DATA") == "1":
-            pytest.fail("MMSTN_REQUIRE_DATA=1 but dlib (the extra mmstn[detect]) is not installed")
-        pytest.skip("the optional extra mmstn[detect] is not installed")
+    require_module("dlib", "dlib (the optional extra mmstn[detect]) is not installed")
 
 
 def _shipped():

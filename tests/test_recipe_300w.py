@@ -17,13 +17,12 @@ from data_recipes.ibug300w import (crop_box_1based, fetch_300w, mirror_sums_sha2
                                    prepare_from_official, read_sums, verify_folder)
 from mmstn_runtime.io import read_pts, write_pts
 from mmstn_runtime.learning.data.readers import read_ibug_folder
+from tests.conftest import requires
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
 MIRROR_300W = SHARED / "300w"
-REQUIRE = os.environ.get("MMSTN_REQUIRE_DATA") == "1"
-needs_300w = pytest.mark.skipif(not MIRROR_300W.is_dir() and not REQUIRE,
-                                reason="../shared/data/300w is not present")
+needs_300w = requires(MIRROR_300W.is_dir(), "../shared/data/300w is not present")
 
 
 @pytest.fixture(autouse=True)

@@ -21,10 +21,11 @@ import pytest
 from data_recipes import (Recipe, RecipeError, fetch, list_recipes, load_recipe,
                           recipe_from_dict, sha256_file)
 from data_recipes.__main__ import main
+from tests.conftest import requires
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
-needs_shared = pytest.mark.skipif(not SHARED.is_dir(), reason="../shared/data not present")
+needs_shared = requires(SHARED.is_dir(), "../shared/data is not present")
 
 EXPECTED = {"sfm", "faces", "3dmmasstn", "eos-bfm", "bfm2009", "bfm2017", "3ddfa",
             "deep3dface-exp", "aflw"}

@@ -12,17 +12,17 @@ from click.testing import CliRunner
 from PIL import Image
 
 from mmstn_runtime.cli.main import main
+from tests.conftest import require_module, requires
 
 FACES = Path(__file__).resolve().parents[3] / "shared" / "data" / "faces"
 PHOTOS = ["image_0010.png", "einstein.jpg", "breakingbad.jpg", "takeo.ppm"]
 
-needs_faces = pytest.mark.skipif(not (FACES / "takeo.pts").is_file() and os.environ.get("MMSTN_REQUIRE_DATA") != "1",
-                                 reason="../shared/data/faces is not present")
+needs_faces = requires((FACES / "takeo.pts").is_file(), "../shared/data/faces is not present")
 
 
 @pytest.fixture(scope="module")
 def detector():
-    pytest.importorskip("dlib", reason="the optional extra mmstn[detect] is not installed")
+    require_module("dlib", "dlib (the optional extra mmstn[detect]) is not installed")
     from mmstn_runtime.fitting.detect import FaceDetector
     return FaceDetector()
 

@@ -9,6 +9,7 @@ from PIL import Image
 
 from mmstn_runtime import io as mio
 from mmstn_runtime.io import ImageReadError, load_image, read_image, to_full_resolution
+from tests.conftest import requires
 
 
 def _asymmetric(h=30, w=40, seed=0):
@@ -120,7 +121,7 @@ def test_dataset_skips_a_bomb_and_reads_16bit_and_rotated(tmp_path, monkeypatch)
 FACES = Path(__file__).resolve().parents[3] / "shared" / "data" / "faces"
 
 
-@pytest.mark.skipif(not (FACES / "takeo.pts").is_file(), reason="../shared/data/faces is not present")
+@requires((FACES / "takeo.pts").is_file(), "../shared/data/faces is not present")
 def test_fit_folder_skips_a_bomb_and_reads_16bit(model_path, tmp_path, monkeypatch):
     """`mmstn fit` on a folder: an oversized image is skipped and counted, not a traceback; a
     16-bit copy of a photo gives the texture of the 8-bit one (not a white one)."""

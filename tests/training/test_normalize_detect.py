@@ -12,9 +12,10 @@ from PIL import Image
 from mmstn_runtime.cli.train import cli
 from mmstn_runtime.learning.train import main as train_main
 from mmstn_runtime.learning.config import load_config
+from tests.conftest import require_module, requires
 
 FACES = Path(__file__).resolve().parents[3] / "shared" / "data" / "faces"
-needs_faces = pytest.mark.skipif(not (FACES / "takeo.pts").is_file(), reason="../shared/data/faces is not present")
+needs_faces = requires((FACES / "takeo.pts").is_file(), "../shared/data/faces is not present")
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +31,7 @@ def checkpoint(tmp_path_factory, tiny_synth, tiny_model_path):
 
 @pytest.fixture(scope="module")
 def detector():
-    pytest.importorskip("dlib", reason="the optional extra mmstn[detect] is not installed")
+    require_module("dlib", "dlib (the optional extra mmstn[detect]) is not installed")
     from mmstn_runtime.fitting.detect import FaceDetector
     return FaceDetector()
 

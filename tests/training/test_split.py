@@ -1,18 +1,17 @@
 """The validation split is by photo (faces of one photo stay together), seeded, deterministic."""
 from __future__ import annotations
 
-import os
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from mmstn_runtime.io import write_pts
 from mmstn_runtime.learning.builders import make_datasets
 from mmstn_runtime.learning.config import load_config
 from mmstn_runtime.learning.data.readers import Record, read_ibug_folder
 from mmstn_runtime.learning.data.split import image_key, split_by_image
+from tests.conftest import requires
 
 from .conftest import write_image
 
@@ -94,8 +93,7 @@ def test_make_datasets_splits_an_ibug_folder_by_photo(tmp_path, tiny_config):
     assert sides == {True, False}  # the group lands on either side, depending on the seed
 
 
-@pytest.mark.skipif(not SHARED_300W.is_dir() and os.environ.get("MMSTN_REQUIRE_DATA") != "1",
-                    reason="../shared/data/300w is not present")
+@requires(SHARED_300W.is_dir(), "../shared/data/300w is not present")
 def test_300w_trainset_split_keeps_afw_photos_together():
     recs = read_ibug_folder(SHARED_300W / "trainset" / "afw")
     train, val = split_by_image(recs, 0.1, 0)

@@ -15,6 +15,7 @@ import torch
 from mmstn_runtime.learning.checkpoint import save_checkpoint
 from mmstn_runtime.learning.config import load_config
 from mmstn_runtime.learning.train import main
+from tests.conftest import require
 
 ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
@@ -173,8 +174,7 @@ def test_torchrun_two_processes_match_one(tmp_path, tiny_config, tiny_synth):
     (AllReduceBatchNorm2d), so only float rounding differs.
     """
     torchrun = Path(PY).with_name("torchrun")
-    if not torchrun.exists():
-        pytest.skip("torchrun not installed")
+    require(torchrun.exists(), f"torchrun is not installed ({torchrun} is missing)")
     one = _cli("train", tiny_config, "--data", tiny_synth, "--out", str(tmp_path / "one"),
                "--max-steps", "6")
     out = one.communicate(timeout=120)[0].decode()

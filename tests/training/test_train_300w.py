@@ -5,15 +5,12 @@ from __future__ import annotations
 import csv
 import os
 
-import pytest
-
 from mmstn_runtime.learning.config import merge_config
 from mmstn_runtime.learning.train import main
-from tests.conftest import SHARED_DATA
+from tests.conftest import SHARED_DATA, requires
 
 W300 = SHARED_DATA / "300w" / "trainset" / "lfpw"
-needs_300w = pytest.mark.skipif(not (W300 / "image_0001.pts").is_file(),
-                                reason="../shared/data/300w is not present")
+needs_300w = requires((W300 / "image_0001.pts").is_file(), "../shared/data/300w is not present")
 
 
 @needs_300w
