@@ -359,42 +359,92 @@ def _node_arrays(model, nodes: torch.Tensor, dt, dev):
     return X0, Xb.transpose(0, 1)
 
 
-def _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight, prior_weight,
-         n_iter, fit_shape, yaw_starts_deg, tol, curves, contour_rounds, available,
-         jaw_convention="contour") -> FitResult:
-    out_dtype, out_dev = landmarks.dtype, landmarks.device
-    dt, dev = torch.float64, torch.device("cpu")
-    B, L, _ = landmarks.shape
-    D = model.n_basis
-    P = 6 + D
-    X0, Xb = model_landmarks(model, landmark_set, dt, dev, jaw_convention)
+class _Targets(NamedTuple):
+    """The landmarks in the solver's dtype: ``y (B, L, 2)`` (0 where not usable), ``w (B, L)``
+    confidence (0 where not usable), ``usable (B, L)`` and ``cols (L,)``: some image uses it."""
+    y: torch.Tensor
+    w: torch.Tensor
+    usable: torch.Tensor
+    cols: torch.Tensor
+
+
+def _targets(landmarks, confidence, usable, dt, dev) -> _Targets:
     usable_c = usable.to(dev)
     zero = torch.zeros((), dtype=dt)
     y = torch.where(usable_c[..., None], landmarks.detach().to(dev, dt), zero)
     w = torch.where(usable_c, confidence.detach().to(dev, dt), zero)
-    cols = usable_c.any(0)
-    jaw = None
-    if curves is not None:
-        point = curves.point.to(dev)
-        on = cols[point]
-        if bool(on.any()):
-            position = torch.cumsum(cols.long(), 0) - 1  # landmark -> column among the used
-            jaw = (torch.nonzero(on)[:, 0], position[point[on]])  # curves used, their columns
+    return _Targets(y, w, usable_c, usable_c.any(0))
 
-    # ---- starts (from the fixed points only)
-    fixed = usable_c.clone()
+
+def _jaw_columns(curves, cols, dev):
+    """``(curves used (K',), their columns among the used landmarks (K',))``, or None when no
+    image uses a contour point (or there are no curves)."""
+    if curves is None:
+        return None
+    point = curves.point.to(dev)
+    on = cols[point]
+    if not bool(on.any()):
+        return None
+    position = torch.cumsum(cols.long(), 0) - 1  # landmark -> column among the used
+    return torch.nonzero(on)[:, 0], position[point[on]]
+
+
+def _start_rotations(X0, tg: _Targets, curves, jaw, yaw_starts_deg):
+    """The starts, from the fixed points only: ``(Rs [S x (B, 3, 3)], t (B, 2), log_s (B,))``:
+    the Procrustes pose, its depth-mirrored twin and the pose turned by each yaw start."""
+    dt = tg.y.dtype
+    zero = torch.zeros((), dtype=dt)
+    fixed = tg.usable.clone()
     if jaw is not None:
-        fixed[:, point] = False
-    R, t, log_s = procrustes_pose(X0, y, torch.where(fixed, w, zero))
+        fixed[:, curves.point.to(fixed.device)] = False
+    R, t, log_s = procrustes_pose(X0, tg.y, torch.where(fixed, tg.w, zero))
     flip = torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=dt))
     Rs = [R, flip @ R @ flip]
     for deg in yaw_starts_deg:
         a = math.radians(deg)
         Ry = axis_angle_to_matrix(torch.tensor([[0.0, a, 0.0]], dtype=dt))
         Rs.append(Ry @ R)
-    S = len(Rs)
+    return Rs, t, log_s
 
-    # ---- solve, on the landmarks some image uses
+
+def _solve_contour(model, pb, X0u, Xbu, yS, swS, R, v, free, n_iter, tol, curves, jaw,
+                   contour_rounds, prior_weight):
+    """LM on the fixed points, then up to ``contour_rounds`` re-selections of the jaw points
+    on their curves, each followed by LM: ``(R, v, cost, nodes (N, K'), sel)``."""
+    dt, dev = R.dtype, R.device
+    N, Lu = yS.shape[:2]
+    D = Xbu.shape[0]
+    inner = swS.clone()
+    inner[:, jaw[1]] = 0
+    R, v, cost, _ = _levenberg_marquardt(pb, yS, inner, R, v, free, n_iter, tol)
+    stacked = model.stacked_basis()
+    sel = type(curves)(*(field[jaw[0]] for field in curves))  # the curves the images use
+    X0n = X0u.expand(N, Lu, 3).clone()
+    Xbn = Xbu.expand(N, D, Lu, 3).clone()
+    nodes = None
+    for _ in range(max(1, contour_rounds)):
+        theta_n = _theta(R, v, D).to(stacked.device, stacked.dtype)
+        chosen = select_nodes(theta_n, stacked, sel).to(dev)  # (N, K')
+        if nodes is not None and bool((chosen == nodes).all()):
+            break
+        nodes = chosen
+        X0n[:, jaw[1]], Xbn[:, :, jaw[1]] = _node_arrays(model, nodes, dt, dev)
+        pbn = _Problem(X0n.reshape(N, Lu * 3), Xbn.reshape(N, D, Lu * 3),
+                       Xbn.reshape(N, D * Lu, 3), float(prior_weight))
+        R, v, cost, _ = _levenberg_marquardt(pbn, yS, swS, R, v, free, n_iter, tol)
+    return R, v, cost, nodes, sel
+
+
+def _solve(model, X0, Xb, tg: _Targets, Rs, t, log_s, landmark_weight, prior_weight, n_iter,
+           fit_shape, tol, curves, jaw, contour_rounds):
+    """Every start of every image refined together, on the landmarks some image uses:
+    ``(R (B S, 3, 3), v (B S, 3 + D), cost (B S,), nodes (B S, K') or None, sel)``."""
+    dt = tg.y.dtype
+    B = tg.y.shape[0]
+    D = Xb.shape[0]
+    P = 6 + D
+    S = len(Rs)
+    cols = tg.cols
     Lu = int(cols.sum())
     X0u, Xbu = X0[cols], Xb[:, cols]
     pb = _Problem(X0u.reshape(-1), Xbu.reshape(D, Lu * 3), Xbu.reshape(D * Lu, 3),
@@ -403,44 +453,32 @@ def _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight, pr
     if not fit_shape:
         free[4:4 + D] = 0
     v0 = torch.cat([log_s[:, None], torch.zeros(B, D, dtype=dt), t], 1)  # (B, 3 + D)
-    yS = y[:, cols].repeat_interleave(S, 0)
-    swS = (landmark_weight * w[:, cols]).sqrt().repeat_interleave(S, 0)
+    yS = tg.y[:, cols].repeat_interleave(S, 0)
+    swS = (landmark_weight * tg.w[:, cols]).sqrt().repeat_interleave(S, 0)
     R, v = torch.stack(Rs, 1).reshape(B * S, 3, 3), v0.repeat_interleave(S, 0)
-    nodes = None
     if jaw is None:
         R, v, cost, _ = _levenberg_marquardt(pb, yS, swS, R, v, free, n_iter, tol)
-    else:
-        inner = swS.clone()
-        inner[:, jaw[1]] = 0
-        R, v, cost, _ = _levenberg_marquardt(pb, yS, inner, R, v, free, n_iter, tol)
-        stacked = model.stacked_basis()
-        sel = type(curves)(*(field[jaw[0]] for field in curves))  # the curves the images use
-        X0n = X0u.expand(B * S, Lu, 3).clone()
-        Xbn = Xbu.expand(B * S, D, Lu, 3).clone()
-        for _ in range(max(1, contour_rounds)):
-            theta_n = _theta(R, v, D).to(stacked.device, stacked.dtype)
-            chosen = select_nodes(theta_n, stacked, sel).to(dev)  # (N, K')
-            if nodes is not None and bool((chosen == nodes).all()):
-                break
-            nodes = chosen
-            X0n[:, jaw[1]], Xbn[:, :, jaw[1]] = _node_arrays(model, nodes, dt, dev)
-            pbn = _Problem(X0n.reshape(B * S, Lu * 3), Xbn.reshape(B * S, D, Lu * 3),
-                           Xbn.reshape(B * S, D * Lu, 3), float(prior_weight))
-            R, v, cost, _ = _levenberg_marquardt(pbn, yS, swS, R, v, free, n_iter, tol)
+        return R, v, cost, None, None
+    return _solve_contour(model, pb, X0u, Xbu, yS, swS, R, v, free, n_iter, tol, curves, jaw,
+                          contour_rounds, prior_weight)
 
-    cost = cost.reshape(B, S)
-    best = cost.argmin(1)
-    pick = torch.arange(B) * S + best
-    v = v[pick]
-    theta = _theta(R[pick], v, D)
+
+def _result(model, X0, Xb, tg: _Targets, theta, nodes, sel, landmark_weight, prior_weight,
+            landmark_set, available, jaw_convention, usable, out_dtype, out_dev) -> FitResult:
+    """The fitted landmarks, their errors and the cost at the best start's theta (``usable``
+    is returned as given, on the caller's device)."""
+    dt, dev = tg.y.dtype, tg.y.device
+    B, L = tg.w.shape
+    D = Xb.shape[0]
+    y, usable_c = tg.y, tg.usable
     X0i, Xbi = X0, Xb
     if nodes is not None:
         X0i = X0.expand(B, L, 3).clone()
         Xbi = Xb.expand(B, D, L, 3).clone()
         cp = sel.point.to(dev)
-        X0i[:, cp], Xbi[:, :, cp] = _node_arrays(model, nodes[pick], dt, dev)
+        X0i[:, cp], Xbi[:, :, cp] = _node_arrays(model, nodes, dt, dev)
     pred = project_landmarks(theta, X0i, Xbi)
-    sw = (landmark_weight * w).sqrt()
+    sw = (landmark_weight * tg.w).sqrt()
     cost = (sw ** 2 * ((pred - y) ** 2).sum(-1)).sum(1) + prior_weight * (theta[:, 6:] ** 2).sum(1)
     err = torch.linalg.vector_norm(pred - y, dim=-1)  # (B, L)
     n = usable_c.sum(1).to(dt)
@@ -457,3 +495,24 @@ def _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight, pr
 
     return FitResult(out(theta), out(mean_err), out(rmse), out(per_point), usable, out(cost),
                      out(pred))
+
+
+def _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight, prior_weight,
+         n_iter, fit_shape, yaw_starts_deg, tol, curves, contour_rounds, available,
+         jaw_convention="contour") -> FitResult:
+    dt, dev = torch.float64, torch.device("cpu")
+    B = landmarks.shape[0]
+    D = model.n_basis
+    X0, Xb = model_landmarks(model, landmark_set, dt, dev, jaw_convention)
+    tg = _targets(landmarks, confidence, usable, dt, dev)
+    jaw = _jaw_columns(curves, tg.cols, dev)
+    Rs, t, log_s = _start_rotations(X0, tg, curves, jaw, yaw_starts_deg)
+    S = len(Rs)
+    R, v, cost, nodes, sel = _solve(model, X0, Xb, tg, Rs, t, log_s, landmark_weight, prior_weight,
+                                    n_iter, fit_shape, tol, curves, jaw, contour_rounds)
+    best = cost.reshape(B, S).argmin(1)
+    pick = torch.arange(B) * S + best
+    theta = _theta(R[pick], v[pick], D)
+    return _result(model, X0, Xb, tg, theta, None if nodes is None else nodes[pick], sel,
+                   landmark_weight, prior_weight, landmark_set, available, jaw_convention,
+                   usable, landmarks.dtype, landmarks.device)
