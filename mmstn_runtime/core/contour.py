@@ -154,7 +154,7 @@ def project_nodes(theta: torch.Tensor, stacked: torch.Tensor, nodes: torch.Tenso
     r, t, log_s, alpha = split_theta(theta)
     B, D = alpha.shape
     X = stacked[:3 * (D + 1)].index_select(1, nodes.reshape(-1)).view(D + 1, 3, B, -1)  # (D + 1, 3, B, K)
-    c = torch.cat([torch.ones_like(alpha[:, :1]), alpha], 1)  # (B, D + 1)
+    c = torch.cat([torch.ones_like(log_s[:, None]), alpha], 1)  # (B, D + 1); D may be 0
     shape = torch.einsum("bd,dcbk->bkc", c, X)  # (B, K, 3)
     Y = shape @ axis_angle_to_matrix(r).transpose(1, 2)  # (B, K, 3)
     p = torch.stack([Y[..., 0], -Y[..., 1]], -1)

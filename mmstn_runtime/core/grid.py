@@ -146,7 +146,7 @@ def projection_rows(theta: torch.Tensor, factor: Optional[torch.Tensor] = None,
         t = t * factor
     if offset is not None:
         t = t + offset
-    c = torch.cat([torch.ones_like(alpha[:, :1]), alpha], 1)  # (B, D + 1)
+    c = torch.cat([torch.ones_like(log_s[:, None]), alpha], 1)  # (B, D + 1); D may be 0
     K = (M[:, :, None, :] * c[:, None, :, None]).reshape(B, 2, 3 * (D + 1))  # (B, 2, Q - 1)
     return torch.cat([K, t[:, :, None]], 2)  # (B, 2, Q)
 

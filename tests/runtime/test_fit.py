@@ -188,3 +188,58 @@ class TestRealPhotos:
         # measured 5.654 px; the optimum is pinned by test_optimal (least_squares), so a bound
         # that lets a better fit pass: at most the measured value plus rounding
         assert ours < 5.654 + 0.005, ours
+
+
+def _without_basis(src, dst):
+    """A copy of model file ``src`` with D = 0 components (the mean shape only)."""
+    import shutil
+
+    import h5py
+
+    from mmstn_format.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256
+
+    shutil.copy(src, dst)
+    with h5py.File(dst, "r+") as f:
+        shape, dtype = f["basis"].shape, f["basis"].dtype
+        del f["basis"]
+        f.create_dataset("basis", shape=(0,) + shape[1:], dtype=dtype)
+        if "basis_names" in f:
+            del f["basis_names"]
+            f.create_dataset("basis_names", data=np.array([], dtype="S8"))
+        if CHECKSUM_ATTR in f.attrs:
+            f.attrs[CHECKSUM_ATTR] = datasets_sha256(f)
+    return dst
+
+
+class TestZeroComponents:
+    """D = 0 (a model of the mean shape only) is meaningful: a pose fit (issue 18: with the jaw
+    contour it was a traceback, the projection rows' ones column was empty)."""
+
+    def test_fit_is_the_pose_only_fit(self, sfm_model_path, tmp_path):
+        from mmstn_runtime.core.model import GeometryImageModel
+        from tests.conftest import skip_without
+
+        skip_without(f"{FACES}/takeo.pts")
+        full = GeometryImageModel.from_file(sfm_model_path, dtype=D64)
+        zero = GeometryImageModel.from_file(_without_basis(sfm_model_path, tmp_path / "d0.h5"), dtype=D64)
+        assert zero.n_basis == 0 and zero.contour("ibug68") is not None
+        lm = torch.tensor(np.stack([read_pts(f"{FACES}/{p}.pts") for p in PHOTOS]))
+        for contour in (True, False):
+            res = fit_landmarks(zero, lm, contour=contour)
+            ref = fit_landmarks(full, lm, contour=contour, fit_shape=False)
+            assert res.theta.shape == (4, 6) and bool(torch.isfinite(res.theta).all())
+            assert (res.theta - ref.theta[:, :6]).abs().max() < 1e-8
+            assert (res.landmarks - ref.landmarks).nan_to_num().abs().max() < 1e-6
+
+    def test_cli_fit(self, sfm_model_path, tmp_path):
+        from click.testing import CliRunner
+
+        from mmstn_runtime.cli.main import main
+        from tests.conftest import skip_without
+
+        skip_without(f"{FACES}/takeo.pts")
+        model = _without_basis(sfm_model_path, tmp_path / "d0.h5")
+        r = CliRunner().invoke(main, ["fit", str(model), "--image", f"{FACES}/takeo.ppm",
+                                      "--landmarks", f"{FACES}/takeo.pts", "--out", str(tmp_path / "out")])
+        assert r.exit_code == 0, r.output
+        assert (tmp_path / "out" / "takeo.json").exists()
