@@ -102,8 +102,8 @@ def _aflw21_from_ibug(pts68):
 
 def test_fit_aflw21(sfm_model_path, tmp_path):
     """--landmark-set aflw21 with a 21-point file: the 19 available points are used, they fit
-    to under 3 px (measured 1.60 px; the iBUG-68 fit: 1.73 px over 50 points) and the face lands
-    where the iBUG-68 fit puts it."""
+    to 1.60 px (the iBUG-68 fit: 1.73 px over 50 points) and the face lands where the iBUG-68
+    fit puts it (the two point sets pull t apart by 0.58, 2.35 px)."""
     from mmstn_runtime.io import read_pts, write_pts
     pts = tmp_path / "takeo.pts"
     write_pts(pts, _aflw21_from_ibug(read_pts(f"{FACES}/takeo.pts")))
@@ -115,15 +115,16 @@ def test_fit_aflw21(sfm_model_path, tmp_path):
     assert doc["landmark_set"] == "aflw21" and doc["n_landmarks_used"] == 19
     e = doc["landmark_error_px"]["per_point"]
     assert len(e) == 21 and e[12] is None and e[16] is None
-    assert doc["landmark_error_px"]["mean"] < 3.0
+    assert doc["landmark_error_px"]["mean"] < 1.75  # px; measured 1.601
     r = run("fit", sfm_model_path, "--image", f"{FACES}/takeo.ppm", "--landmarks",
             f"{FACES}/takeo.pts", "--out", str(out / "ibug"))
     assert r.exit_code == 0, r.output
     ref = json.loads((out / "ibug" / "takeo.json").read_text())
-    assert np.allclose(doc["theta"]["t"], ref["theta"]["t"], atol=3.0)  # px
-    # pitch and scale trade off on near-frontal inner points (measured: pitch 0.0 vs 0.38 rad,
-    # log s -0.496 vs -0.434): compare where the face lands and its size only
-    assert abs(doc["theta"]["log_s"] - ref["theta"]["log_s"]) < 0.1
+    dt = np.abs(np.subtract(doc["theta"]["t"], ref["theta"]["t"]))
+    assert dt[0] < 0.75 and dt[1] < 2.6, dt  # px; measured 0.581, 2.346
+    # pitch and scale trade off on near-frontal inner points: compare where the face lands and
+    # its size only (measured: log s -0.4956 vs -0.4910; -0.496 vs -0.434 with an earlier fit)
+    assert abs(doc["theta"]["log_s"] - ref["theta"]["log_s"]) < 0.02  # measured 0.0046
     from PIL import Image
     assert Image.open(out / "aflw" / "takeo_texture.png").size == (224, 224)
 

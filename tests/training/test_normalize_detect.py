@@ -69,7 +69,9 @@ def test_normalize_detects_every_face(checkpoint, detector, tmp_path):
 @needs_faces
 def test_normalize_large_photo_is_reduced_consistently(checkpoint, tmp_path, monkeypatch):
     """A photo over the work budget is decoded reduced by 2; theta and landmarks still come
-    back in its full-resolution pixels (close to the full decode's; same crop from the .pts)."""
+    back in its full-resolution pixels (close to the full decode's; same crop from the .pts).
+    Bounds near what it achieves: a half-pixel slip in either map (the .pts into the reduced
+    image, theta or the landmarks back to full resolution) moves them by 0.5 px."""
     import mmstn_runtime.io as mio
     from mmstn_runtime.learning.checkpoint import load_for_inference
     from mmstn_runtime.learning.normalize import normalize_photos
@@ -81,9 +83,10 @@ def test_normalize_large_photo_is_reduced_consistently(checkpoint, tmp_path, mon
     full, _ = normalize_photos(stn, loc, cfg, [str(tmp_path / "p.png")])
     monkeypatch.setattr(mio, "WORK_PIXELS", im.width * im.height // 4)
     half, _ = normalize_photos(stn, loc, cfg, [str(tmp_path / "p.png")])
-    np.testing.assert_allclose(half[0]["box"], full[0]["box"], atol=1.0)
-    np.testing.assert_allclose(half[0]["theta"][3:6], full[0]["theta"][3:6], rtol=0.02, atol=2.0)
-    assert np.abs(half[0]["landmarks"] - full[0]["landmarks"]).max() < 4.0  # px of a 1280 px photo
+    np.testing.assert_allclose(half[0]["box"], full[0]["box"], rtol=0, atol=1e-6)  # px; measured 0.0
+    # all 8 parameters (t in px of the 1280 px photo); measured max 8.3e-5 (t_y), 1.5e-5 (log s)
+    np.testing.assert_allclose(half[0]["theta"], full[0]["theta"], rtol=0, atol=3e-4)
+    assert np.abs(half[0]["landmarks"] - full[0]["landmarks"]).max() < 0.005  # px; measured 0.0021
 
 
 @needs_faces

@@ -169,7 +169,8 @@ def test_sigkill_resume_is_exact(tmp_path, tiny_config, tiny_synth):
 def test_torchrun_two_processes_match_one(tmp_path, tiny_config, tiny_synth):
     """2 CPU processes (gloo) with the same global batch follow the one-process loss curve.
 
-    Tolerance: 1e-5 relative at step 1, 1e-3 per step over 6 Adam steps (measured: < 1e-4).
+    Tolerance: 3e-7 relative at step 1 (measured 6.4e-8, float32 rounding), 2e-4 per step over
+    6 Adam steps (measured 1.07e-4 at step 6, 8.9e-5 at step 5; the same in repeated runs).
     The loss terms are rescaled to the global batch and BatchNorm runs over the global batch
     (AllReduceBatchNorm2d), so only float rounding differs.
     """
@@ -192,9 +193,9 @@ def test_torchrun_two_processes_match_one(tmp_path, tiny_config, tiny_synth):
     assert two.returncode == 0, two.stdout.decode()[-2000:] + two.stderr.decode()[-2000:]
     l1, l2 = _losses(tmp_path / "one"), _losses(tmp_path / "two")
     assert [s for s, _ in l1] == [s for s, _ in l2] == list(range(1, 7))
-    assert abs(l1[0][1] - l2[0][1]) <= 1e-5 * abs(l1[0][1])
+    assert abs(l1[0][1] - l2[0][1]) <= 3e-7 * abs(l1[0][1])  # measured 6.4e-8
     for (_, a), (_, b) in zip(l1, l2):
-        assert abs(a - b) <= 1e-3 * abs(a), (l1, l2)
+        assert abs(a - b) <= 2e-4 * abs(a), (l1, l2)  # measured at most 1.07e-4
     assert l1[-1][1] != l1[0][1]
     print("max relative difference", max(abs(a - b) / abs(a) for (_, a), (_, b) in zip(l1, l2)))
     ck = torch.load(tmp_path / "two" / "checkpoint.pt", map_location="cpu", weights_only=True)
