@@ -204,8 +204,11 @@ def export_matlab(model, out, landmarks_dir):
         click.echo(str(path))
 
 
-def _summary_lines(path, image, problems, checksum="ok") -> list[str]:
-    q = image.quality
+def _summary_lines(path, image, problems, checksum="ok", recomputed=None, disagree=()) -> list[str]:
+    """The text summary. ``recomputed``: the figures recomputed from the file's arrays
+    (quality.RECOMPUTED), shown instead of the stored ones; the rest is labelled "stored"."""
+    q = image.quality if isinstance(image.quality, dict) else {}
+    r = recomputed or {}
     lines = [
         f"{path}: {image.source} geometry image {image.height}x{image.width}, "
         f"{image.n_identity} identity + {image.n_expression} expression components",
@@ -216,21 +219,31 @@ def _summary_lines(path, image, problems, checksum="ok") -> list[str]:
     for name, curves in image.contours.items():
         lines.append(f"  jaw contour {name}: {len(curves.point)} curves of {int(curves.count.min())}-{int(curves.count.max())} grid nodes "
                      f"(the runtime picks the outermost visible node per pose)")
-    shown = ("flipped_triangles", "grid_coverage", "valid_fraction", "hole_fraction", "nan_values",
-             "mirror_error_mm", "cell_area_ratio")
-    if q and all(k in q for k in shown):  # quality is optional (and free-form in foreign files)
-        m, a = q["mirror_error_mm"], q["cell_area_ratio"]
-        lines += [
-            f"  flipped triangles {q['flipped_triangles']}, grid coverage {100 * q['grid_coverage']:.2f} %, "
-            f"valid {100 * q['valid_fraction']:.2f} % (hole {100 * q['hole_fraction']:.2f} %), NaN {q['nan_values']}",
-            f"  mirror error mm: median {m['p50']:.3f}, p95 {m['p95']:.3f}, max {m['max']:.3f}",
-            f"  cell area ratio: min {a['min']:.3f}, p1 {a['p1']:.3f}, p5 {a['p5']:.3f}, p95 {a['p95']:.3f}, max {a['max']:.3f}",
-        ]
-        for name, errors in q.get("landmark_error_mm", {}).items():
-            lines.append(f"  landmarks {name} vs source vertices mm: mean {errors['mean']:.3f}, max {errors['max']:.3f}")
-        flat = q.get("flatten", {})
+    try:  # stored figures are free-form in foreign files: show what has the expected form
+        if "flipped_triangles" in q and "grid_coverage" in q:
+            lines.append(f"  flipped triangles {int(q['flipped_triangles'])}, grid coverage "
+                         f"{100 * float(q['grid_coverage']):.2f} % (stored)")
+    except (TypeError, ValueError):
+        pass
+    if r:
+        lines.append(f"  valid {100 * r['valid_fraction']:.2f} % (hole {100 * r['hole_fraction']:.2f} %), NaN {r['nan_values']} (recomputed)")
+        m = r["mirror_error_mm"]
+        lines.append(f"  mirror error mm: median {m['p50']:.3f}, p95 {m['p95']:.3f}, max {m['max']:.3f} (recomputed)")
+        if "cell_area_ratio" in r:
+            a = r["cell_area_ratio"]
+            lines.append(f"  cell area ratio: min {a['min']:.3f}, p1 {a['p1']:.3f}, p5 {a['p5']:.3f}, p95 {a['p95']:.3f}, "
+                         f"max {a['max']:.3f} (recomputed)")
+    try:
+        for name, errors in (q.get("landmark_error_mm") or {}).items():
+            lines.append(f"  landmarks {name} vs source vertices mm: mean {float(errors['mean']):.3f}, "
+                         f"max {float(errors['max']):.3f} (stored)")
+        flat = q.get("flatten") or {}
         if flat:
-            lines.append(f"  embedding: {flat['weights']} weights, {flat['mirror_mode']}, holes closed {flat['holes_closed']}")
+            lines.append(f"  embedding: {flat['weights']} weights, {flat['mirror_mode']}, holes closed {flat['holes_closed']} (stored)")
+    except (TypeError, ValueError, KeyError, AttributeError):
+        pass
+    if disagree:
+        lines.append("  the stored quality disagrees with the file's arrays (shown: recomputed): " + "; ".join(disagree))
     return lines
 
 
@@ -249,6 +262,10 @@ def inspect(model, as_json):
         raise click.ClickException(f"{model}: {problems[0]}")
     image = geometry_image.read_model(model)
     checksum = geometry_image.file_checksum_state(model)
+    from . import quality as figures
+
+    recomputed = figures.recompute(image.mean, image.valid)
+    disagree = figures.disagreements(image.quality, recomputed)
     if as_json:
         click.echo(json.dumps({
             "path": str(model), "valid": True, "checksum": checksum, "source": image.source, "height": image.height, "width": image.width,
@@ -256,10 +273,11 @@ def inspect(model, as_json):
             "landmark_sets": {n: {"count": len(s.names), "available": int(s.available.sum()),
                                   **({"contour_curves": len(image.contours[n].point)} if n in image.contours else {})}
                               for n, s in image.landmarks.items()},
-            "quality": image.quality, "provenance": image.provenance,
+            "quality": {**image.quality, **recomputed}, "quality_recomputed": sorted(recomputed),
+            "quality_stored_disagrees": disagree, "provenance": image.provenance,
         }, indent=2, sort_keys=True))
     else:
-        click.echo("\n".join(_summary_lines(model, image, problems, checksum)))
+        click.echo("\n".join(_summary_lines(model, image, problems, checksum, recomputed, disagree)))
 
 
 @main.command()

@@ -16,6 +16,7 @@ from mmstn_format.atomic import atomic_path
 from .contour import ContourCurves
 from .errors import AssetError
 from mmstn_format.files import not_a_regular_file
+from mmstn_format.ranges import attr_text, length_problem, unit_square_problem
 from mmstn_format.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, probe_readable, unsafe_object
 from mmstn_format.schema import MODEL_FORMAT as FORMAT, MODEL_FORMAT_VERSION as FORMAT_VERSION
 
@@ -167,8 +168,9 @@ def read_model(path) -> GeometryImage:
             mean=f["mean"][()], basis=f["basis"][()], basis_names=_decode(f["basis_names"][()]),
             faces=f["faces"][()], valid=f["valid"][()], landmarks=landmarks,
             source_vertices=f["source/vertices"][()], source_faces=f["source/faces"][()], source_uv=f["source/uv"][()],
-            n_identity=int(attrs["n_identity"]), n_expression=int(attrs["n_expression"]), source=str(attrs["source"]),
-            provenance=json.loads(attrs["provenance"]), quality=json.loads(attrs.get("quality", "{}")),
+            n_identity=int(np.asarray(attrs["n_identity"]).reshape(())), n_expression=int(np.asarray(attrs["n_expression"]).reshape(())),
+            source=attr_text(attrs["source"]), provenance=json.loads(attr_text(attrs["provenance"])),
+            quality=json.loads(attr_text(attrs["quality"])) if "quality" in attrs else {},
             source_mirror=f["source/mirror"][()] if "source/mirror" in f else None, contours=_read_contours(f),
         )
 
@@ -186,9 +188,15 @@ def validate_arrays(image: GeometryImage) -> list[str]:
         problems.append(f"basis_names has {len(image.basis_names)} names for {d} components")
     if image.n_identity + image.n_expression != d:
         problems.append(f"n_identity + n_expression = {image.n_identity + image.n_expression}, basis has {d} components")
-    for label, array in (("mean", image.mean), ("basis", image.basis), ("source/vertices", image.source_vertices), ("source/uv", image.source_uv)):
+    for label, array in (("mean", image.mean), ("basis", image.basis), ("source/vertices", image.source_vertices)):
         if not np.isfinite(array).all():
             problems.append(f"{label} has NaN/Inf values")
+        elif length_problem(label, array):  # |value| <= MAX_ABS_MM (mmstn_format.ranges)
+            problems.append(length_problem(label, array))
+    if not np.isfinite(image.source_uv).all():
+        problems.append("source/uv has NaN/Inf values")
+    elif unit_square_problem("source/uv", image.source_uv):
+        problems.append(unit_square_problem("source/uv", image.source_uv))
     if image.faces.ndim != 2 or image.faces.shape[1] != 3 or image.faces.min() < 0 or image.faces.max() >= h * w:
         problems.append(f"faces must be (F, 3) indices into the {h}×{w} grid")
     if image.valid.shape != (h, w) or not np.isin(image.valid, (0, 1, 2)).all():
@@ -202,7 +210,7 @@ def validate_arrays(image: GeometryImage) -> list[str]:
         count = len(marks.names)
         if marks.uv.shape != (count, 2) or marks.available.shape != (count,):
             problems.append(f"landmarks/{name}: names, uv and available disagree in length")
-        elif not np.isfinite(marks.uv).all() or (marks.uv < 0).any() or (marks.uv > 1).any():
+        elif not np.isfinite(marks.uv).all() or unit_square_problem("", marks.uv):
             problems.append(f"landmarks/{name}/uv must lie in [0, 1]")
     for name, curves in image.contours.items():
         count = len(image.landmarks[name].names) if name in image.landmarks else 0
@@ -232,8 +240,16 @@ def validate_file(path) -> list[str]:
         missing = [a for a in REQUIRED_ATTRS if a not in f.attrs]
         if missing:
             return [f"missing root attributes {', '.join(missing)}"]
-        if f.attrs["format"] != FORMAT:
-            return [f"format is {f.attrs['format']!r}, expected {FORMAT!r}"]
+        texts = {}
+        for key in ("format", "units", "source", "provenance", "quality"):
+            if key in f.attrs:
+                texts[key] = attr_text(f.attrs[key])
+                if texts[key] is None:
+                    value = np.asarray(f.attrs[key])
+                    return [f"attribute {key} is {'an array of shape ' + str(value.shape) if value.shape else repr(value.tolist())}, "
+                            "expected a string"]
+        if texts["format"] != FORMAT:
+            return [f"format is {texts['format']!r}, expected {FORMAT!r}"]
         numbers = {}
         for key in ("format_version", "height", "width", "n_identity", "n_expression"):
             try:
@@ -243,8 +259,8 @@ def validate_file(path) -> list[str]:
         version = numbers["format_version"]
         if version != FORMAT_VERSION:
             return [f"format_version {version} is not supported (this reader knows {FORMAT_VERSION})"]
-        if f.attrs["units"] != "mm":
-            return [f"units are {f.attrs['units']!r}, expected 'mm'"]
+        if texts["units"] != "mm":
+            return [f"units are {texts['units']!r}, expected 'mm'"]
         needed = ["mean", "basis", "basis_names", "faces", "valid", "source/vertices", "source/faces", "source/uv"]
         absent = [k for k in needed if k not in f]
         if absent:
@@ -270,13 +286,19 @@ def validate_file(path) -> list[str]:
             if "contour" in group and not all(key in group["contour"] for key in CONTOUR_DATASETS):
                 return [f"landmarks/{name}/contour needs {', '.join(CONTOUR_DATASETS)}"]
         try:
-            provenance = json.loads(f.attrs["provenance"])
+            provenance = json.loads(texts["provenance"])
         except json.JSONDecodeError:
             return ["provenance is not JSON"]
+        try:
+            quality = json.loads(texts.get("quality", "{}"))
+        except json.JSONDecodeError:
+            return ["quality is not JSON"]
+        if not isinstance(provenance, dict) or not isinstance(quality, dict):
+            return [f"{'provenance' if not isinstance(provenance, dict) else 'quality'} is JSON but not an object"]
         image = GeometryImage(
             mean=f["mean"][()], basis=f["basis"][()], basis_names=_decode(f["basis_names"][()]), faces=f["faces"][()],
             valid=f["valid"][()], landmarks=landmarks, source_vertices=f["source/vertices"][()],
             source_faces=f["source/faces"][()], source_uv=f["source/uv"][()], n_identity=numbers["n_identity"],
-            n_expression=numbers["n_expression"], source=str(f.attrs["source"]), provenance=provenance,
+            n_expression=numbers["n_expression"], source=texts["source"], provenance=provenance,
             contours=_read_contours(f))
     return validate_arrays(image)

@@ -75,3 +75,48 @@ def quality_report(mean, valid, uv_distance, flipped: int, landmarks: dict | Non
             "per_point": {n: float(e) for n, e in zip(np.asarray(names)[defined], errors)},
         }
     return report
+
+
+#: the figures ``mmstn-assets inspect`` recomputes from the file's own arrays (a few ms at
+#: 224 × 224) instead of trusting the ``quality`` attribute, which no checksum covers; the
+#: others (``flipped_triangles``, ``grid_coverage``, ``max_uv_distance``, ``landmark_error_mm``,
+#: ``flatten``) need the build's embedding or source landmark vertices and are shown as stored
+RECOMPUTED = ("valid_fraction", "hole_fraction", "nan_values", "mirror_error_mm", "cell_area_ratio")
+
+
+def recompute(mean: np.ndarray, valid: np.ndarray) -> dict:
+    """The :data:`RECOMPUTED` figures of a model's ``mean (H, W, 3)`` and ``valid (H, W)``,
+    as :func:`quality_report` computes them."""
+    mean = np.asarray(mean, dtype=np.float64)
+    out = {"valid_fraction": float(np.mean(valid >= 1)), "hole_fraction": float(np.mean(valid == 2)),
+           "nan_values": int(np.isnan(mean).sum()), "mirror_error_mm": _stats(mirror_error(mean).ravel(), (50, 95, 99))}
+    if mean.shape[0] >= 2 and mean.shape[1] >= 2:
+        out["cell_area_ratio"] = _stats(cell_area_ratio(mean).ravel())
+    return out
+
+
+def disagreements(stored: dict, recomputed: dict, rtol: float = 1e-3, atol: float = 1e-3) -> list[str]:
+    """``"key.sub stored X, recomputed Y"`` for each recomputed figure the stored ``quality``
+    holds with another value (beyond rounding: the file holds float32, the build computed in
+    float64, which moves them by about 1e-6 relative)."""
+    out = []
+
+    def compare(label, a, b):
+        if isinstance(b, dict):
+            for key, value in b.items():
+                if isinstance(a, dict) and key in a:
+                    compare(f"{label}.{key}", a[key], value)
+            if not isinstance(a, dict):
+                out.append(f"{label} stored {a!r}, recomputed {b}")
+            return
+        try:
+            ok = abs(float(a) - float(b)) <= atol + rtol * abs(float(b))
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            out.append(f"{label} stored {a!r}, recomputed {b:.6g}")
+
+    for key, value in recomputed.items():
+        if key in stored:
+            compare(key, stored[key], value)
+    return out

@@ -3,6 +3,8 @@
 Every bad input must give exit status 1, one line ``Error: <file>: <problem>``, and no output file.
 """
 
+import json
+
 import h5py
 import numpy as np
 import pytest
@@ -66,7 +68,11 @@ def test_generic_build_flatten_remesh_inspect(disk, tmp_path):
         assert a.attrs["source"] == "generic" and a["basis"].shape == (3, 48, 48, 3)
     summary = run("inspect", out)
     assert summary.exit_code == 0 and "schema v1: valid" in summary.output and "mirror error" in summary.output
-    assert '"grid_coverage": 1.0' in run("inspect", out, "--json").output
+    # a real build's stored figures agree with those inspect recomputes from its float32 arrays
+    # (measured: within 2e-6 relative on an SFM build at 224)
+    assert "(recomputed)" in summary.output and "disagrees" not in summary.output, summary.output
+    doc = json.loads(run("inspect", out, "--json").output)
+    assert doc["quality"]["grid_coverage"] == 1.0 and doc["quality_stored_disagrees"] == []
 
 
 def test_preview_writes_pngs(disk, tmp_path):

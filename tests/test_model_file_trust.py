@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import inspect
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -228,3 +229,128 @@ def test_the_asset_readers_use_the_shared_safe_hdf5():
     assert runtime_model.unsafe_object is shared_safe.unsafe_object  # the reader's, the same
     for module in (matlab, bfm2017):  # imported where used
         assert "from mmstn_format.safe_hdf5 import unsafe_object" in inspect.getsource(module)
+
+
+def _crafted(tmp_path, edit) -> Path:
+    """A valid model edited by ``edit(f)`` with its checksum rewritten, as a crafted or
+    damaged-then-resaved file would be: only the value checks can catch it."""
+    model = _model(tmp_path)
+    with h5py.File(model, "r+") as f:
+        edit(f)
+        f.attrs["datasets_sha256"] = shared_safe.datasets_sha256(f)
+    return model
+
+
+def _set(key, index, value):
+    def edit(f):
+        a = f[key][()]
+        a[index] = value
+        del f[key]
+        f[key] = a
+    return edit
+
+
+@pytest.mark.parametrize("key, index, value", [
+    ("mean", (1, 1, 0), 3e38), ("basis", (0, 1, 1, 2), -3e38), ("mean", (2, 3, 2), 2e4),
+    ("source/vertices", (3, 1), 3e38)])
+def test_a_finite_absurd_length_is_refused_by_both_readers(key, index, value, tmp_path):
+    """Issue 18: 3e38 in mean or basis is finite, passed inspect and broke training at step 1.
+    Lengths are bounded by mmstn_format.ranges.MAX_ABS_MM (1e4 mm; 2e4 is just over it)."""
+    from mmstn_format.ranges import MAX_ABS_MM
+
+    model = _crafted(tmp_path, _set(key, index, value))
+    line = _one_error(CliRunner().invoke(assets_cli, ["inspect", str(model)]))
+    assert line == f"Error: {model}: {key} holds |value| {abs(value):.3g} mm, over the {MAX_ABS_MM:g} mm a face model may hold"
+    if key != "source/vertices":  # the runtime does not read the source mesh
+        with pytest.raises(ModelFormatError, match="^" + re.escape(f"{model}: dataset '{key}' holds |value| {abs(value):.3g} mm, over")):
+            GeometryImageModel.from_file(model)
+        result = CliRunner().invoke(mmstn, ["synth", str(model), "-n", "1", "-o", str(tmp_path / "s"),
+                                            "--size", "24", "--no-progress"])
+        assert _one_error(result).startswith(f"Error: {model}: dataset '{key}' holds |value|")
+    image = small_image()  # and the writer refuses to write it
+    getattr(image, key.replace("source/", "source_"))[index] = value
+    with pytest.raises(geometry_image.AssetError, match=rf"refusing to write an invalid model: {key} holds"):
+        geometry_image.write_model(tmp_path / "again.h5", image)
+    assert not (tmp_path / "again.h5").exists()
+
+
+def test_lengths_at_the_bound_are_accepted(tmp_path):
+    from mmstn_format.ranges import MAX_ABS_MM
+
+    model = _crafted(tmp_path, lambda f: (_set("mean", (1, 1, 0), MAX_ABS_MM)(f), _set("basis", (0, 0, 0, 0), -MAX_ABS_MM)(f)))
+    assert CliRunner().invoke(assets_cli, ["inspect", str(model)]).exit_code == 0
+    GeometryImageModel.from_file(model)
+
+
+def test_landmark_uv_outside_the_unit_square_is_refused_by_both_readers(tmp_path):
+    """The runtime clamped it silently into [0, 1] (a point moved to the grid's edge)."""
+    model = _crafted(tmp_path, _set("landmarks/ibug68/uv", (0, 0), 1.5))
+    assert _one_error(CliRunner().invoke(assets_cli, ["inspect", str(model)])) == \
+        f"Error: {model}: landmarks/ibug68/uv must lie in [0, 1]"
+    with pytest.raises(ModelFormatError, match="^" + re.escape(f"{model}: landmarks/ibug68/uv must lie in [0, 1], holds 0.2..1.5") + "$"):
+        GeometryImageModel.from_file(model)
+    # NaN still marks an undefined point for the runtime (unavailable), as before
+    (tmp_path / "nan").mkdir()
+    model = _crafted(tmp_path / "nan", _set("landmarks/ibug68/uv", (0, 0), np.nan))
+    assert GeometryImageModel.from_file(model).landmarks("ibug68")[1].tolist() == [False, False]
+
+
+@pytest.mark.parametrize("key, value, shown", [
+    ("units", np.array(["mm", "mm"], dtype=object), "an array of shape (2,)"),
+    ("provenance", np.array([1.0, 2.0]), "an array of shape (2,)"),
+    ("quality", np.array([[1, 2], [3, 4]]), "an array of shape (2, 2)"),
+    ("format", np.array(["mmstn-geometry-image"] * 3, dtype=object), "an array of shape (3,)"),
+    ("source", np.array(["sfm", "bfm"], dtype=object), "an array of shape (2,)"),
+    ("provenance", 3.0, "3.0")])
+def test_text_attributes_stored_as_arrays_are_one_line(key, value, shown, tmp_path):
+    """Issue 18: provenance or units stored as an array gave a traceback in inspect."""
+    model = _model(tmp_path)
+    with h5py.File(model, "r+") as f:
+        f.attrs[key] = value
+    for args in (["inspect", str(model)], ["inspect", str(model), "--json"]):
+        assert _one_error(CliRunner().invoke(assets_cli, args)) == \
+            f"Error: {model}: attribute {key} is {shown}, expected a string"
+
+
+@pytest.mark.parametrize("text, message", [("[1, 2]", "provenance is JSON but not an object"),
+                                           ("{", "provenance is not JSON")])
+def test_provenance_that_is_not_a_json_object_is_one_line(text, message, tmp_path):
+    model = _model(tmp_path)
+    with h5py.File(model, "r+") as f:
+        f.attrs["provenance"] = text
+    assert _one_error(CliRunner().invoke(assets_cli, ["inspect", str(model)])) == f"Error: {model}: {message}"
+
+
+def test_inspect_recomputes_the_cheap_quality_figures(tmp_path):
+    """Issue 18: inspect printed the stored quality attribute (which no checksum covers) as
+    fact. The figures it can get from the arrays are recomputed and shown (labelled); the
+    others are labelled "stored"; a stored value that disagrees is named."""
+    import json
+
+    from mmstn_assets import quality
+
+    model = _model(tmp_path)
+    image = geometry_image.read_model(model)
+    honest = quality.recompute(image.mean, image.valid)
+    lie = {**honest, "flipped_triangles": 0, "grid_coverage": 1.0, "valid_fraction": 0.5,
+           "mirror_error_mm": {**honest["mirror_error_mm"], "max": 2.5}}
+    with h5py.File(model, "r+") as f:
+        f.attrs["quality"] = json.dumps(lie)
+    out = CliRunner().invoke(assets_cli, ["inspect", str(model)])
+    assert out.exit_code == 0, out.output
+    m = honest["mirror_error_mm"]
+    assert f"mirror error mm: median {m['p50']:.3f}, p95 {m['p95']:.3f}, max {m['max']:.3f} (recomputed)" in out.output
+    assert "valid 100.00 % (hole 0.00 %), NaN 0 (recomputed)" in out.output
+    assert "flipped triangles 0, grid coverage 100.00 % (stored)" in out.output
+    assert m["max"] == 0.0  # the small model is mirror-symmetric
+    disagree = out.output.splitlines()[-1]
+    assert disagree.startswith("  the stored quality disagrees with the file's arrays (shown: recomputed): ")
+    assert "valid_fraction stored 0.5, recomputed 1" in disagree and "mirror_error_mm.max stored 2.5, recomputed 0" in disagree
+    doc = json.loads(CliRunner().invoke(assets_cli, ["inspect", str(model), "--json"]).output)
+    assert doc["quality"]["valid_fraction"] == 1.0 and doc["quality"]["mirror_error_mm"] == m
+    assert doc["quality_recomputed"] == sorted(quality.RECOMPUTED) and len(doc["quality_stored_disagrees"]) == 2
+    # the figures as the build stores them (float64 before the float32 write) agree
+    with h5py.File(model, "r+") as f:
+        f.attrs["quality"] = json.dumps(quality.recompute(small_image().mean, small_image().valid))
+    out = CliRunner().invoke(assets_cli, ["inspect", str(model)])
+    assert out.exit_code == 0 and "disagrees" not in out.output and "(recomputed)" in out.output

@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from mmstn_format.files import not_a_regular_file
+from mmstn_format.ranges import length_problem, unit_square_problem
 from mmstn_format.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, probe_readable, unsafe_object
 from mmstn_format.schema import MODEL_FORMAT, MODEL_FORMAT_VERSION
 from mmstn_runtime.core.contour import JawCurves, contour_tensors, read_contour_group
@@ -202,9 +203,11 @@ class GeometryImageModel(nn.Module):
                 if not np.issubdtype(values.dtype, np.number):
                     raise ModelFormatError(f"{path}: dataset {key!r} has dtype {values.dtype}, "
                                            "expected numbers")
-                bad = int(np.size(values) - np.count_nonzero(np.isfinite(values)))
-                if bad:
-                    raise ModelFormatError(f"{path}: dataset {key!r} has {bad} NaN/Inf value(s)")
+                # finite, and |value| <= mmstn_format.ranges.MAX_ABS_MM (a finite 3e38 broke
+                # training at its first step)
+                problem = length_problem(f"dataset {key!r}", values)
+                if problem:
+                    raise ModelFormatError(f"{path}: {problem}")
             H, W = mean.shape[:2]
             if basis.shape[1:] != mean.shape:
                 raise ModelFormatError(f"{path}: basis has shape {basis.shape}, expected "
@@ -225,6 +228,9 @@ class GeometryImageModel(nn.Module):
                     if uv.ndim != 2 or uv.shape[1] != 2:
                         raise ModelFormatError(f"{path}: landmarks/{set_name}/uv has shape "
                                                f"{uv.shape}, expected (L, 2)")
+                    problem = unit_square_problem(f"landmarks/{set_name}/uv", uv)
+                    if problem:  # NaN marks an undefined point (made unavailable below)
+                        raise ModelFormatError(f"{path}: {problem}")
                     avail = (np.asarray(g["available"][()]) if "available" in g
                              else np.ones(len(uv), np.uint8))
                     names = _strings(g["names"]) if "names" in g else None
