@@ -24,7 +24,7 @@ from mmstn_runtime.core.geometry import axis_angle_to_matrix
 from mmstn_runtime.core.grid import project_rows, projection_rows, split_theta
 
 __all__ = ["JawCurves", "CONTOUR_DATASETS", "read_contour_group", "contour_tensors",
-           "curve_columns", "select_nodes", "select_nodes_with", "project_nodes",
+           "curve_columns", "select_nodes", "select_nodes_with", "select_positions_with", "project_nodes",
            "project_nodes_with", "contour_landmarks", "with_contour"]
 
 CONTOUR_DATASETS = ("point", "uv", "count", "outward", "frontal")
@@ -131,6 +131,15 @@ def select_nodes(theta: torch.Tensor, stacked: torch.Tensor, curves: JawCurves,
 def select_nodes_with(rows: torch.Tensor, curves: JawCurves, columns: torch.Tensor) -> torch.Tensor:
     """:func:`select_nodes` from the projection rows of theta (``grid.projection_rows``,
     ``(B, 2, Q)``) and the gathered :func:`curve_columns`: one product, no rotation rebuilt."""
+    best = select_positions_with(rows, curves, columns)
+    K, C = curves.nodes.shape
+    return curves.nodes[None].expand(best.shape[0], K, C).gather(2, best[..., None])[..., 0]
+
+
+@torch.no_grad()
+def select_positions_with(rows: torch.Tensor, curves: JawCurves, columns: torch.Tensor) -> torch.Tensor:
+    """``(B, K)`` long: the position along its curve (0 = outermost) of every chosen node, as
+    :func:`select_nodes_with` chooses it (``curves.nodes[k, position]`` is the node)."""
     rows = rows.detach()
     K, C = curves.nodes.shape
     p = project_rows(rows, columns)  # (B, 2, 3 K C)
@@ -145,8 +154,7 @@ def select_nodes_with(rows: torch.Tensor, curves: JawCurves, columns: torch.Tens
     score = (centre * direction[..., None]).sum(1)  # (B, K, C)
     any_visible = visible.any(-1, keepdim=True)
     score = torch.where(visible | ~any_visible, score, torch.full_like(score, -torch.inf))
-    best = score.argmax(-1)  # (B, K); ties: the outermost (first) node
-    return curves.nodes[None].expand(B, K, C).gather(2, best[..., None])[..., 0]
+    return score.argmax(-1)  # (B, K); ties: the outermost (first) node
 
 
 def project_nodes(theta: torch.Tensor, stacked: torch.Tensor, nodes: torch.Tensor) -> torch.Tensor:

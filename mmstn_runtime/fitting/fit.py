@@ -13,17 +13,20 @@ re-selected on their curves between Levenberg-Marquardt rounds, as eos's contour
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple, Optional, Sequence
 
+import numpy as np
 import torch
+from scipy.linalg.lapack import dposv as _dposv
 
-from mmstn_runtime.core.contour import select_nodes
+from mmstn_runtime.core.contour import JawCurves, curve_columns, select_positions_with
 from mmstn_runtime.core.geometry import axis_angle_to_matrix, landmark_weights, matrix_to_axis_angle
 from mmstn_runtime._threads import intra_op_threads
 from mmstn_runtime.core.losses import PAPER_WEIGHTS
 from mmstn_runtime.core.model import check_jaw
-from mmstn_runtime.core.tolerances import MIN_LANDMARKS, MIN_SPREAD_PX
+from mmstn_runtime.core.tolerances import MIN_LANDMARKS, MIN_SPREAD_PX, SMALL_ANGLE_SQ
 
 __all__ = ["FitResult", "fit_landmarks", "procrustes_pose", "project_landmarks", "model_landmarks"]
 
@@ -168,122 +171,228 @@ def model_landmarks(model, landmark_set: str, dtype=torch.float64, device="cpu",
     return out[0], out[1:]
 
 
-class _Problem(NamedTuple):
-    """Landmark problems solved together (N = images x starts); shared landmarks, or with a
-    leading N (``per_problem``) when the contour gives each problem its own jaw points."""
-    X0f: torch.Tensor  # (L * 3,) mean landmarks, flattened; or (N, L * 3)
-    Xbf: torch.Tensor  # (D, L * 3) basis at the landmarks, flattened; or (N, D, L * 3)
-    XbT: torch.Tensor  # (D * L, 3); or (N, D * L, 3)
-    prior: float
+# ---------------------------------------------------------------- what a model gives the fit
+# Gathered once per model, landmark set and jaw convention (issue 17: one image per call
+# should cost its arithmetic): the model at the landmarks and at every node of the jaw curves,
+# in float64 on the CPU, and the curves' projected columns for the node choice. Rebuilt when
+# the model's mean, basis, landmark or curve tensors change (their storage or version).
 
-    @property
-    def per_problem(self) -> bool:
-        return self.X0f.ndim == 2
-
-    def subset(self, keep: torch.Tensor) -> "_Problem":
-        if not self.per_problem:
-            return self
-        return _Problem(self.X0f[keep], self.Xbf[keep], self.XbT[keep], self.prior)
+class _Tables(NamedTuple):
+    X0: torch.Tensor  # (L, 3) mean at the landmarks, mm
+    Xb: torch.Tensor  # (D, L, 3) basis at the landmarks
+    curves: Optional[JawCurves]  # the set's jaw curves, on the CPU; None without the contour
+    columns: Optional[torch.Tensor]  # (3 (D + 1) + 1, 3 K C) curve_columns, float64
+    nodes: Optional[torch.Tensor]  # (K C, D + 1, 3): the model at node curves.nodes[k, c] (row k C + c)
 
 
-# Internal parameter order of the LM step: rotation increment (3), log s, alpha (D), t (2);
-# the state is R (N, 3, 3) and v = (log s, alpha, t) (N, 3 + D).
+def _tensor_key(*tensors):
+    return tuple((x.data_ptr(), x._version, x.dtype, str(x.device), tuple(x.shape)) for x in tensors)
 
 
-def _residuals(pb: _Problem, y, sw, R, v):
-    """Objective, rotated landmarks ``Y (N, L, 3)`` and weighted residuals ``(N, L, 2)``."""
-    N, L = sw.shape
-    D = pb.Xbf.shape[-2]
-    if pb.per_problem:
-        X = torch.baddbmm(pb.X0f[:, None], v[:, None, 1:1 + D], pb.Xbf).view(N, L, 3)
+def _tables(model, landmark_set: str, jaw_convention: str, curves) -> _Tables:
+    own = [model.mean, model.basis, *model.landmarks(landmark_set)]
+    if curves is not None or jaw_convention == "3d":
+        curves_model = model.contour(landmark_set)
+        own += list(curves_model) if curves_model is not None else []
+    key = _tensor_key(*own)
+    name = (landmark_set, jaw_convention, curves is not None)
+    cache = getattr(model, "_fit_tables", None)
+    if cache is None:
+        cache = {}
+        model._fit_tables = cache
+    hit = cache.get(name)
+    if hit is not None and hit[0] == key:
+        return hit[1]
+    # never cache an inference tensor or one that records a graph (see stacked_basis)
+    with torch.inference_mode(False), torch.no_grad():
+        dt, dev = torch.float64, torch.device("cpu")
+        X0, Xb = model_landmarks(model, landmark_set, dt, dev, jaw_convention)
+        columns = nodes = cpu_curves = None
+        if curves is not None:
+            cpu_curves = JawCurves(*(x.to(dev) for x in curves))
+            columns = curve_columns(model.stacked_basis().detach(), curves).to(dev, dt)
+            H, W, D = model.height, model.width, model.n_basis
+            k = curves.nodes.reshape(-1).to(model.mean.device)
+            both = torch.cat([model.mean.detach().reshape(1, H * W, 3),
+                              model.basis.detach().reshape(D, H * W, 3)], 0)[:, k]  # (D + 1, K C, 3)
+            nodes = both.to(dev, dt).transpose(0, 1).contiguous()
+        tables = _Tables(X0, Xb, cpu_curves, columns, nodes)
+    cache[name] = (key, tables)
+    return tables
+
+
+# ---------------------------------------------------------------- the Levenberg-Marquardt core
+# NumPy float64 on the CPU: at one image the work per iteration is a few hundred multiply-adds
+# per op, where a torch op costs several microseconds of dispatch (issue 17).
+# Parameters in the step's order: rotation increment d (3), log s, alpha (D), t (2): P = 6 + D.
+# The state of N problems is R (N, 3, 3) and x (N, P) = (unused (3), log s, alpha, t).
+# The model at the solved landmarks is Z ``(D + 1, Lu, 3)`` (mean, then basis), shared by all
+# problems, or ``(N, D + 1, Lu, 3)``: one per problem (its own jaw nodes).
+
+_FLIP_Y = np.array([1.0, -1.0, 1.0])[:, None]  # diag(1, -1, 1) on R's rows
+_EYE3 = np.eye(3)
+# Ys = s diag(1, -1, 1) R X = (a, b, c) -> the rotation and log s columns of the two rows:
+# px: (0, c, b, a), py: (c, 0, -a, b) (left increment R <- exp([d]x) R: d(sRX)/dd = -s [RX]x)
+_ROT_COLUMNS = np.zeros((3, 8))
+_ROT_COLUMNS[2, 1] = _ROT_COLUMNS[1, 2] = _ROT_COLUMNS[0, 3] = 1.0
+_ROT_COLUMNS[2, 4] = _ROT_COLUMNS[1, 7] = 1.0
+_ROT_COLUMNS[0, 6] = -1.0
+# d @ _SKEW = [d]x, row-major
+_SKEW = np.zeros((3, 9))
+_SKEW[2, 1], _SKEW[1, 2], _SKEW[2, 3] = -1.0, 1.0, 1.0
+_SKEW[0, 5], _SKEW[1, 6], _SKEW[0, 7] = -1.0, -1.0, 1.0
+
+
+def _rodrigues_coefficients(theta2: np.ndarray) -> np.ndarray:
+    """``(N, 2, 1, 1)``: ``(sin θ / θ, (1 - cos θ) / θ²)`` at θ² as :func:`axis_angle_to_matrix`
+    evaluates them (Taylor series below ``SMALL_ANGLE_SQ``); Python floats for a few problems."""
+    if len(theta2) > 16:
+        x = theta2
+        small = x < SMALL_ANGLE_SQ
+        a = 1.0 - x / 6.0 + x * x / 120.0 - x * x * x / 5040.0
+        b = 0.5 - x / 24.0 + x * x / 720.0 - x * x * x / 40320.0
+        if not small.all():
+            theta = np.sqrt(np.where(small | ~np.isfinite(x), 1.0, x))
+            half = 0.5 * theta
+            a = np.where(small, a, np.sin(theta) / theta)
+            b = np.where(small, b, 0.5 * (np.sin(half) / half) ** 2)
+        return np.stack([a, b], -1).reshape(-1, 2, 1, 1)
+    out = []
+    for x in theta2.tolist():
+        if x < SMALL_ANGLE_SQ:
+            out.append((1.0 - x / 6.0 + x * x / 120.0 - x * x * x / 5040.0,
+                        0.5 - x / 24.0 + x * x / 720.0 - x * x * x / 40320.0))
+        elif math.isfinite(x):
+            theta = math.sqrt(x)
+            half = 0.5 * theta
+            out.append((math.sin(theta) / theta, 0.5 * (math.sin(half) / half) ** 2))
+        else:
+            out.append((math.nan, math.nan))
+    return np.array(out).reshape(-1, 2, 1, 1)
+
+
+def _increment(d: np.ndarray) -> np.ndarray:
+    """``exp([d]x)`` ``(N, 3, 3)`` for ``d (N, 3)`` (Rodrigues)."""
+    K = (d @ _SKEW).reshape(-1, 3, 3)
+    ab = _rodrigues_coefficients((d * d).sum(-1))
+    return _EYE3 + ab[:, 0] * K + ab[:, 1] * (K @ K)
+
+
+def _evaluate(Z, y, sw, R, x, prior: float):
+    """Cost ``(N,)`` and ``M = [J r]ᵀ [J r]`` ``(N, P + 1, P + 1)`` at the state ``(R, x)``:
+    J ``(N, 2 Lu, P)`` the weighted Jacobian (rows px, py of each landmark), r the weighted
+    residuals; ``M[:, :P, :P] = JᵀJ``, ``M[:, :P, P] = Jᵀr``, ``M[:, P, P] = |r|²``."""
+    N, Lu = sw.shape
+    P = x.shape[1]
+    D = P - 6
+    alpha = x[:, 4:4 + D]
+    sRT = (R * (np.exp(x[:, 3])[:, None, None] * _FLIP_Y)).transpose(0, 2, 1)  # (N, 3, 3)
+    J = np.empty((N, Lu, 2, P + 1))
+    if Z.ndim == 3:
+        X = Z[0].reshape(Lu * 3) + alpha @ Z[1:].reshape(D, Lu * 3)
+        # one product for all problems: (D Lu, 3) @ (3, 2 N)
+        W = sRT[:, :, :2].transpose(1, 0, 2).reshape(3, 2 * N)
+        J[..., 4:4 + D] = (Z[1:].reshape(D * Lu, 3) @ W).reshape(D, Lu, N, 2).transpose(2, 1, 3, 0)
     else:
-        X = torch.addmm(pb.X0f, v[:, 1:1 + D], pb.Xbf).view(N, L, 3)
-    Y = X @ R.transpose(1, 2)  # (N, L, 3)
-    s = torch.exp(v[:, 0])
-    sv = torch.stack([s, -s], -1)[:, None]  # (N, 1, 2)
-    p = torch.addcmul(v[:, None, 1 + D:], Y[..., :2], sv)  # (N, L, 2) pixels
-    r = sw[..., None] * (p - y)
-    alpha = v[:, 1:1 + D]
-    cost = r.square().sum((1, 2)) + pb.prior * alpha.square().sum(1)
-    return cost, Y, r
+        X = Z[:, 0].reshape(N, Lu * 3) + (alpha[:, None] @ Z[:, 1:].reshape(N, D, Lu * 3))[:, 0]
+        J[..., 4:4 + D] = (Z[:, 1:].reshape(N, D * Lu, 3) @ sRT[:, :, :2]).reshape(
+            N, D, Lu, 2).transpose(0, 2, 3, 1)
+    Ys = X.reshape(N, Lu, 3) @ sRT  # (N, Lu, 3) = s (Yx, -Yy, Yz)
+    J[..., :4] = (Ys @ _ROT_COLUMNS).reshape(N, Lu, 2, 4)
+    J[..., 4 + D:P] = _EYE3[:2, :2]  # d(px, py) / d(tx, ty)
+    J[..., P] = Ys[..., :2] + (x[:, None, 4 + D:] - y)  # residual, px
+    J *= sw[:, :, None, None]
+    J = J.reshape(N, 2 * Lu, P + 1)
+    M = J.transpose(0, 2, 1) @ J
+    return M[:, P, P] + prior * (alpha * alpha).sum(1), M
 
 
-def _normal_equations(pb: _Problem, sw, R, v, Y, r, free, prior_diag):
-    """Gauss-Newton system ``A (N, P, P)``, ``g (N, P)`` in the internal parameter order.
-
-    The rotation enters as a left increment R <- exp([d]x) R, so its Jacobian columns are
-    ``-[Y]x``: d(px)/dd = s (0, Y_z, -Y_y), d(py)/dd = s (Y_z, 0, -Y_x).
-    """
-    N, L = sw.shape
-    D = pb.Xbf.shape[-2]
-    Yx, Yy, Yz = Y.unbind(-1)
-    zero = torch.zeros_like(Yx)
-    RXb = (pb.XbT @ R.transpose(1, 2)).view(N, D, L, 3)  # (N, D, L, 3)
-    jx = torch.cat([torch.stack([zero, Yz, -Yy, Yx], -1), RXb[..., 0].transpose(1, 2)], -1)
-    jy = torch.cat([torch.stack([Yz, zero, -Yx, -Yy], -1), -RXb[..., 1].transpose(1, 2)], -1)
-    ws = (sw * torch.exp(v[:, :1]))[..., None]  # (N, L, 1)
-    Js = torch.stack([jx, jy], 2) * ws[..., None]  # (N, L, 2, 4 + D)
-    Jt = sw[..., None, None] * torch.eye(2, dtype=Y.dtype, device=Y.device)  # (N, L, 2, 2)
-    J = (torch.cat([Js, Jt], -1) * free).view(N, 2 * L, 6 + D)
-    A = J.transpose(1, 2) @ J + prior_diag  # (N, P, P)
-    g = (J.transpose(1, 2) @ r.view(N, 2 * L, 1))[..., 0]  # (N, P)
-    g[:, 4:4 + D] += pb.prior * v[:, 1:1 + D] * free[4:4 + D]
-    return A, g
+def _solve_damped(A: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """``A⁻¹ g`` for the damped normal equations ``A (N, P, P)``, symmetric positive definite
+    by construction: LAPACK's Cholesky solver per problem for a few problems (the batched LU
+    for many, or where Cholesky fails in floating point); NaN/inf mapped to finite."""
+    if len(A) <= 16:
+        sol = np.empty_like(g)
+        for n in range(len(A)):
+            _, sol[n], info = _dposv(A[n], g[n])
+            if info != 0:
+                sol[n] = _lu_solve(A[n:n + 1], g[n:n + 1])[0]
+    else:
+        sol = _lu_solve(A, g)
+    return sol if np.isfinite(sol).all() else np.nan_to_num(sol)
 
 
-def _levenberg_marquardt(pb: _Problem, y, sw, R, v, free, n_iter: int, tol: float):
-    """Batched LM; a problem leaves the batch once it has converged.
+def _lu_solve(A, g):
+    try:
+        return np.linalg.solve(A, g[..., None])[..., 0]
+    except np.linalg.LinAlgError:  # exactly singular somewhere: one at a time
+        out = np.full_like(g, np.nan)
+        for n in range(len(A)):
+            try:
+                out[n] = np.linalg.solve(A[n], g[n])
+            except np.linalg.LinAlgError:
+                pass
+        return out
 
-    Returns ``(R, v, cost, iterations)``.
-    """
-    N = R.shape[0]
-    D = pb.Xbf.shape[-2]
-    P = 6 + D
-    dt, dev = R.dtype, R.device
-    eye = torch.eye(P, dtype=dt, device=dev)
-    frozen = torch.diag(1.0 - free)
-    prior_diag = torch.zeros(P, P, dtype=dt, device=dev)
-    prior_diag[4:4 + D, 4:4 + D] = pb.prior * torch.diag(free[4:4 + D])
-    prior_diag = prior_diag + frozen
-    out_R, out_v = R.clone(), v.clone()
-    out_cost = torch.empty(N, dtype=dt, device=dev)
-    idx = torch.arange(N, device=dev)
-    cost, Y, r = _residuals(pb, y, sw, R, v)
-    floor = 1e-24 * cost.clamp_min(1.0)
-    lam = torch.full((N,), 1e-3, dtype=dt, device=dev)
+
+def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol: float):
+    """Batched LM (Marquardt's diagonal damping); a problem stops once an accepted step lowers
+    its cost by a relative ``tol`` or less (or its damping or cost runs out of range), and its
+    state is frozen from then on. Returns ``(R, x, cost, iterations)`` (new arrays)."""
+    N, P = x.shape
+    D = P - 6
+    prior_vec = np.zeros(P)
+    prior_vec[4:4 + D] = prior
+    prior_diag = np.diag(prior_vec)
+    R, x = R.copy(), x.copy()
+    cost, M = _evaluate(Z, y, sw, R, x, prior)
+    floor = 1e-24 * np.maximum(cost, 1.0)
+    lam = np.full(N, 1e-3)
+    active = np.ones(N, dtype=bool)
+    idx = np.arange(N)
+    out_R, out_x, out_cost = R.copy(), x.copy(), cost.copy()
     it = 0
     for it in range(1, n_iter + 1):
-        A, g = _normal_equations(pb, sw, R, v, Y, r, free, prior_diag)
-        diag = torch.diagonal(A, dim1=1, dim2=2)
-        scale = diag + 1e-12 * diag.amax(-1, keepdim=True) + 1e-300
-        step = torch.linalg.solve(A + lam[:, None, None] * (scale[:, :, None] * eye),
-                                  -g[..., None])[..., 0]  # (n, P)
-        step = torch.nan_to_num(step) * free
-        R_new = axis_angle_to_matrix(step[:, :3]) @ R
-        v_new = v + step[:, 3:]
-        c_new, Y_new, r_new = _residuals(pb, y, sw, R_new, v_new)
-        better = torch.isfinite(c_new) & (c_new < cost)
-        rel = (cost - c_new) / cost.clamp_min(1e-300)
-        fin = (better & (rel < tol)) | (lam > 1e10) | (cost <= floor)
-        b1 = better[:, None]
-        R = torch.where(b1[..., None], R_new, R)
-        v = torch.where(b1, v_new, v)
-        cost = torch.where(better, c_new, cost)
-        Y = torch.where(b1[..., None], Y_new, Y)
-        r = torch.where(b1[..., None], r_new, r)
-        lam = torch.where(better, lam * 0.2, lam * 10.0).clamp(1e-12, 1e12)
-        if bool(fin.any()):
-            out_R[idx[fin]], out_v[idx[fin]], out_cost[idx[fin]] = R[fin], v[fin], cost[fin]
-            keep = ~fin
-            if not bool(keep.any()):
-                idx = idx[:0]
+        A = M[:, :P, :P] + prior_diag
+        g = M[:, :P, P] + prior_vec * x
+        diag = A.reshape(len(A), P * P)[:, ::P + 1]  # a view
+        scale = diag + 1e-12 * diag.max(-1, keepdims=True) + 1e-300
+        diag += lam[:, None] * scale
+        sol = _solve_damped(A, g)  # the step is -sol
+        R_new = _increment(-sol[:, :3]) @ R
+        x_new = x - sol
+        c_new, M_new = _evaluate(Z, y, sw, R_new, x_new, prior)
+        better = (c_new < cost) & active
+        rel = (cost - c_new) / np.maximum(cost, 1e-300)
+        fin = ((better & (rel < tol)) | (lam > 1e10) | (cost <= floor)) & active
+        np.copyto(R, R_new, where=better[:, None, None])
+        np.copyto(x, x_new, where=better[:, None])
+        np.copyto(cost, c_new, where=better)
+        np.copyto(M, M_new, where=better[:, None, None])
+        lam = np.clip(np.where(better, lam * 0.2, lam * 10.0), 1e-12, 1e12)
+        if fin.any():
+            active &= ~fin
+            n_active = int(active.sum())
+            if n_active == 0:
                 break
-            idx, R, v, cost, Y, r, lam, y, sw, floor = (
-                x[keep] for x in (idx, R, v, cost, Y, r, lam, y, sw, floor))
-            pb = pb.subset(keep)
-    if idx.numel():
-        out_R[idx], out_v[idx], out_cost[idx] = R, v, cost
-    return out_R, out_v, out_cost, it
+            if len(active) >= 16 and 2 * n_active <= len(active):  # a large batch: drop the done
+                keep, done = active, ~active
+                out_R[idx[done]], out_x[idx[done]], out_cost[idx[done]] = R[done], x[done], cost[done]
+                idx, R, x, cost, M, lam, y, sw, floor, active = (
+                    a[keep] for a in (idx, R, x, cost, M, lam, y, sw, floor, active))
+                if Z.ndim == 4:
+                    Z = Z[keep]
+    out_R[idx], out_x[idx], out_cost[idx] = R, x, cost
+    return out_R, out_x, out_cost, it
+
+
+def _rows(R, x, D: int) -> torch.Tensor:
+    """``(N, 2, 3 (D + 1) + 1)``: :func:`~mmstn_runtime.core.grid.projection_rows` of the state."""
+    N = R.shape[0]
+    M = R[:, :2] * (np.exp(x[:, 3])[:, None, None] * _FLIP_Y[:2])  # s [[1, 0, 0], [0, -1, 0]] R
+    c = np.concatenate([np.ones((N, 1)), x[:, 4:4 + D]], 1)  # (N, D + 1)
+    K = (M[:, :, None, :] * c[:, None, :, None]).reshape(N, 2, 3 * (D + 1))
+    return torch.from_numpy(np.concatenate([K, x[:, 4 + D:, None]], 2))
 
 
 def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Tensor] = None,
@@ -345,18 +454,12 @@ def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Ten
                     contour_rounds, available, jaw_convention=jaw)
 
 
-def _theta(R: torch.Tensor, v: torch.Tensor, D: int) -> torch.Tensor:
-    """theta (N, 6 + D) from the LM state R (N, 3, 3), v = (log s, alpha, t)."""
-    return torch.cat([matrix_to_axis_angle(R), v[:, 1 + D:], v[:, :1], v[:, 1:1 + D]], -1)
-
-
-def _node_arrays(model, nodes: torch.Tensor, dt, dev):
-    """The model at grid nodes ``(N, K)``: ``(X0 (N, K, 3), Xb (N, D, K, 3))`` in ``dt``."""
-    H, W, D = model.height, model.width, model.n_basis
-    k = nodes.reshape(-1).to(model.mean.device)
-    X0 = model.mean.detach().reshape(H * W, 3)[k].to(dev, dt).view(*nodes.shape, 3)
-    Xb = model.basis.detach().reshape(D, H * W, 3)[:, k].to(dev, dt).view(D, *nodes.shape, 3)
-    return X0, Xb.transpose(0, 1)
+def _theta(R: torch.Tensor, x: torch.Tensor, D: int) -> torch.Tensor:
+    """theta (N, 6 + D) from the LM state R (N, 3, 3), x (N, 6 + D') (alpha = 0 beyond D')."""
+    alpha = x[:, 4:-2]
+    if alpha.shape[1] < D:
+        alpha = torch.cat([alpha, alpha.new_zeros(len(x), D - alpha.shape[1])], 1)
+    return torch.cat([matrix_to_axis_angle(R), x[:, -2:], x[:, 3:4], alpha], -1)
 
 
 class _Targets(NamedTuple):
@@ -389,8 +492,19 @@ def _jaw_columns(curves, cols, dev):
     return torch.nonzero(on)[:, 0], position[point[on]]
 
 
+@functools.lru_cache(maxsize=64)
+def _yaw_rotation(deg: float) -> np.ndarray:
+    """``(3, 3)``: the rotation by ``deg`` about the camera's y axis."""
+    r = torch.tensor([[0.0, math.radians(deg), 0.0]], dtype=torch.float64)
+    return axis_angle_to_matrix(r)[0].numpy()
+
+
+_DEPTH_FLIP = np.array([1.0, 1.0, -1.0])
+_DEPTH_FLIP = _DEPTH_FLIP[:, None] * _DEPTH_FLIP[None]  # F R F, F = diag(1, 1, -1), elementwise
+
+
 def _start_rotations(X0, tg: _Targets, curves, jaw, yaw_starts_deg):
-    """The starts, from the fixed points only: ``(Rs [S x (B, 3, 3)], t (B, 2), log_s (B,))``:
+    """The starts, from the fixed points only: ``(Rs (B, S, 3, 3) NumPy, t (B, 2), log_s (B,))``:
     the Procrustes pose, its depth-mirrored twin and the pose turned by each yaw start."""
     dt = tg.y.dtype
     zero = torch.zeros((), dtype=dt)
@@ -398,85 +512,91 @@ def _start_rotations(X0, tg: _Targets, curves, jaw, yaw_starts_deg):
     if jaw is not None:
         fixed[:, curves.point.to(fixed.device)] = False
     R, t, log_s = procrustes_pose(X0, tg.y, torch.where(fixed, tg.w, zero))
-    flip = torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=dt))
-    Rs = [R, flip @ R @ flip]
-    for deg in yaw_starts_deg:
-        a = math.radians(deg)
-        Ry = axis_angle_to_matrix(torch.tensor([[0.0, a, 0.0]], dtype=dt))
-        Rs.append(Ry @ R)
-    return Rs, t, log_s
+    R = R.numpy()
+    Rs = [R, R * _DEPTH_FLIP] + [_yaw_rotation(float(deg)) @ R for deg in yaw_starts_deg]
+    return np.stack(Rs, 1), t, log_s
 
 
-def _solve_contour(model, pb, X0u, Xbu, yS, swS, R, v, free, n_iter, tol, curves, jaw,
-                   contour_rounds, prior_weight):
+class _Jaw(NamedTuple):
+    """The contour points of a solve: the landmarks ``point (K',)`` of the curves used, the
+    model at their nodes ``table (K' C, D + 1, 3)`` and the chosen ``positions (N, K')``."""
+    point: torch.Tensor
+    table: torch.Tensor
+    positions: torch.Tensor
+
+    def rows(self, positions: torch.Tensor) -> torch.Tensor:
+        """``(N, K', D + 1, 3)``: the model at the chosen nodes."""
+        C = self.table.shape[0] // len(self.point)
+        return self.table[torch.arange(len(self.point)) * C + positions]
+
+
+def _solve_contour(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, contour_rounds):
     """LM on the fixed points, then up to ``contour_rounds`` re-selections of the jaw points
-    on their curves, each followed by LM: ``(R, v, cost, nodes (N, K'), sel)``."""
-    dt, dev = R.dtype, R.device
-    N, Lu = yS.shape[:2]
-    D = Xbu.shape[0]
-    inner = swS.clone()
-    inner[:, jaw[1]] = 0
-    R, v, cost, _ = _levenberg_marquardt(pb, yS, inner, R, v, free, n_iter, tol)
-    stacked = model.stacked_basis()
-    sel = type(curves)(*(field[jaw[0]] for field in curves))  # the curves the images use
-    X0n = X0u.expand(N, Lu, 3).clone()
-    Xbn = Xbu.expand(N, D, Lu, 3).clone()
-    nodes = None
+    on their curves, each followed by LM: ``(R, x, cost, _Jaw)``."""
+    used, jcols = jaw
+    jcols = jcols.numpy()
+    inner = swS.copy()
+    inner[:, jcols] = 0
+    R, x, cost, _ = _levenberg_marquardt(Z, yS, inner, R, x, prior, n_iter, tol)
+    D = x.shape[1] - 6
+    curves, columns, table = tb.curves, tb.columns, tb.nodes
+    K, C = curves.nodes.shape
+    Q = columns.shape[0]
+    if len(used) < K:  # the curves the images use
+        curves = JawCurves(*(field[used] for field in curves))
+        columns = columns.view(Q, 3, K, C)[:, :, used].reshape(Q, 3 * len(used) * C)
+        table = table.view(K, C, -1, 3)[used].reshape(len(used) * C, -1, 3)
+    if 3 * (D + 1) + 1 < Q:  # fit_shape=False: alpha = 0
+        columns = torch.cat([columns[:3 * (D + 1)], columns[-1:]], 0)
+    solved = _Jaw(curves.point, table[:, :D + 1], None)
+    Zn = np.broadcast_to(Z, (len(x),) + Z.shape).copy()
+    positions = None
     for _ in range(max(1, contour_rounds)):
-        theta_n = _theta(R, v, D).to(stacked.device, stacked.dtype)
-        chosen = select_nodes(theta_n, stacked, sel).to(dev)  # (N, K')
-        if nodes is not None and bool((chosen == nodes).all()):
+        chosen = select_positions_with(_rows(R, x, D), curves, columns)  # (N, K')
+        if positions is not None and bool((chosen == positions).all()):
             break
-        nodes = chosen
-        X0n[:, jaw[1]], Xbn[:, :, jaw[1]] = _node_arrays(model, nodes, dt, dev)
-        pbn = _Problem(X0n.reshape(N, Lu * 3), Xbn.reshape(N, D, Lu * 3),
-                       Xbn.reshape(N, D * Lu, 3), float(prior_weight))
-        R, v, cost, _ = _levenberg_marquardt(pbn, yS, swS, R, v, free, n_iter, tol)
-    return R, v, cost, nodes, sel
+        positions = chosen
+        Zn[:, :, jcols] = solved.rows(positions).transpose(1, 2).numpy()
+        R, x, cost, _ = _levenberg_marquardt(Zn, yS, swS, R, x, prior, n_iter, tol)
+    return R, x, cost, _Jaw(curves.point, table, positions)
 
 
-def _solve(model, X0, Xb, tg: _Targets, Rs, t, log_s, landmark_weight, prior_weight, n_iter,
-           fit_shape, tol, curves, jaw, contour_rounds):
+def _solve(tb: _Tables, tg: _Targets, Rs, t, log_s, landmark_weight, prior_weight, n_iter,
+           fit_shape, tol, jaw, contour_rounds):
     """Every start of every image refined together, on the landmarks some image uses:
-    ``(R (B S, 3, 3), v (B S, 3 + D), cost (B S,), nodes (B S, K') or None, sel)``."""
-    dt = tg.y.dtype
-    B = tg.y.shape[0]
-    D = Xb.shape[0]
-    P = 6 + D
-    S = len(Rs)
+    ``(R (B S, 3, 3), x (B S, 6 + D'), cost (B S,), _Jaw or None)`` (the first three NumPy);
+    D' = 0 when not ``fit_shape`` (alpha stays 0)."""
+    B, S = Rs.shape[:2]
+    D = tb.Xb.shape[0] if fit_shape else 0
     cols = tg.cols
-    Lu = int(cols.sum())
-    X0u, Xbu = X0[cols], Xb[:, cols]
-    pb = _Problem(X0u.reshape(-1), Xbu.reshape(D, Lu * 3), Xbu.reshape(D * Lu, 3),
-                  float(prior_weight))
-    free = torch.ones(P, dtype=dt)
-    if not fit_shape:
-        free[4:4 + D] = 0
-    v0 = torch.cat([log_s[:, None], torch.zeros(B, D, dtype=dt), t], 1)  # (B, 3 + D)
-    yS = tg.y[:, cols].repeat_interleave(S, 0)
-    swS = (landmark_weight * tg.w[:, cols]).sqrt().repeat_interleave(S, 0)
-    R, v = torch.stack(Rs, 1).reshape(B * S, 3, 3), v0.repeat_interleave(S, 0)
+    Z = torch.cat([tb.X0[None], tb.Xb[:D]], 0)[:, cols].numpy()  # (D + 1, Lu, 3)
+    x0 = torch.cat([torch.zeros(B, 3, dtype=log_s.dtype), log_s[:, None],
+                    torch.zeros(B, D, dtype=log_s.dtype), t], 1)
+    yS = tg.y[:, cols].repeat_interleave(S, 0).numpy()
+    swS = (landmark_weight * tg.w[:, cols]).sqrt().repeat_interleave(S, 0).numpy()
+    R = Rs.reshape(B * S, 3, 3)
+    x = x0.repeat_interleave(S, 0).numpy()
     if jaw is None:
-        R, v, cost, _ = _levenberg_marquardt(pb, yS, swS, R, v, free, n_iter, tol)
-        return R, v, cost, None, None
-    return _solve_contour(model, pb, X0u, Xbu, yS, swS, R, v, free, n_iter, tol, curves, jaw,
-                          contour_rounds, prior_weight)
+        R, x, cost, _ = _levenberg_marquardt(Z, yS, swS, R, x, float(prior_weight), n_iter, tol)
+        return R, x, cost, None
+    return _solve_contour(tb, Z, yS, swS, R, x, jaw, float(prior_weight), n_iter, tol, contour_rounds)
 
 
-def _result(model, X0, Xb, tg: _Targets, theta, nodes, sel, landmark_weight, prior_weight,
-            landmark_set, available, jaw_convention, usable, out_dtype, out_dev) -> FitResult:
+def _result(model, tb: _Tables, tg: _Targets, theta, jaw: Optional[_Jaw], landmark_weight,
+            prior_weight, landmark_set, available, jaw_convention, usable, out_dtype,
+            out_dev) -> FitResult:
     """The fitted landmarks, their errors and the cost at the best start's theta (``usable``
     is returned as given, on the caller's device)."""
     dt, dev = tg.y.dtype, tg.y.device
     B, L = tg.w.shape
-    D = Xb.shape[0]
+    D = tb.Xb.shape[0]
     y, usable_c = tg.y, tg.usable
-    X0i, Xbi = X0, Xb
-    if nodes is not None:
-        X0i = X0.expand(B, L, 3).clone()
-        Xbi = Xb.expand(B, D, L, 3).clone()
-        cp = sel.point.to(dev)
-        X0i[:, cp], Xbi[:, :, cp] = _node_arrays(model, nodes, dt, dev)
+    X0i, Xbi = tb.X0, tb.Xb
+    if jaw is not None:
+        X0i = tb.X0.expand(B, L, 3).clone()
+        Xbi = tb.Xb.expand(B, D, L, 3).clone()
+        at = jaw.rows(jaw.positions)  # (B, K', D + 1, 3)
+        X0i[:, jaw.point], Xbi[:, :, jaw.point] = at[:, :, 0], at[:, :, 1:].transpose(1, 2)
     pred = project_landmarks(theta, X0i, Xbi)
     sw = (landmark_weight * tg.w).sqrt()
     cost = (sw ** 2 * ((pred - y) ** 2).sum(-1)).sum(1) + prior_weight * (theta[:, 6:] ** 2).sum(1)
@@ -486,7 +606,7 @@ def _result(model, X0, Xb, tg: _Targets, theta, nodes, sel, landmark_weight, pri
     mean_err = err_u.sum(1) / n
     rmse = ((err_u ** 2).sum(1) / n).sqrt()
     per_point = torch.where(usable_c, err, torch.full_like(err, float("nan")))
-    defined = (available if nodes is not None or jaw_convention == "3d" else model.available(landmark_set, False))
+    defined = (available if jaw is not None or jaw_convention == "3d" else model.available(landmark_set, False))
     defined = defined.to(dev)[None, :, None]
     pred = torch.where(defined, pred, torch.full_like(pred, float("nan")))
 
@@ -497,22 +617,22 @@ def _result(model, X0, Xb, tg: _Targets, theta, nodes, sel, landmark_weight, pri
                      out(pred))
 
 
+@torch.no_grad()
 def _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight, prior_weight,
          n_iter, fit_shape, yaw_starts_deg, tol, curves, contour_rounds, available,
          jaw_convention="contour") -> FitResult:
     dt, dev = torch.float64, torch.device("cpu")
     B = landmarks.shape[0]
-    D = model.n_basis
-    X0, Xb = model_landmarks(model, landmark_set, dt, dev, jaw_convention)
+    tb = _tables(model, landmark_set, jaw_convention, curves)
     tg = _targets(landmarks, confidence, usable, dt, dev)
     jaw = _jaw_columns(curves, tg.cols, dev)
-    Rs, t, log_s = _start_rotations(X0, tg, curves, jaw, yaw_starts_deg)
-    S = len(Rs)
-    R, v, cost, nodes, sel = _solve(model, X0, Xb, tg, Rs, t, log_s, landmark_weight, prior_weight,
-                                    n_iter, fit_shape, tol, curves, jaw, contour_rounds)
-    best = cost.reshape(B, S).argmin(1)
-    pick = torch.arange(B) * S + best
-    theta = _theta(R[pick], v[pick], D)
-    return _result(model, X0, Xb, tg, theta, None if nodes is None else nodes[pick], sel,
-                   landmark_weight, prior_weight, landmark_set, available, jaw_convention,
-                   usable, landmarks.dtype, landmarks.device)
+    Rs, t, log_s = _start_rotations(tb.X0, tg, curves, jaw, yaw_starts_deg)
+    S = Rs.shape[1]
+    R, x, cost, solved = _solve(tb, tg, Rs, t, log_s, landmark_weight, prior_weight, n_iter,
+                                fit_shape, tol, jaw, contour_rounds)
+    pick = np.arange(B) * S + cost.reshape(B, S).argmin(1)
+    theta = _theta(torch.from_numpy(R[pick]), torch.from_numpy(x[pick]), model.n_basis)
+    if solved is not None:
+        solved = solved._replace(positions=solved.positions[torch.from_numpy(pick)])
+    return _result(model, tb, tg, theta, solved, landmark_weight, prior_weight, landmark_set,
+                   available, jaw_convention, usable, landmarks.dtype, landmarks.device)
