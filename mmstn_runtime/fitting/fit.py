@@ -22,7 +22,7 @@ import torch
 from scipy.linalg.lapack import dposv as _dposv
 
 from mmstn_runtime.core.contour import JawCurves, curve_columns, select_positions_with
-from mmstn_runtime.core.geometry import axis_angle_to_matrix, landmark_weights, matrix_to_axis_angle
+from mmstn_runtime.core.geometry import axis_angle_to_matrix, landmark_weights
 from mmstn_runtime._threads import intra_op_threads
 from mmstn_runtime.core.losses import PAPER_WEIGHTS
 from mmstn_runtime.core.model import check_jaw
@@ -87,12 +87,13 @@ def procrustes_pose(X: torch.Tensor, y: torch.Tensor, w: torch.Tensor):
     R = torch.cat([R2, torch.linalg.cross(R2[:, 0], R2[:, 1])[:, None]], 1)
     # a degenerate fit (e.g. collinear points) falls back to a frontal pose
     bad = ~torch.isfinite(R).all(-1).all(-1) | ~(s > 0)
-    eye = torch.eye(3, dtype=y.dtype, device=y.device).expand(B, 3, 3)
-    R = torch.where(bad[:, None, None], eye, R)
-    spread = (w[..., None] * (y - (w[..., None] * y).sum(1, keepdim=True)
-                              / w.sum(1)[:, None, None]) ** 2).sum((1, 2)) / w.sum(1)
-    xspread = ((X - X.mean(0)) ** 2).sum(-1).mean()
-    s = torch.where(bad, (spread / xspread).sqrt(), s)
+    if bool(bad.any()):
+        eye = torch.eye(3, dtype=y.dtype, device=y.device).expand(B, 3, 3)
+        R = torch.where(bad[:, None, None], eye, R)
+        spread = (w[..., None] * (y - (w[..., None] * y).sum(1, keepdim=True)
+                                  / w.sum(1)[:, None, None]) ** 2).sum((1, 2)) / w.sum(1)
+        xspread = ((X - X.mean(0)) ** 2).sum(-1).mean()
+        s = torch.where(bad, (spread / xspread).sqrt(), s)
     return R, t, torch.log(s)
 
 
@@ -181,7 +182,7 @@ class _Tables(NamedTuple):
     X0: torch.Tensor  # (L, 3) mean at the landmarks, mm
     Xb: torch.Tensor  # (D, L, 3) basis at the landmarks
     curves: Optional[JawCurves]  # the set's jaw curves, on the CPU; None without the contour
-    columns: Optional[torch.Tensor]  # (3 (D + 1) + 1, 3 K C) curve_columns, float64
+    columns: Optional[torch.Tensor]  # (3 (D + 1) + 1, 3 K C) curve_columns, the model's dtype (as select_nodes)
     nodes: Optional[torch.Tensor]  # (K C, D + 1, 3): the model at node curves.nodes[k, c] (row k C + c)
 
 
@@ -210,7 +211,7 @@ def _tables(model, landmark_set: str, jaw_convention: str, curves) -> _Tables:
         columns = nodes = cpu_curves = None
         if curves is not None:
             cpu_curves = JawCurves(*(x.to(dev) for x in curves))
-            columns = curve_columns(model.stacked_basis().detach(), curves).to(dev, dt)
+            columns = curve_columns(model.stacked_basis().detach(), curves).to(dev)
             H, W, D = model.height, model.width, model.n_basis
             k = curves.nodes.reshape(-1).to(model.mean.device)
             both = torch.cat([model.mean.detach().reshape(1, H * W, 3),
@@ -278,33 +279,45 @@ def _increment(d: np.ndarray) -> np.ndarray:
     return _EYE3 + ab[:, 0] * K + ab[:, 1] * (K @ K)
 
 
-def _evaluate(Z, y, sw, R, x, prior: float):
+def _template(Lu: int, D: int, prior: float) -> np.ndarray:
+    """``(2 Lu + D, P + 1)``: what [J r] holds before the state fills it: the translation
+    columns of the landmark rows (1, before the weights) and the prior's D rows
+    (``sqrt(prior)`` on alpha; their residual ``sqrt(prior) alpha`` is filled per state)."""
+    P = 6 + D
+    T = np.zeros((2 * Lu + D, P + 1))
+    T[0:2 * Lu:2, 4 + D] = T[1:2 * Lu:2, 5 + D] = 1.0
+    T[2 * Lu + np.arange(D), 4 + np.arange(D)] = math.sqrt(prior)
+    return T
+
+
+def _evaluate(Z, y, sw, template, R, x):
     """Cost ``(N,)`` and ``M = [J r]ᵀ [J r]`` ``(N, P + 1, P + 1)`` at the state ``(R, x)``:
-    J ``(N, 2 Lu, P)`` the weighted Jacobian (rows px, py of each landmark), r the weighted
-    residuals; ``M[:, :P, :P] = JᵀJ``, ``M[:, :P, P] = Jᵀr``, ``M[:, P, P] = |r|²``."""
+    J ``(N, 2 Lu + D, P)`` the weighted Jacobian (rows px, py of each landmark, then the
+    prior's rows), r the weighted residuals; ``M[:, :P, :P] = JᵀJ`` (the prior included),
+    ``M[:, :P, P] = Jᵀr``, ``M[:, P, P] = |r|²`` = the cost. ``template``: :func:`_template`."""
     N, Lu = sw.shape
     P = x.shape[1]
     D = P - 6
     alpha = x[:, 4:4 + D]
     sRT = (R * (np.exp(x[:, 3])[:, None, None] * _FLIP_Y)).transpose(0, 2, 1)  # (N, 3, 3)
-    J = np.empty((N, Lu, 2, P + 1))
+    J = np.broadcast_to(template, (N,) + template.shape).copy()
+    Jl = J[:, :2 * Lu].reshape(N, Lu, 2, P + 1)  # the landmark rows (a view)
     if Z.ndim == 3:
         X = Z[0].reshape(Lu * 3) + alpha @ Z[1:].reshape(D, Lu * 3)
         # one product for all problems: (D Lu, 3) @ (3, 2 N)
         W = sRT[:, :, :2].transpose(1, 0, 2).reshape(3, 2 * N)
-        J[..., 4:4 + D] = (Z[1:].reshape(D * Lu, 3) @ W).reshape(D, Lu, N, 2).transpose(2, 1, 3, 0)
+        Jl[..., 4:4 + D] = (Z[1:].reshape(D * Lu, 3) @ W).reshape(D, Lu, N, 2).transpose(2, 1, 3, 0)
     else:
         X = Z[:, 0].reshape(N, Lu * 3) + (alpha[:, None] @ Z[:, 1:].reshape(N, D, Lu * 3))[:, 0]
-        J[..., 4:4 + D] = (Z[:, 1:].reshape(N, D * Lu, 3) @ sRT[:, :, :2]).reshape(
+        Jl[..., 4:4 + D] = (Z[:, 1:].reshape(N, D * Lu, 3) @ sRT[:, :, :2]).reshape(
             N, D, Lu, 2).transpose(0, 2, 3, 1)
     Ys = X.reshape(N, Lu, 3) @ sRT  # (N, Lu, 3) = s (Yx, -Yy, Yz)
-    J[..., :4] = (Ys @ _ROT_COLUMNS).reshape(N, Lu, 2, 4)
-    J[..., 4 + D:P] = _EYE3[:2, :2]  # d(px, py) / d(tx, ty)
-    J[..., P] = Ys[..., :2] + (x[:, None, 4 + D:] - y)  # residual, px
-    J *= sw[:, :, None, None]
-    J = J.reshape(N, 2 * Lu, P + 1)
+    Jl[..., :4] = (Ys @ _ROT_COLUMNS).reshape(N, Lu, 2, 4)
+    Jl[..., P] = Ys[..., :2] + (x[:, None, 4 + D:] - y)  # residual, px
+    Jl *= sw[:, :, None, None]
+    J[:, 2 * Lu:, P] = alpha * template[2 * Lu:, 4:4 + D].diagonal()  # sqrt(prior) alpha
     M = J.transpose(0, 2, 1) @ J
-    return M[:, P, P] + prior * (alpha * alpha).sum(1), M
+    return M[:, P, P], M
 
 
 def _solve_damped(A: np.ndarray, g: np.ndarray) -> np.ndarray:
@@ -341,11 +354,9 @@ def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol: float):
     state is frozen from then on. Returns ``(R, x, cost, iterations)`` (new arrays)."""
     N, P = x.shape
     D = P - 6
-    prior_vec = np.zeros(P)
-    prior_vec[4:4 + D] = prior
-    prior_diag = np.diag(prior_vec)
+    template = _template(y.shape[1], D, prior)
     R, x = R.copy(), x.copy()
-    cost, M = _evaluate(Z, y, sw, R, x, prior)
+    cost, M = _evaluate(Z, y, sw, template, R, x)
     floor = 1e-24 * np.maximum(cost, 1.0)
     lam = np.full(N, 1e-3)
     active = np.ones(N, dtype=bool)
@@ -353,23 +364,23 @@ def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol: float):
     out_R, out_x, out_cost = R.copy(), x.copy(), cost.copy()
     it = 0
     for it in range(1, n_iter + 1):
-        A = M[:, :P, :P] + prior_diag
-        g = M[:, :P, P] + prior_vec * x
+        A = M[:, :P, :P].copy()
+        g = M[:, :P, P]
         diag = A.reshape(len(A), P * P)[:, ::P + 1]  # a view
         scale = diag + 1e-12 * diag.max(-1, keepdims=True) + 1e-300
         diag += lam[:, None] * scale
         sol = _solve_damped(A, g)  # the step is -sol
         R_new = _increment(-sol[:, :3]) @ R
         x_new = x - sol
-        c_new, M_new = _evaluate(Z, y, sw, R_new, x_new, prior)
+        c_new, M_new = _evaluate(Z, y, sw, template, R_new, x_new)
         better = (c_new < cost) & active
-        rel = (cost - c_new) / np.maximum(cost, 1e-300)
-        fin = ((better & (rel < tol)) | (lam > 1e10) | (cost <= floor)) & active
+        small = cost - c_new < tol * np.maximum(cost, 1e-300)  # relative decrease below tol
+        fin = ((better & small) | (lam > 1e10) | (cost <= floor)) & active
         np.copyto(R, R_new, where=better[:, None, None])
         np.copyto(x, x_new, where=better[:, None])
         np.copyto(cost, c_new, where=better)
         np.copyto(M, M_new, where=better[:, None, None])
-        lam = np.clip(np.where(better, lam * 0.2, lam * 10.0), 1e-12, 1e12)
+        lam = np.minimum(np.maximum(lam * np.where(better, 0.2, 10.0), 1e-12), 1e12)
         if fin.any():
             active &= ~fin
             n_active = int(active.sum())
@@ -454,12 +465,35 @@ def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Ten
                     contour_rounds, available, jaw_convention=jaw)
 
 
-def _theta(R: torch.Tensor, x: torch.Tensor, D: int) -> torch.Tensor:
+def _axis_angle(R: np.ndarray) -> np.ndarray:
+    """:func:`~mmstn_runtime.core.geometry.matrix_to_axis_angle` in NumPy, the same formulas
+    (Shepperd's quaternion, then θ = 2 atan2(|v|, w)): ``(N, 3, 3)`` -> ``(N, 3)``."""
+    m = R
+    m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
+    tr = m00 + m11 + m22
+    k = np.stack([tr, m00, m11, m22], -1).argmax(-1)
+    d21, d02, d10 = m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]
+    s01, s02, s12 = m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1]
+    qs = np.stack([np.stack([1 + tr, d21, d02, d10], -1),
+                   np.stack([d21, 1 + m00 - m11 - m22, s01, s02], -1),
+                   np.stack([d02, s01, 1 - m00 + m11 - m22, s12], -1),
+                   np.stack([d10, s02, s12, 1 - m00 - m11 + m22], -1)], -2)  # (N, 4, 4)
+    q = qs[np.arange(len(m)), k]
+    q = q / np.sqrt((q * q).sum(-1, keepdims=True))
+    q = np.where(q[:, :1] < 0, -q, q)  # w >= 0: angle in [0, pi]
+    w, v = q[:, 0], q[:, 1:]
+    vn = np.sqrt((v * v).sum(-1))
+    angle = 2.0 * np.arctan2(vn, w)
+    small = vn < 1e-12
+    factor = np.where(small, 2.0 / np.maximum(w, 0.5), angle / np.where(small, 1.0, vn))
+    return v * factor[:, None]
+
+
+def _theta(R: np.ndarray, x: np.ndarray, D: int) -> np.ndarray:
     """theta (N, 6 + D) from the LM state R (N, 3, 3), x (N, 6 + D') (alpha = 0 beyond D')."""
-    alpha = x[:, 4:-2]
-    if alpha.shape[1] < D:
-        alpha = torch.cat([alpha, alpha.new_zeros(len(x), D - alpha.shape[1])], 1)
-    return torch.cat([matrix_to_axis_angle(R), x[:, -2:], x[:, 3:4], alpha], -1)
+    alpha = np.zeros((len(x), D))
+    alpha[:, :x.shape[1] - 6] = x[:, 4:-2]
+    return np.concatenate([_axis_angle(R), x[:, -2:], x[:, 3:4], alpha], 1)
 
 
 class _Targets(NamedTuple):
@@ -552,7 +586,7 @@ def _solve_contour(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, conto
     Zn = np.broadcast_to(Z, (len(x),) + Z.shape).copy()
     positions = None
     for _ in range(max(1, contour_rounds)):
-        chosen = select_positions_with(_rows(R, x, D), curves, columns)  # (N, K')
+        chosen = select_positions_with(_rows(R, x, D).to(columns.dtype), curves, columns)  # (N, K')
         if positions is not None and bool((chosen == positions).all()):
             break
         positions = chosen
@@ -582,36 +616,35 @@ def _solve(tb: _Tables, tg: _Targets, Rs, t, log_s, landmark_weight, prior_weigh
     return _solve_contour(tb, Z, yS, swS, R, x, jaw, float(prior_weight), n_iter, tol, contour_rounds)
 
 
-def _result(model, tb: _Tables, tg: _Targets, theta, jaw: Optional[_Jaw], landmark_weight,
+def _result(model, tb: _Tables, tg: _Targets, R, x, jaw: Optional[_Jaw], landmark_weight,
             prior_weight, landmark_set, available, jaw_convention, usable, out_dtype,
             out_dev) -> FitResult:
-    """The fitted landmarks, their errors and the cost at the best start's theta (``usable``
-    is returned as given, on the caller's device)."""
-    dt, dev = tg.y.dtype, tg.y.device
+    """theta, the fitted landmarks, their errors and the cost at the best starts' states
+    ``R (B, 3, 3)``, ``x (B, 6 + D')`` (``usable`` is returned as given, on the caller's device)."""
     B, L = tg.w.shape
     D = tb.Xb.shape[0]
-    y, usable_c = tg.y, tg.usable
-    X0i, Xbi = tb.X0, tb.Xb
+    theta = _theta(R, x, D)
+    alpha = theta[:, 6:]
+    y, w, use = tg.y.numpy(), tg.w.numpy(), tg.usable.numpy()
+    X = (tb.X0.numpy().reshape(L * 3) + alpha @ tb.Xb.numpy().reshape(D, L * 3)).reshape(B, L, 3)
     if jaw is not None:
-        X0i = tb.X0.expand(B, L, 3).clone()
-        Xbi = tb.Xb.expand(B, D, L, 3).clone()
-        at = jaw.rows(jaw.positions)  # (B, K', D + 1, 3)
-        X0i[:, jaw.point], Xbi[:, :, jaw.point] = at[:, :, 0], at[:, :, 1:].transpose(1, 2)
-    pred = project_landmarks(theta, X0i, Xbi)
-    sw = (landmark_weight * tg.w).sqrt()
-    cost = (sw ** 2 * ((pred - y) ** 2).sum(-1)).sum(1) + prior_weight * (theta[:, 6:] ** 2).sum(1)
-    err = torch.linalg.vector_norm(pred - y, dim=-1)  # (B, L)
-    n = usable_c.sum(1).to(dt)
-    err_u = torch.where(usable_c, err, torch.zeros_like(err))
+        at = jaw.rows(jaw.positions).numpy()  # (B, K', D + 1, 3)
+        X[:, jaw.point.numpy()] = at[:, :, 0] + (alpha[:, None, None] @ at[:, :, 1:])[:, :, 0]
+    sRT = (R * (np.exp(x[:, 3])[:, None, None] * _FLIP_Y)).transpose(0, 2, 1)
+    pred = (X @ sRT)[..., :2] + x[:, None, -2:]
+    sq = ((pred - y) ** 2).sum(-1)  # (B, L)
+    cost = (landmark_weight * w * sq).sum(1) + prior_weight * (alpha * alpha).sum(1)
+    err = np.sqrt(sq)
+    n = use.sum(1)
+    err_u = np.where(use, err, 0.0)
     mean_err = err_u.sum(1) / n
-    rmse = ((err_u ** 2).sum(1) / n).sqrt()
-    per_point = torch.where(usable_c, err, torch.full_like(err, float("nan")))
+    rmse = np.sqrt((err_u ** 2).sum(1) / n)
+    per_point = np.where(use, err, np.nan)
     defined = (available if jaw is not None or jaw_convention == "3d" else model.available(landmark_set, False))
-    defined = defined.to(dev)[None, :, None]
-    pred = torch.where(defined, pred, torch.full_like(pred, float("nan")))
+    pred = np.where(defined.cpu().numpy()[None, :, None], pred, np.nan)
 
-    def out(x):
-        return x.to(out_dev, out_dtype)
+    def out(a):
+        return torch.from_numpy(a).to(out_dev, out_dtype)
 
     return FitResult(out(theta), out(mean_err), out(rmse), out(per_point), usable, out(cost),
                      out(pred))
@@ -631,8 +664,8 @@ def _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight, pr
     R, x, cost, solved = _solve(tb, tg, Rs, t, log_s, landmark_weight, prior_weight, n_iter,
                                 fit_shape, tol, jaw, contour_rounds)
     pick = np.arange(B) * S + cost.reshape(B, S).argmin(1)
-    theta = _theta(torch.from_numpy(R[pick]), torch.from_numpy(x[pick]), model.n_basis)
     if solved is not None:
         solved = solved._replace(positions=solved.positions[torch.from_numpy(pick)])
-    return _result(model, tb, tg, theta, solved, landmark_weight, prior_weight, landmark_set,
-                   available, jaw_convention, usable, landmarks.dtype, landmarks.device)
+    return _result(model, tb, tg, R[pick], x[pick], solved, landmark_weight, prior_weight,
+                   landmark_set, available, jaw_convention, usable, landmarks.dtype,
+                   landmarks.device)
