@@ -279,43 +279,60 @@ def _increment(d: np.ndarray) -> np.ndarray:
     return _EYE3 + ab[:, 0] * K + ab[:, 1] * (K @ K)
 
 
-def _template(Lu: int, D: int, prior: float) -> np.ndarray:
-    """``(2 Lu + D, P + 1)``: what [J r] holds before the state fills it: the translation
-    columns of the landmark rows (1, before the weights) and the prior's D rows
-    (``sqrt(prior)`` on alpha; their residual ``sqrt(prior) alpha`` is filled per state)."""
-    P = 6 + D
-    T = np.zeros((2 * Lu + D, P + 1))
-    T[0:2 * Lu:2, 4 + D] = T[1:2 * Lu:2, 5 + D] = 1.0
-    T[2 * Lu + np.arange(D), 4 + np.arange(D)] = math.sqrt(prior)
-    return T
+class _Problem(NamedTuple):
+    """N landmark problems for LM: the model ``Z``, the weights ``sw (N, Lu)`` (square roots
+    of landmark weight x confidence), the weighted targets ``yw = sw y (N, Lu, 2)`` and the
+    buffer ``J (N, 2 Lu + D, P + 1)`` of [J r], each state writing its own columns into it
+    (the translation columns ``sw`` and the prior's rows ``sqrt(prior)`` on alpha are fixed)."""
+    Z: np.ndarray
+    sw: np.ndarray
+    yw: np.ndarray
+    J: np.ndarray
+    root_prior: float
+
+    def subset(self, keep: np.ndarray) -> "_Problem":
+        return _Problem(self.Z[keep] if self.Z.ndim == 4 else self.Z, self.sw[keep],
+                        self.yw[keep], self.J[keep], self.root_prior)
 
 
-def _evaluate(Z, y, sw, template, R, x):
+def _problem(Z, y, sw, prior: float, P: int) -> _Problem:
+    N, Lu = sw.shape
+    D = P - 6
+    J = np.zeros((N, 2 * Lu + D, P + 1))
+    Jl = J[:, :2 * Lu].reshape(N, Lu, 2, P + 1)
+    Jl[:, :, 0, 4 + D] = Jl[:, :, 1, 5 + D] = sw  # d(px, py) / d(tx, ty), weighted
+    J[:, 2 * Lu + np.arange(D), 4 + np.arange(D)] = math.sqrt(prior)
+    return _Problem(Z, sw, sw[..., None] * y, J, math.sqrt(prior))
+
+
+def _evaluate(pb: _Problem, R, x):
     """Cost ``(N,)`` and ``M = [J r]ᵀ [J r]`` ``(N, P + 1, P + 1)`` at the state ``(R, x)``:
     J ``(N, 2 Lu + D, P)`` the weighted Jacobian (rows px, py of each landmark, then the
     prior's rows), r the weighted residuals; ``M[:, :P, :P] = JᵀJ`` (the prior included),
-    ``M[:, :P, P] = Jᵀr``, ``M[:, P, P] = |r|²`` = the cost. ``template``: :func:`_template`."""
+    ``M[:, :P, P] = Jᵀr``, ``M[:, P, P] = |r|²`` = the cost."""
+    Z, sw, J = pb.Z, pb.sw, pb.J
     N, Lu = sw.shape
     P = x.shape[1]
     D = P - 6
     alpha = x[:, 4:4 + D]
     sRT = (R * (np.exp(x[:, 3])[:, None, None] * _FLIP_Y)).transpose(0, 2, 1)  # (N, 3, 3)
-    J = np.broadcast_to(template, (N,) + template.shape).copy()
     Jl = J[:, :2 * Lu].reshape(N, Lu, 2, P + 1)  # the landmark rows (a view)
     if Z.ndim == 3:
         X = Z[0].reshape(Lu * 3) + alpha @ Z[1:].reshape(D, Lu * 3)
         # one product for all problems: (D Lu, 3) @ (3, 2 N)
         W = sRT[:, :, :2].transpose(1, 0, 2).reshape(3, 2 * N)
-        Jl[..., 4:4 + D] = (Z[1:].reshape(D * Lu, 3) @ W).reshape(D, Lu, N, 2).transpose(2, 1, 3, 0)
+        SB = (Z[1:].reshape(D * Lu, 3) @ W).reshape(D, Lu, N, 2).transpose(2, 1, 3, 0)
     else:
         X = Z[:, 0].reshape(N, Lu * 3) + (alpha[:, None] @ Z[:, 1:].reshape(N, D, Lu * 3))[:, 0]
-        Jl[..., 4:4 + D] = (Z[:, 1:].reshape(N, D * Lu, 3) @ sRT[:, :, :2]).reshape(
-            N, D, Lu, 2).transpose(0, 2, 3, 1)
-    Ys = X.reshape(N, Lu, 3) @ sRT  # (N, Lu, 3) = s (Yx, -Yy, Yz)
+        SB = (Z[:, 1:].reshape(N, D * Lu, 3) @ sRT[:, :, :2]).reshape(N, D, Lu, 2).transpose(0, 2, 3, 1)
+    np.multiply(SB, sw[:, :, None, None], out=Jl[..., 4:4 + D])
+    Ys = (X.reshape(N, Lu, 3) * sw[..., None]) @ sRT  # (N, Lu, 3) = sw s (Yx, -Yy, Yz)
     Jl[..., :4] = (Ys @ _ROT_COLUMNS).reshape(N, Lu, 2, 4)
-    Jl[..., P] = Ys[..., :2] + (x[:, None, 4 + D:] - y)  # residual, px
-    Jl *= sw[:, :, None, None]
-    J[:, 2 * Lu:, P] = alpha * template[2 * Lu:, 4:4 + D].diagonal()  # sqrt(prior) alpha
+    e = Jl[..., P]  # the weighted residual sw (p - y), px (a view)
+    np.multiply(x[:, None, 4 + D:], sw[..., None], out=e)
+    e += Ys[..., :2]
+    e -= pb.yw
+    J[:, 2 * Lu:, P] = pb.root_prior * alpha
     M = J.transpose(0, 2, 1) @ J
     return M[:, P, P], M
 
@@ -351,14 +368,20 @@ def _lu_solve(A, g):
 def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol: float):
     """Batched LM (Marquardt's diagonal damping); a problem stops once an accepted step lowers
     its cost by a relative ``tol`` or less (or its damping or cost runs out of range), and its
-    state is frozen from then on. Returns ``(R, x, cost, iterations)`` (new arrays)."""
+    state is frozen from then on. Returns ``(R, x, cost, iterations)`` (new arrays).
+
+    Fewer than 16 problems (one image: 4 starts) take their accept / stop decisions in Python
+    floats, the same comparisons as the array form that a large batch uses (which also drops
+    the finished problems once half are done)."""
     N, P = x.shape
-    D = P - 6
-    template = _template(y.shape[1], D, prior)
+    pb = _problem(Z, y, sw, prior, P)
     R, x = R.copy(), x.copy()
-    cost, M = _evaluate(Z, y, sw, template, R, x)
+    cost, M = _evaluate(pb, R, x)
     floor = 1e-24 * np.maximum(cost, 1.0)
     lam = np.full(N, 1e-3)
+    few = N < 16
+    if few:
+        lam_l, floor_l, live = lam.tolist(), floor.tolist(), list(range(N))
     active = np.ones(N, dtype=bool)
     idx = np.arange(N)
     out_R, out_x, out_cost = R.copy(), x.copy(), cost.copy()
@@ -367,12 +390,31 @@ def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol: float):
         A = M[:, :P, :P].copy()
         g = M[:, :P, P]
         diag = A.reshape(len(A), P * P)[:, ::P + 1]  # a view
-        scale = diag + 1e-12 * diag.max(-1, keepdims=True) + 1e-300
+        scale = diag + 1e-12 * np.maximum.reduce(diag, axis=-1, keepdims=True) + 1e-300
         diag += lam[:, None] * scale
         sol = _solve_damped(A, g)  # the step is -sol
         R_new = _increment(-sol[:, :3]) @ R
         x_new = x - sol
-        c_new, M_new = _evaluate(Z, y, sw, template, R_new, x_new)
+        c_new, M_new = _evaluate(pb, R_new, x_new)
+        if few:
+            old, new, take, still = cost.tolist(), c_new.tolist(), [], []
+            for n in live:
+                c, cn, l = old[n], new[n], lam_l[n]
+                better = cn < c
+                if not ((better and c - cn < tol * max(c, 1e-300)) or l > 1e10 or c <= floor_l[n]):
+                    still.append(n)
+                if better:
+                    take.append(n)
+                lam_l[n] = min(max(l * (0.2 if better else 10.0), 1e-12), 1e12)
+            if len(take) == N:
+                R, x, cost, M = R_new, x_new, c_new, M_new
+            elif take:
+                R[take], x[take], cost[take], M[take] = R_new[take], x_new[take], c_new[take], M_new[take]
+            live = still
+            if not live:
+                break
+            lam = np.array(lam_l)
+            continue
         better = (c_new < cost) & active
         small = cost - c_new < tol * np.maximum(cost, 1e-300)  # relative decrease below tol
         fin = ((better & small) | (lam > 1e10) | (cost <= floor)) & active
@@ -386,13 +428,12 @@ def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol: float):
             n_active = int(active.sum())
             if n_active == 0:
                 break
-            if len(active) >= 16 and 2 * n_active <= len(active):  # a large batch: drop the done
+            if 2 * n_active <= len(active):  # drop the finished problems from the batch
                 keep, done = active, ~active
                 out_R[idx[done]], out_x[idx[done]], out_cost[idx[done]] = R[done], x[done], cost[done]
-                idx, R, x, cost, M, lam, y, sw, floor, active = (
-                    a[keep] for a in (idx, R, x, cost, M, lam, y, sw, floor, active))
-                if Z.ndim == 4:
-                    Z = Z[keep]
+                idx, R, x, cost, M, lam, floor, active = (
+                    a[keep] for a in (idx, R, x, cost, M, lam, floor, active))
+                pb = pb.subset(keep)
     out_R[idx], out_x[idx], out_cost[idx] = R, x, cost
     return out_R, out_x, out_cost, it
 

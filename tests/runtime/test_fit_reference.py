@@ -371,7 +371,10 @@ def random_faces(model, B, seed, jaw="contour", noise=1.5, drop=0.1):
     return lm, conf
 
 
-def assert_same(got: FitResult, ref: FitResult, tol_px=1e-7, tol_theta=1e-8):
+def assert_same(got: FitResult, ref: FitResult, tol_px=1e-5, tol_theta=1e-6):
+    """Equal to rounding. Measured: 1e-11 to 1e-14 in theta and px; where a step's cost change
+    is itself at rounding level one side accepts it and the other not (seen once, n_iter = 3:
+    2.3e-7 in theta, 2.5e-7 px, the same cost to 2e-15), hence the bounds."""
     assert got.theta.dtype == ref.theta.dtype and got.theta.shape == ref.theta.shape
     assert torch.equal(got.usable, ref.usable)
     assert (got.theta - ref.theta).abs().max() < tol_theta
@@ -385,8 +388,8 @@ def assert_same(got: FitResult, ref: FitResult, tol_px=1e-7, tol_theta=1e-8):
 @pytest.mark.parametrize("B", [1, 7])
 @pytest.mark.parametrize("contour,jaw", [(True, "contour"), (False, "contour"), (True, "3d")])
 def test_fast_path_equals_the_reference(sfm64, B, contour, jaw):
-    """Random faces, noisy, some points missing: theta to 1e-8, landmarks and errors to 1e-7 px
-    (measured: about 1e-11). B = 7 (28 problems with the four starts) also takes the path that
+    """Random faces, noisy, some points missing: theta to 1e-6, landmarks and errors to 1e-5 px
+    (measured: 1e-11 to 1e-14). B = 7 (28 problems with the four starts) also takes the path that
     drops finished problems from the batch. Called twice: the second call uses the cached tables."""
     lm, conf = random_faces(sfm64, B, seed=10 + B, jaw=jaw)
     ref = reference_fit_landmarks(sfm64, lm, conf, contour=contour, jaw=jaw)
@@ -435,3 +438,33 @@ def test_a_changed_basis_refreshes_the_tables(sfm_model_path):
     after = fit_landmarks(model, lm, conf)
     assert (after.theta[:, 6:] - before.theta[:, 6:]).abs().max() > 0.1
     assert_same(after, reference_fit_landmarks(model, lm, conf))
+
+
+def test_numpy_axis_angle_equals_matrix_to_axis_angle():
+    """theta's rotation comes from a NumPy port of matrix_to_axis_angle: equal on rotations of
+    every size up to pi (each of Shepperd's four branches) and at the identity."""
+    from mmstn_runtime.fitting.fit import _axis_angle
+
+    g = torch.Generator().manual_seed(0)
+    axis = torch.nn.functional.normalize(torch.randn(400, 3, generator=g, dtype=D64), dim=1)
+    angle = torch.cat([torch.rand(396, generator=g, dtype=D64) * math.pi,
+                       torch.tensor([0.0, 1e-9, math.pi - 1e-9, math.pi], dtype=D64)])
+    R = axis_angle_to_matrix(axis * angle[:, None])
+    ref = matrix_to_axis_angle(R)
+    got = torch.from_numpy(_axis_angle(R.numpy()))
+    ok = (got - ref).abs().max(1).values < 1e-12
+    # at exactly pi the sign of the axis is a tie: the rotation is what must agree
+    assert ok[:-1].all() and torch.allclose(axis_angle_to_matrix(got), R, atol=1e-12)
+
+
+@pytest.mark.parametrize("B", [1, 4])
+def test_noise_free_equals_the_reference(sfm64, B):
+    """Exact landmarks, no prior: the cost falls to rounding level, where the steps are
+    rejected until the damping limit (or the floor) stops the problems; the same optimum in the
+    per-problem decisions of a small batch (B = 1) and the array form of a larger one (B = 4:
+    16 problems)."""
+    lm, conf = random_faces(sfm64, B, seed=20 + B, noise=0.0, drop=0.0)
+    ref = reference_fit_landmarks(sfm64, lm, conf, prior_weight=0.0, contour=False)
+    got = fit_landmarks(sfm64, lm, conf, prior_weight=0.0, contour=False)
+    assert float(ref.mean_error.max()) < 1e-6
+    assert_same(got, ref)
