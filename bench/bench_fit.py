@@ -13,7 +13,15 @@ mmstn fits those 50 fixed points (``contour=False``; the jaw contour is measured
 For eos, the fitted mesh's mapped vertices are projected with the 3x4 affine camera of its
 returned rendering parameters (``eos.fitting.get_3x4_affine_camera_matrix``).
 
-    .venv/bin/python bench/bench_fit.py [--model build/model.h5] [--repeat 5]
+One image per call (issue 17): the first ``--per-call`` landmark sets, one ``fit_landmarks``
+call each, without the jaw contour (the 50 fixed points, as above) and with it (``contour=True``:
+the jaw points re-selected on the model's curves, as eos's contour fitting does), and eos-py's
+call on the same sets, in ``--rounds`` alternating rounds (the order turns each round); each
+method's best round, wall time and CPU time of this thread (``time.thread_time``: on a loaded
+machine the wall time also counts the waits for a core), and the ratio eos-py / ours of those.
+Everything runs on one thread (torch's intra-op threads 1; eos-py is single-threaded).
+
+    .venv/bin/python bench/bench_fit.py [--model build/model.h5] [--repeat 5] [--rounds 5]
 """
 from __future__ import annotations
 
@@ -77,7 +85,12 @@ def main(argv=None):
     ap.add_argument("--jitter", type=float, default=1.0, help="uniform jitter, +- px")
     ap.add_argument("--repeat", type=int, default=5, help="timing repeats (median)")
     ap.add_argument("--target", type=float, default=10.0, help="speed-up to reach (exit 1 below)")
+    ap.add_argument("--per-call", type=int, default=16, help="landmark sets timed one per call")
+    ap.add_argument("--rounds", type=int, default=5, help="alternating rounds of the one-per-call timing")
+    ap.add_argument("--single-target", type=float, default=20.0,
+                    help="eos-py / ours per call to reach, with and without the contour (exit 1 below; 0: report only)")
     args = ap.parse_args(argv)
+    torch.set_num_threads(1)
 
     faces, sfm = os.path.join(args.data, "faces"), os.path.join(args.data, "sfm")
     pts, sizes, names = [], [], []
@@ -112,11 +125,6 @@ def main(argv=None):
         res = fit_landmarks(model, lm_t, contour=False)
         t_batch.append(time.perf_counter() - t0)
     t_ours = statistics.median(t_batch) / B
-    # ---- mmstn: one call per landmark set (single-image latency)
-    t0 = time.perf_counter()
-    for i in range(B):
-        fit_landmarks(model, lm_t[i:i + 1], contour=False)
-    t_single = (time.perf_counter() - t0) / B
     pred = (res.per_point.numpy())  # (B, 68) error per point
     err_ours = np.array([pred[i][common].mean() for i in range(B)])
 
@@ -133,6 +141,27 @@ def main(argv=None):
     err_eos = np.array(err_eos)
     t_eos_img = statistics.median(t_eos)
 
+    # ---- one image per call: ours without and with the contour, and eos-py, alternating rounds
+    n_call = max(1, min(args.per_call, B))
+    methods = {
+        "eos-py": lambda i: eos_fit(lm[i], *size_of[i]),
+        "mmstn contour=False": lambda i: fit_landmarks(model, lm_t[i:i + 1], contour=False),
+        "mmstn contour=True": lambda i: fit_landmarks(model, lm_t[i:i + 1], contour=True),
+    }
+    for f in methods.values():
+        f(0)  # warm-up (the contour's tables are gathered on the first call)
+    wall = {k: [] for k in methods}
+    cpu = {k: [] for k in methods}
+    for r in range(args.rounds):
+        for name in (list(methods) if r % 2 == 0 else list(methods)[::-1]):
+            f = methods[name]
+            w0, c0 = time.perf_counter(), time.thread_time()
+            for i in range(n_call):
+                f(i)
+            cpu[name].append((time.thread_time() - c0) / n_call)
+            wall[name].append((time.perf_counter() - w0) / n_call)
+    t_single = min(wall["mmstn contour=False"])
+
     print(f"eos-py fit_shape_and_pose ({n_shape} shape + {n_blend} expression coefficients, "
           f"contour fitting): {t_eos_img * 1e3:.1f} ms per image (median of {B}; mean "
           f"{statistics.mean(t_eos) * 1e3:.1f})")
@@ -140,6 +169,17 @@ def main(argv=None):
           f"image (median of {args.repeat} batches); one image per call: {t_single * 1e3:.2f} ms")
     print(f"speed-up per image: batched {t_eos_img / t_ours:.1f}x, single-image calls "
           f"{t_eos_img / t_single:.1f}x")
+    print(f"one image per call, {n_call} landmark sets, best of {args.rounds} alternating rounds, "
+          f"1 thread (ms per call: wall / CPU of this thread):")
+    single_ok = True
+    for name in methods:
+        w, c = min(wall[name]), min(cpu[name])
+        line = f"  {name:20s} {w * 1e3:7.2f} / {c * 1e3:7.2f}"
+        if name != "eos-py":
+            rw, rc = min(wall["eos-py"]) / w, min(cpu["eos-py"]) / c
+            line += f"   eos-py / ours {rw:5.1f}x wall, {rc:5.1f}x CPU"
+            single_ok &= rc >= args.single_target
+        print(line)
     print("mean landmark error over the common points, px (mean over the jittered copies):")
     print(f"  {'photo':12s} {'mmstn':>7s} {'eos':>7s}")
     for stem in names:
@@ -150,8 +190,10 @@ def main(argv=None):
     err_ok = err_ours.mean() <= err_eos.mean()
     print(f"target: batched speed-up {t_eos_img / t_ours:.1f}x >= {args.target}x  "
           f"{'PASS' if speed_ok else 'FAIL'}; error {err_ours.mean():.3f} <= "
-          f"{err_eos.mean():.3f} px  {'PASS' if err_ok else 'FAIL'}")
-    return 0 if speed_ok and err_ok else 1
+          f"{err_eos.mean():.3f} px  {'PASS' if err_ok else 'FAIL'}; one image per call "
+          f"(CPU) >= {args.single_target}x with and without the contour  "
+          f"{'PASS' if single_ok else 'FAIL'}{' (report only)' if args.single_target <= 0 else ''}")
+    return 0 if speed_ok and err_ok and (single_ok or args.single_target <= 0) else 1
 
 
 if __name__ == "__main__":
