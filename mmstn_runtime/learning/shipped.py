@@ -137,20 +137,24 @@ def export_weights(checkpoint, out, trained_on: str, model_build: str = "") -> s
 
 
 TRAINED_ON = ("300-W training set (LFPW, HELEN, AFW; 2,012 faces, 10 % held out by photo for "
-              "validation): research use only, not for commercial use (300-W terms)")
+              "validation) and its 8,048 profiled views (mmstn profile; configs/300w-lp-finetune.toml, "
+              "fine-tuned from a localiser trained on the real faces): research use only, not for "
+              "commercial use (300-W terms)")
 MODEL_BUILD = "make model-300w"
 
 
 def main(argv=None) -> int:
-    """``python -m mmstn_runtime.learning.shipped CHECKPOINT OUT``: export for weights/."""
+    """``python -m mmstn_runtime.learning.shipped CHECKPOINT OUT [TRAINED_ON]``: export for
+    weights/ (TRAINED_ON: the data and terms line stored in the file; default :data:`TRAINED_ON`)."""
     import sys
 
     args = sys.argv[1:] if argv is None else argv
-    if len(args) != 2:
-        print("usage: python -m mmstn_runtime.learning.shipped CHECKPOINT OUT", file=sys.stderr)
+    if len(args) not in (2, 3):
+        print("usage: python -m mmstn_runtime.learning.shipped CHECKPOINT OUT [TRAINED_ON]",
+              file=sys.stderr)
         return 2
     try:
-        export_weights(args[0], args[1], TRAINED_ON, MODEL_BUILD)
+        export_weights(args[0], args[1], args[2] if len(args) == 3 else TRAINED_ON, MODEL_BUILD)
     except (ValueError, OSError) as e:
         print(f"Error: {str(e).splitlines()[0]}", file=sys.stderr)
         return 1

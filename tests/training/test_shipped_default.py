@@ -45,8 +45,9 @@ def test_eval_without_checkpoint_uses_the_shipped_localiser(tmp_path, model_300w
     for p in preds:  # 68 of 68 points, the inner mouth corners 61 and 65 included
         pts = read_pts(p)
         assert pts.shape == (68, 2) and np.isfinite(pts).all(), p
-    # measured on all 554 test faces: 5.83 %; the untrained localiser gives about 22 %
-    assert sub["outer_eye"]["mean"] < 0.10, sub["outer_eye"]
+    # these 12 faces measure 5.85 % with the shipped file of 2026-12-17 (configs/300w-lp-finetune.toml;
+    # 5.63 % on all 554; the one before it measured 5.97 % here, an untrained localiser about 22 %)
+    assert sub["outer_eye"]["mean"] < 0.0625, sub["outer_eye"]
 
 
 def test_a_missing_model_file_names_make_model_300w(tmp_path, monkeypatch):
