@@ -18,6 +18,8 @@ import tempfile
 import h5py
 import torch
 
+from mmstn_format.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256
+
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -37,6 +39,7 @@ def main(argv=None):
         if "landmarks/ibug68/contour" not in f:
             raise SystemExit(f"Error: {args.model}: has no landmarks/ibug68/contour")
         del f["landmarks/ibug68/contour"]
+        f.attrs[CHECKSUM_ATTR] = datasets_sha256(f)  # a deliberate edit: re-seal the file
     times, ratios = stn_times([plain, args.model], args.batch, args.rounds)
     print(f"B = {args.batch}, 224², normals, 1 thread, {args.rounds} alternating rounds, medians:")
     print(f"without contour {times[0] * 1e3:7.1f} ms, with contour {times[1] * 1e3:7.1f} ms, "

@@ -122,7 +122,7 @@ def test_step_losses_is_the_weighted_sum(setup, normalisation):
         assert float(loss.detach()) == pytest.approx(expect, rel=1e-9), name
         np.testing.assert_allclose(got.numpy(), [terms[k] for k in TERM_NAMES], rtol=1e-9)
         np.testing.assert_allclose(weights.numpy(), [w[k] for k in TERM_NAMES])
-        totals[name] = float(loss)
+        totals[name] = float(loss.detach())
     # each term moves the total by a visible amount (no term is negligible in this test)
     for k in TERM_NAMES:
         assert totals["all"] - totals[f"no-{k}"] > 1e-3 * totals["all"], k
