@@ -17,9 +17,9 @@ from mmstn_runtime.core.geometry import axis_angle_to_matrix, landmarks_2d, matr
 from mmstn_runtime.core.losses import PAPER_WEIGHTS
 from mmstn_runtime.core.grid import theta_to_points
 from mmstn_runtime.core.model import GeometryImageModel, check_jaw
-from mmstn_runtime.core.visibility import yaw_pitch_to_axis_angle
 from mmstn_runtime.fitting.fit import (FitResult, _check_inputs, fit_landmarks, model_landmarks,
                                        procrustes_pose, project_landmarks)
+from tests.runtime.test_stn_reference import random_thetas
 
 D64 = torch.float64
 
@@ -349,15 +349,7 @@ def random_faces(model, B, seed, jaw="contour", noise=1.5, drop=0.1):
     and its contour (or 3D) jaw at theta, plus Gaussian noise; about ``drop`` of the points
     get confidence 0 (NaN there), the rest a confidence in [0.5, 1]."""
     g = torch.Generator().manual_seed(seed)
-    yaw = torch.empty(B, dtype=D64).uniform_(-1.05, 1.05, generator=g)
-    pitch = torch.empty(B, dtype=D64).uniform_(-0.3, 0.3, generator=g)
-    theta = torch.zeros(B, model.n_params, dtype=D64)
-    theta[:, :3] = yaw_pitch_to_axis_angle(yaw, pitch)
-    theta[:, 2] += torch.empty(B, dtype=D64).uniform_(-0.2, 0.2, generator=g)
-    theta[:, 3:5] = 100 + 30 * torch.rand(B, 2, generator=g, dtype=D64)
-    theta[:, 5] = math.log(0.9) + 0.2 * torch.rand(B, generator=g, dtype=D64)
-    theta[:, 6:] = torch.randn(B, model.n_basis, generator=g, dtype=D64)
-    theta = theta.to(model.mean.dtype)
+    theta = random_thetas(model, B, g, max_yaw=1.05).to(model.mean.dtype)
     points, _ = theta_to_points(theta, model.mean, model.basis)
     uv, _ = model.landmarks("ibug68", jaw)
     lm = landmarks_2d(points, uv)

@@ -25,9 +25,10 @@ def sfm64(sfm_model_path):
     return GeometryImageModel.from_file(sfm_model_path, dtype=D64)
 
 
-def _thetas(model, B, seed):
-    g = torch.Generator().manual_seed(seed)
-    yaw = torch.empty(B, dtype=D64).uniform_(-1.2, 1.2, generator=g)  # up to about 69 deg
+def random_thetas(model, B, g: torch.Generator, max_yaw: float = 1.2) -> torch.Tensor:
+    """(B, 6 + D) float64 random poses (|yaw| <= max_yaw rad; 1.2: about 69 deg, pitch +-0.3,
+    roll +-0.2), translations 100-130 px, scale 0.9-1.1 and N(0, 1) shapes, drawn from ``g``."""
+    yaw = torch.empty(B, dtype=D64).uniform_(-max_yaw, max_yaw, generator=g)
     pitch = torch.empty(B, dtype=D64).uniform_(-0.3, 0.3, generator=g)
     theta = torch.zeros(B, model.n_params, dtype=D64)
     theta[:, :3] = yaw_pitch_to_axis_angle(yaw, pitch)
@@ -104,7 +105,7 @@ def reference_forward(model, images, theta, landmark_set, jaw):
 def test_fast_path_equals_the_reference(sfm64, B, jaw):
     """Achieved: points and landmarks agree to about 1e-12 px (float64), texture to 1e-12;
     bounds 1e-5 px and 1e-9. The masks are equal."""
-    theta = _thetas(sfm64, B, seed=B)
+    theta = random_thetas(sfm64, B, torch.Generator().manual_seed(B))
     g = torch.Generator().manual_seed(1)
     images = torch.rand(B, 3, 240, 230, generator=g, dtype=D64)
     stn = MorphableSTN(sfm64, landmark_set="ibug68", visibility="normals", jaw=jaw)
@@ -122,7 +123,7 @@ def test_fast_path_equals_the_reference(sfm64, B, jaw):
 def test_the_jaw_moves_along_its_curves_in_this_test(sfm64):
     """The reference comparison above is only worth something if the contour choice varies
     with the poses drawn: the contour and 3D jaws differ at most of them."""
-    theta = _thetas(sfm64, 7, seed=7)
+    theta = random_thetas(sfm64, 7, torch.Generator().manual_seed(7))
     images = torch.rand(7, 3, 240, 230, dtype=D64)
     a = MorphableSTN(sfm64, jaw="contour")(images, theta).landmarks[:, :17]
     b = MorphableSTN(sfm64, jaw="3d")(images, theta).landmarks[:, :17]
@@ -135,7 +136,7 @@ def test_a_changed_basis_refreshes_the_cached_columns(sfm_model_path):
     basis) changes the landmarks as the reference says."""
     model = GeometryImageModel.from_file(sfm_model_path, dtype=D64)
     stn = MorphableSTN(model, jaw="contour")
-    theta = _thetas(model, 2, seed=3)
+    theta = random_thetas(model, 2, torch.Generator().manual_seed(3))
     images = torch.rand(2, 3, 240, 230, dtype=D64)
     before = stn(images, theta).landmarks.clone()
     with torch.no_grad():
