@@ -19,7 +19,8 @@ import numpy as np
 
 from mmstn_format.files import not_a_regular_file
 
-__all__ = ["unsafe_object", "datasets_sha256", "CHECKSUM_ATTR", "probe_readable", "PROBE_SECONDS"]
+__all__ = ["unsafe_object", "datasets_sha256", "CHECKSUM_ATTR", "probe_readable", "PROBE_SECONDS",
+           "claimed_bytes", "claim_problem", "MAX_EXPANSION", "CLAIM_SLACK_BYTES"]
 
 CHECKSUM_ATTR = "datasets_sha256"
 
@@ -90,9 +91,67 @@ def datasets_sha256(f: h5py.Group) -> str:
 PROBE_SECONDS = 20.0
 
 
+#: what the values of a file may add up to, read, per byte of the file: the writer stores
+#: every dataset uncompressed (a build reads back 0.98-1.0 times its size); 16 leaves room for
+#: a file repacked with compression (float32 shapes compress far less than 16:1)
+MAX_EXPANSION = 16
+#: plus this much, for small files whose values are mostly metadata
+CLAIM_SLACK_BYTES = 16 << 20
+#: bytes counted per element of a variable-length type (a string read becomes a Python object)
+_VLEN_ELEMENT_BYTES = 64
+
+
+def _element_bytes(dtype) -> int:
+    if dtype.hasobject or h5py.check_vlen_dtype(dtype) is not None:
+        return max(dtype.itemsize, _VLEN_ELEMENT_BYTES)
+    return dtype.itemsize
+
+
+def claimed_bytes(f: h5py.Group):
+    """``(total, largest, largest_bytes)``: the bytes every dataset and attribute of ``f``
+    would take read into memory, from their declared shapes and dtypes only (no value is read:
+    a chunked dataset may declare 60 GB and store one chunk, or gzip may hold 2.4 GB of zeros in
+    4 MB), and the object that claims most."""
+    claims = []
+
+    def attrs_of(name, obj):
+        for key in obj.attrs:
+            aid = obj.attrs.get_id(key)
+            n = int(np.prod(aid.shape, dtype=np.float64)) if aid.shape else 1
+            claims.append((n * _element_bytes(aid.dtype), f"{name or '/'} attribute {key}"))
+
+    def visit(name, obj):
+        attrs_of(name, obj)
+        if isinstance(obj, h5py.Dataset):
+            n = int(np.prod(obj.shape, dtype=np.float64)) if obj.shape else 1
+            claims.append((n * _element_bytes(obj.dtype), name))
+        return None
+
+    attrs_of("", f)
+    f.visititems(visit)
+    if not claims:
+        return 0, None, 0
+    largest_bytes, largest = max(claims)
+    return sum(c for c, _ in claims), largest, largest_bytes
+
+
+def claim_problem(f: h5py.Group, file_size: int) -> Optional[str]:
+    """None when what ``f`` declares fits what a ``file_size``-byte file can hold
+    (:data:`MAX_EXPANSION` times its size plus :data:`CLAIM_SLACK_BYTES`), else the problem
+    (issue 18: an 843 KB file claiming huge datasets made inspect take 6.3 GB and 14 s).
+    Reads metadata only: call it before reading any value."""
+    total, largest, largest_bytes = claimed_bytes(f)
+    limit = MAX_EXPANSION * int(file_size) + CLAIM_SLACK_BYTES
+    if total <= limit:
+        return None
+    return (f"its datasets and attributes claim {total} bytes ({largest}: {largest_bytes}), more than a "
+            f"{file_size}-byte file can hold (at most {limit}; refused before reading)")
+
+
 def _read_everything(path: str) -> str:
     """Open ``path`` and read every attribute and dataset the readers could touch; "" when it
-    all reads, else the problem in a few words. Runs in the probe's child process."""
+    all reads, else the problem in a few words. Runs in the probe's child process. What the
+    file declares is bounded by its size (:func:`claim_problem`) before any value is read."""
     size = os.path.getsize(path)
     try:
         f = h5py.File(path, "r")
@@ -102,24 +161,21 @@ def _read_everything(path: str) -> str:
         unsafe = unsafe_object(f)
         if unsafe:
             return unsafe
-        limit = 64 * size + (64 << 20)  # what a file of this size can hold, generously
-        problems = []
+        claim = claim_problem(f, size)
+        if claim:
+            return claim
 
         def visit(name, obj):
             for key in obj.attrs:
                 obj.attrs[key]
             if isinstance(obj, h5py.Dataset):
-                if obj.size * obj.dtype.itemsize > limit:
-                    problems.append(f"{name} claims {obj.size * obj.dtype.itemsize} bytes, more "
-                                    f"than a {size}-byte file holds")
-                    return 1
                 obj[()]
             return None
 
         for key in f.attrs:
             f.attrs[key]
         f.visititems(visit)
-        return problems[0] if problems else ""
+        return ""
 
 
 def probe_readable(path, timeout: Optional[float] = None) -> Optional[str]:
