@@ -1,5 +1,5 @@
 # mmstn: `make model` builds build/model.h5; `make test` runs the suite. Both create .venv first
-# (with the extras test and detect).
+# (with the extras test, detect and onnx).
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
@@ -40,7 +40,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[test,detect]'
+	$(PY) -m pip install -q -e '.[test,detect,onnx]'
 	touch $@
 
 # Stage 1: source -> merged, hole-closed, centred model with its symmetric embedding.

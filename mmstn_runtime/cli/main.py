@@ -347,12 +347,15 @@ def _write_fits(out_dir, faces, model_path, model, landmark_set, visibility, res
 
 
 def _register_training_commands() -> None:
-    """synth, train, eval, normalize, average (mmstn_runtime.cli.train), profile (.profile)."""
+    """synth, train, eval, normalize, average (mmstn_runtime.cli.train), profile (.profile),
+    export (.export)."""
+    from mmstn_runtime.cli.export import export_cmd
     from mmstn_runtime.cli.profile import profile_cmd
     from mmstn_runtime.cli.train import register
 
     register(main)
     main.add_command(profile_cmd)
+    main.add_command(export_cmd)
 
 
 _register_training_commands()
