@@ -8,7 +8,14 @@ backward passes reach the images and the transformation parameters.
 The machine is noisy, so the two are timed in alternating rounds (the order flips every
 round) and the ratio is taken per round; the median ratio over the rounds is reported.
 
-    .venv/bin/python bench/bench_stn.py [--model build/model.h5] [--batch 32 8] [--size 224]
+``--stn default`` (the default) times ``MorphableSTN(model)`` with its defaults, as a user
+gets it: the ibug68 landmarks with the jaw contour are computed in the forward pass (they
+are not in the loss). ``--stn head`` times ``MorphableSTN(model, landmark_set=None)``: grid,
+mask and sampler only. ``--model`` defaults to ``build/model.h5`` when it exists (else a
+224 x 224 fixture model, D = 10).
+
+    .venv/bin/python bench/bench_stn.py [--model build/model.h5] [--stn default|head]
+        [--batch 32 8] [--size 224] [--threads 2]
 """
 from __future__ import annotations
 
@@ -83,11 +90,18 @@ def compare(stn, model, B, S, dev, rounds, warmup=2):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default=None, help="model file (default: a 224x224 fixture model)")
+    default_model = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..",
+                                                  "build", "model.h5"))
+    ap.add_argument("--model", default=default_model if os.path.exists(default_model) else None,
+                    help="model file (default: build/model.h5, else a 224x224 fixture model)")
+    ap.add_argument("--stn", default="default", choices=["default", "head"],
+                    help="default: MorphableSTN(model) with its defaults (landmarks + jaw contour); "
+                         "head: landmark_set=None")
     ap.add_argument("--batch", type=int, nargs="+", default=[32, 8])
     ap.add_argument("--size", type=int, default=224, help="input image size")
     ap.add_argument("--rounds", type=int, default=15, help="alternating timing rounds")
-    ap.add_argument("--visibility", default="normals", choices=["normals", "zbuffer", "none"])
+    ap.add_argument("--visibility", default="normals", choices=["normals", "zbuffer", "none"],
+                    help="normals is MorphableSTN's default")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     ap.add_argument("--target", type=float, default=1.5,
@@ -104,11 +118,17 @@ def main(argv=None):
     else:
         path = args.model
     model = GeometryImageModel.from_file(path, device=args.device)
-    stn = MorphableSTN(model, landmark_set=None, visibility=args.visibility)
+    if args.stn == "default" and args.visibility == "normals":
+        stn = MorphableSTN(model)  # exactly what a user gets
+    elif args.stn == "default":
+        stn = MorphableSTN(model, visibility=args.visibility)
+    else:
+        stn = MorphableSTN(model, landmark_set=None, visibility=args.visibility)
     S, dev = args.size, args.device
     print(f"device {dev}, threads {torch.get_num_threads()}, torch {torch.__version__}, "
           f"input {S}x{S}, output {model.height}x{model.width}, D = {model.n_basis}, "
-          f"visibility {args.visibility}, model {path}")
+          f"visibility {args.visibility}, model {path}, stn {args.stn} "
+          f"(landmarks {stn.landmark_set}, jaw {stn.jaw})")
     print(f"{args.rounds} alternating rounds after 2 warm-up rounds; medians")
     first = None
     for B in args.batch:
