@@ -17,7 +17,8 @@ from mmstn_runtime.core.geometry import landmark_weights
 from mmstn_runtime.core.model import check_jaw
 from mmstn_runtime.core.grid import (check_theta, project_rows, projection_rows, scale_rows,
                                      theta_to_points)
-from mmstn_runtime.core.visibility import VISIBILITY_MODES, normals_mask, visibility_mask
+from mmstn_runtime._threads import intra_op_threads
+from mmstn_runtime.core.visibility import VISIBILITY_MODES, sampling_mask, visibility_mask
 
 __all__ = ["STNOutput", "MorphableSTN", "check_images"]
 
@@ -154,15 +155,13 @@ class MorphableSTN(nn.Module):
         images = images.to(dt)
         rows = projection_rows(theta)  # (B, 2, Q) px: built once, used by grid and landmarks
         B = theta.shape[0]
-        grid = project_rows(scale_rows(rows, factor, offset), stacked).view(B, 2, Hm, Wm) \
-            .permute(0, 2, 3, 1)  # (B, H', W', 2), as theta_to_points2d(theta, ..., factor, offset)
-        mask = self._mask(theta, grid, image_mask)  # (B, 1, H', W')
-        # masked-out vertices sample far outside the image, where grid_sample (zeros padding)
-        # returns 0 with zero gradient to image and grid: texture = sampled * mask exactly,
-        # without a multiply forward and backward. In place on the product's output, which
-        # autograd does not keep (mm saves its inputs).
-        with torch.no_grad():
-            grid.masked_fill_(mask.permute(0, 2, 3, 1) == 0, -4.0)
+        planes = project_rows(scale_rows(rows, factor, offset), stacked).view(B, 2, Hm, Wm)
+        grid = planes.permute(0, 2, 3, 1)  # (B, H', W', 2), as theta_to_points2d(theta, ..., factor, offset)
+        # the mask (B, 1, H', W'), no gradient; masked-out vertices sample far outside the
+        # image, where grid_sample (zeros padding) returns 0 with zero gradient to image and
+        # grid: texture = sampled * mask exactly, without a multiply forward and backward.
+        # In place on the product's output, which autograd does not keep (mm saves its inputs).
+        mask = self._mask(theta, planes, image_mask, hide=-4.0)
         texture = F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros",
                                 align_corners=True)  # (B, C, H', W')
 
@@ -176,14 +175,22 @@ class MorphableSTN(nn.Module):
             return project_rows(rows, stacked).view(B, 2, Hm, Wm).permute(0, 2, 3, 1)
 
         if self.landmark_set is not None:
-            prep = self._landmark_stencil(stacked)
-            corners = project_rows(rows, prep.columns)  # (B, 2, 4 L)
-            lms = (corners.view(-1, 2, *prep.weight.shape) * prep.weight).sum(-1).transpose(1, 2)  # (B, L, 2)
-            if self.jaw == "contour":
-                lms = with_contour(lms, theta, stacked, prep.curves, prep.curve_columns, rows)
+            # (B, 2, 4 L) corners and (B, K, C) contour scores: small ops, where each parallel
+            # region can wait a scheduler slice for its second thread on a busy machine (_threads)
+            with intra_op_threads(1, theta.device):
+                lms = self._landmarks(theta, rows, stacked)
         else:
             lms = theta.new_zeros(theta.shape[0], 0, 2)
         return STNOutput(texture, mask, lms, theta, make_sampled, make_points)
+
+    def _landmarks(self, theta: torch.Tensor, rows: torch.Tensor, stacked: torch.Tensor) -> torch.Tensor:
+        """``(B, L, 2)`` px: the landmark set bilinearly on the grid, the jaw along its contour."""
+        prep = self._landmark_stencil(stacked)
+        corners = project_rows(rows, prep.columns)  # (B, 2, 4 L)
+        lms = (corners.view(-1, 2, *prep.weight.shape) * prep.weight).sum(-1).transpose(1, 2)  # (B, L, 2)
+        if self.jaw == "contour":
+            lms = with_contour(lms, theta, stacked, prep.curves, prep.curve_columns, rows)
+        return lms
 
     def _landmark_stencil(self, stacked: torch.Tensor) -> "LandmarkStencil":
         """What the landmarks need of the model and does not depend on theta, gathered once
@@ -209,9 +216,12 @@ class MorphableSTN(nn.Module):
         return stencil
 
     @torch.no_grad()
-    def _mask(self, theta: torch.Tensor, grid: torch.Tensor,
-              image_mask: Optional[torch.Tensor] = None) -> torch.Tensor:
-        """``(B, 1, H', W')``: visible x valid x inside the image, no gradient.
+    def _mask(self, theta: torch.Tensor, planes: torch.Tensor,
+              image_mask: Optional[torch.Tensor] = None,
+              hide: Optional[float] = None) -> torch.Tensor:
+        """``(B, 1, H', W')``: visible x valid x inside the image, no gradient; from the
+        normalised coordinate planes ``(B, 2, H', W')``, which are set to ``hide`` where the
+        mask is 0 (in place; None: unchanged).
 
         Inside the image: the sample point lies within the pixel centres of the image
         (``|x_n| <= 1`` and ``|y_n| <= 1`` in grid_sample's coordinates), so no texel blends
@@ -219,19 +229,16 @@ class MorphableSTN(nn.Module):
         content (the bilinear sample of the mask is 1). The original skips texels whose value
         is 0, which includes those sampled outside the image or in a crop's black padding."""
         m = self.model
-        if self.visibility == "normals":
-            # the normalised grid is s (x, -y) of the rotated points, scaled by positive
-            # factors and shifted: its normals' z has the opposite sign of the rotated one's
-            seen = normals_mask(grid, m.faces, m.valid, image_frame=True)
-        elif self.visibility == "none":
-            keep = (m.valid > 0).to(grid.dtype)
-            seen = keep[None, None].expand(grid.shape[0], 1, *keep.shape)
-        else:
-            _, rotated = theta_to_points(theta, m.mean, m.basis)
-            seen = visibility_mask(rotated, m.faces, m.valid, self.visibility)
-        inside = (grid.abs() <= 1.0).all(-1)[:, None]  # (B, 1, H', W')
+        seen = None
         if image_mask is not None:
-            content = F.grid_sample(image_mask.to(grid.dtype), grid, mode="bilinear",
-                                    padding_mode="zeros", align_corners=True)
-            inside = inside & (content >= 1.0 - 1e-6)
-        return seen * inside.to(seen.dtype)
+            seen = F.grid_sample(image_mask.to(planes.dtype), planes.permute(0, 2, 3, 1),
+                                 mode="bilinear", padding_mode="zeros",
+                                 align_corners=True) >= 1.0 - 1e-6
+        if self.visibility == "zbuffer":
+            _, rotated = theta_to_points(theta, m.mean, m.basis)
+            vis = visibility_mask(rotated, m.faces, None, "zbuffer")
+            seen = vis if seen is None else seen & (vis != 0)
+        # "normals": the normalised grid is s (x, -y) of the rotated points, scaled by positive
+        # factors and shifted: its normals' z has the opposite sign of the rotated one's
+        faces = m.faces if self.visibility == "normals" else None
+        return sampling_mask(planes, faces, m.valid, seen, hide)

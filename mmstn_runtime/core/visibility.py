@@ -17,7 +17,7 @@ from mmstn_runtime.core.geometry import (axis_angle_to_matrix, matrix_to_axis_an
 from mmstn_runtime._threads import intra_op_threads
 from mmstn_runtime.core.tolerances import ZBUFFER_BARY_SLACK, ZBUFFER_CELL_EDGES, ZBUFFER_SLOPE_CAP, ZBUFFER_TOLERANCE_CELLS
 
-__all__ = ["normals_visibility", "normals_mask", "zbuffer_visibility", "visibility_mask",
+__all__ = ["normals_visibility", "normals_mask", "sampling_mask", "zbuffer_visibility", "visibility_mask",
            "yaw_pitch_to_axis_angle", "visibility_disagreement", "VISIBILITY_MODES"]
 
 VISIBILITY_MODES = ("normals", "zbuffer", "none")
@@ -84,6 +84,48 @@ def normals_mask(points: torch.Tensor, faces: torch.Tensor, valid: Optional[torc
             nz = nz.lt_(0) if image_frame else nz.gt_(0)  # 1.0 where visible
             if keep is not None:
                 nz.mul_(keep)
+    return out
+
+
+@torch.no_grad()
+def sampling_mask(planes: torch.Tensor, faces: Optional[torch.Tensor] = None,
+                  valid: Optional[torch.Tensor] = None, seen: Optional[torch.Tensor] = None,
+                  hide: Optional[float] = None) -> torch.Tensor:
+    """The STN's mask from grid_sample's coordinate planes: ``(B, 1, H, W)`` float in {0, 1}.
+
+    1 where the vertex is visible (with ``faces``: the back-face test in the image frame, as
+    ``normals_mask(..., image_frame=True)``; with ``seen (B, 1, H, W)``: where ``seen`` is
+    nonzero), valid (``valid > 0``) and inside the image (``|x_n| <= 1`` and ``|y_n| <= 1``).
+    With ``hide``, ``planes`` are set to ``hide`` in place where the mask is 0 (the STN moves
+    hidden vertices' samples outside the image). All of it in one pass over cache-sized batch
+    chunks on one thread (as :func:`normals_mask`), instead of a whole-batch pass per step.
+
+    Args:
+        planes: ``(B, 2, H, W)``, x_n then y_n (any strides within a plane).
+        faces: ``(F, 3)`` or None (no back-face test).
+        valid: ``(H, W)`` or None.
+        seen: ``(B, 1, H, W)`` or None.
+        hide: fill value for the planes where the mask is 0, or None (planes unchanged).
+    """
+    if planes.ndim != 4 or planes.shape[1] != 2:
+        raise ValueError(f"planes must be (B, 2, H, W), got {tuple(planes.shape)}")
+    B, _, H, W = planes.shape
+    out = planes.new_empty(B, 1, H, W)
+    step = _cpu_chunk(planes.permute(0, 2, 3, 1))
+    with intra_op_threads(1, planes.device):  # small ops: see _threads
+        keep = None if valid is None else valid > 0
+        for b0 in range(0, B, step):
+            p, o = planes[b0:b0 + step], out[b0:b0 + step, 0]  # (b, 2, H, W), (b, H, W)
+            ok = p.abs().amax(1) <= 1.0  # inside (NaN: outside)
+            if faces is not None:  # image frame: visible where the normal's z is < 0
+                ok &= vertex_normal_z(p.permute(0, 2, 3, 1), faces, out=o) < 0
+            if seen is not None:
+                ok &= seen[b0:b0 + step, 0] != 0
+            if keep is not None:
+                ok &= keep
+            o.copy_(ok)
+            if hide is not None:
+                p.masked_fill_(~ok[:, None], hide)
     return out
 
 
