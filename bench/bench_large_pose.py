@@ -10,7 +10,8 @@ failure rate at 8 %, AUC at 8 %, the mean signed offset) and ``aflw2000-val`` (`
 ``--jaw 3d``: NME 68 by sqrt(w h) of the box per |yaw| bin and balanced), each from the landmark
 box crop as ``mmstn eval`` takes it; and the localiser + STN inference cost per face at batch 1
 and 64 (1 thread, median of 5, random crops at the checkpoint's input size). ``--predictions
-LABEL=DIR`` scores a folder of ``.pts`` predictions on AFLW (an anchor such as dlib's). Writes
+LABEL=DIR`` scores a folder of ``.pts`` predictions on AFLW (an anchor such as dlib's);
+``--flip-average`` adds a row per checkpoint with test-time flip averaging. Writes
 ``table.md`` and, per checkpoint, the eval folders (``ced.png``, ``ced_yaw.png``, predictions)
 and ``turned.png``: the normalised textures of the 16 validation faces of largest |yaw|
 (AFLW2000-3D faces: research use only, never to be committed).
@@ -42,13 +43,22 @@ def _eval(args, out):
         return json.load(f)
 
 
-def _infer_ms(checkpoint):
+def _localiser(stn, localiser, flip):
+    if not flip:
+        return localiser
+    from mmstn_runtime.learning.flip_average import FlipAveraged
+
+    return FlipAveraged(localiser, stn.model)
+
+
+def _infer_ms(checkpoint, flip=False):
     import torch
 
     from mmstn_runtime.learning.checkpoint import load_for_inference
 
     torch.set_num_threads(1)
     stn, localiser, cfg = load_for_inference(checkpoint)
+    localiser = _localiser(stn, localiser, flip)
     S = cfg["data"]["input_size"]
     out = {}
     for n in (1, 64):
@@ -65,7 +75,7 @@ def _infer_ms(checkpoint):
     return out
 
 
-def _val_nme(checkpoint, train_data):
+def _val_nme(checkpoint, train_data, flip=False):
     """NME (outer eyes, the points the model defines) on the 300-W validation split of
     ``train_data`` as training drew it (data.val_fraction of the photos, run.seed): the
     criterion that chooses checkpoints and the shipped localiser."""
@@ -81,13 +91,14 @@ def _val_nme(checkpoint, train_data):
 
     torch.set_num_threads(1)
     stn, localiser, cfg = load_for_inference(checkpoint)
+    localiser = _localiser(stn, localiser, flip)
     _, val = make_datasets(cfg, train_data, None, stn.model.n_params)
     loader = DataLoader(val, batch_size=32, shuffle=False,
                         collate_fn=functools.partial(collate_with_flips, scheme=val.scheme, flips=False))
     return evaluate(stn, localiser, loader)["summary"]["nme"], len(val)
 
 
-def _turned(checkpoint, aflw, out_png, n=16):
+def _turned(checkpoint, aflw, out_png, n=16, flip=False):
     """The normalised textures of the n faces of largest |yaw| (their .pts crop)."""
     import tempfile
 
@@ -100,7 +111,7 @@ def _turned(checkpoint, aflw, out_png, n=16):
             os.symlink(os.path.abspath(os.path.join(aflw, s + ext)), os.path.join(tmp, s + ext))
     norm = os.path.join(os.path.dirname(out_png), "turned")
     cmd = _mmstn() + ["normalize", "--checkpoint", checkpoint, "--crop", "landmarks", tmp,
-                      "--out", norm, "--jaw", "3d", "--threads", "1"]
+                      "--out", norm, "--jaw", "3d", "--threads", "1"] + (["--flip-average"] if flip else [])
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode == 0 and os.path.isfile(os.path.join(norm, "contact_sheet.png")):
         os.replace(os.path.join(norm, "contact_sheet.png"), out_png)
@@ -134,17 +145,23 @@ def main(argv=None):
     ap.add_argument("--train", default=os.path.join(SHARED, "300w", "trainset"),
                     help="the training set whose validation split is scored (as training drew it)")
     ap.add_argument("--out", default="bench_out/large-pose")
+    ap.add_argument("--flip-average", action="store_true",
+                    help="also a row per checkpoint with test-time flip averaging (LABEL+flip)")
     a = ap.parse_args(argv)
     os.makedirs(a.out, exist_ok=True)
     rows = []
     for spec in a.checkpoint:
         label, _, path = spec.partition("=")
-        t0 = time.perf_counter()
-        w300 = _eval(["--checkpoint", path, a.w300], os.path.join(a.out, label, "300w"))
-        aflw = _eval(["--checkpoint", path, "--jaw", "3d", a.aflw], os.path.join(a.out, label, "aflw"))
-        _turned(path, a.aflw, os.path.join(a.out, label, "turned.png"))
-        rows.append(_row(label, w300, aflw, _infer_ms(path), _val_nme(path, a.train)))
-        print(f"{label}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+        for flip in (False, True) if a.flip_average else (False,):
+            t0 = time.perf_counter()
+            name = label + ("+flip" if flip else "")
+            opt = ["--flip-average"] if flip else []
+            w300 = _eval(["--checkpoint", path, a.w300] + opt, os.path.join(a.out, name, "300w"))
+            aflw = _eval(["--checkpoint", path, "--jaw", "3d", a.aflw] + opt,
+                         os.path.join(a.out, name, "aflw"))
+            _turned(path, a.aflw, os.path.join(a.out, name, "turned.png"), flip=flip)
+            rows.append(_row(name, w300, aflw, _infer_ms(path, flip), _val_nme(path, a.train, flip)))
+            print(f"{name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     for spec in a.predictions:
         label, _, path = spec.partition("=")
         aflw = _eval(["--predictions", path, a.aflw], os.path.join(a.out, label, "aflw"))

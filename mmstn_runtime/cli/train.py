@@ -54,7 +54,18 @@ def _resolve_checkpoint(checkpoint):
     return found
 
 
-def _load_checkpoint(checkpoint, model_path, jaw=None, device="cpu"):
+def _load_checkpoint(checkpoint, model_path, jaw=None, device="cpu", flip_average=False):
+    stn, localiser, cfg = _load_checkpoint_plain(checkpoint, model_path, jaw, device)
+    if flip_average:
+        from mmstn_runtime.learning.flip_average import FlipAveraged
+        try:
+            localiser = FlipAveraged(localiser, stn.model)
+        except ValueError as e:
+            raise click.ClickException(f"--flip-average: {e}") from None
+    return stn, localiser, cfg
+
+
+def _load_checkpoint_plain(checkpoint, model_path, jaw=None, device="cpu"):
     import pickle
 
     import torch
@@ -131,6 +142,11 @@ texture_size_option = click.option(
     "--texture-size", default=224, show_default=True, type=click.IntRange(min=8, max=1024),
     help="Side of the written textures and masks, px (the model's geometry image resampled to "
          "it; the same option as `mmstn fit`).")
+flip_average_option = click.option(
+    "--flip-average", is_flag=True,
+    help="Test-time flip averaging: the localiser also sees each crop mirrored, and the two "
+         "thetas are averaged (the mirrored one mapped back) into one; twice the localiser's "
+         "cost, the STN's once (docs/training.md, \"Large poses\").")
 margin_option = click.option("--margin", default=None, type=float,
                              help="Crop side / extent of the face's landmarks (default: the "
                                   "localiser's training config, data.margin).")
@@ -281,12 +297,13 @@ def train_cmd(config, data, val, out_dir, max_steps, resume, overwrite, strict, 
 @batch_option
 @click.option("--label", default=None, help="Name of the curve in ced.png (default: DATASET).")
 @jaw_option
+@flip_average_option
 @model_option
 @threads_option
 @device_option
 @_one_line_os_errors
 def eval_cmd(checkpoint, predictions, dataset, out_dir, kind, crop, margin, batch_size, label,
-             jaw, model_path, threads, device):
+             jaw, flip_average, model_path, threads, device):
     """Landmark error (mean, median, per landmark), NME and a CED curve of a checkpoint, or of
     a folder of predictions (--predictions).
 
@@ -301,6 +318,8 @@ def eval_cmd(checkpoint, predictions, dataset, out_dir, kind, crop, margin, batc
 
     if checkpoint is not None and predictions is not None:
         raise click.UsageError("give --checkpoint or --predictions, not both")
+    if flip_average and predictions is not None:
+        raise click.UsageError("--flip-average runs a localiser: not with --predictions")
     if predictions is None:
         checkpoint = _resolve_checkpoint(checkpoint)
     name = os.path.basename(os.path.normpath(dataset))
@@ -327,7 +346,7 @@ def eval_cmd(checkpoint, predictions, dataset, out_dir, kind, crop, margin, batc
         click.echo(f"wrote {out_dir}/metrics.json, per_landmark.csv, ced.png")
         return
     _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, label,
-                     model_path, threads, jaw, device)
+                     model_path, threads, jaw, device, flip_average)
 
 
 def _yaw_figures(dataset, stems, scores, out_dir, label):
@@ -367,7 +386,7 @@ def _skipped_note(n_skipped: int, scored: bool) -> str:
 
 
 def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, label,
-                     model_path, threads, jaw=None, device="cpu"):
+                     model_path, threads, jaw=None, device="cpu", flip_average=False):
     import functools
 
     from torch.utils.data import DataLoader
@@ -379,7 +398,7 @@ def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_siz
     from mmstn_runtime.learning.predictions import check_one_file_per_face, write_predictions
 
     _threads(threads)
-    stn, localiser, cfg = _load_checkpoint(checkpoint, model_path, jaw, device)
+    stn, localiser, cfg = _load_checkpoint(checkpoint, model_path, jaw, device, flip_average)
     try:
         kind, recs = open_records(dataset, kind, None, cfg["model"]["landmark_set"], jaw=stn.jaw)
     except DatasetError as e:
@@ -488,12 +507,14 @@ crop_option = click.option(
 @click.option("--strict", is_flag=True, help="Fail on a photo that is unreadable or has no face.")
 @detection_options
 @jaw_option
+@flip_average_option
 @model_option
 @threads_option
 @device_option
 @_one_line_os_errors
 def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, texture_size, overlays,
-                  strict, min_score, verify, upsample, jaw, model_path, threads, device):
+                  strict, min_score, verify, upsample, jaw, flip_average, model_path, threads,
+                  device):
     """Pose-normalised textures of photos: per face STEM_texture.png, STEM_mask.png,
     STEM.json (theta, landmarks) and a contact_sheet.png. Detected faces are STEM_0,
     STEM_1, ... (largest first), cropped from their 68 points as the localiser was trained.
@@ -506,7 +527,7 @@ def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, texture
     from mmstn_runtime.learning.normalize import collect_images, normalize_photos
 
     _threads(threads)
-    stn, localiser, cfg = _load_checkpoint(checkpoint, model_path, jaw, device)
+    stn, localiser, cfg = _load_checkpoint(checkpoint, model_path, jaw, device, flip_average)
     paths = collect_images(inputs)
     if not paths:
         raise click.ClickException("no images found in " + ", ".join(inputs))
@@ -535,12 +556,13 @@ def normalize_cmd(checkpoint, inputs, out_dir, batch_size, crop, margin, texture
 @batch_option
 @crop_option
 @detection_options
+@flip_average_option
 @model_option
 @threads_option
 @device_option
 @_one_line_os_errors
 def average_cmd(inputs, checkpoint, out_path, batch_size, crop, min_score, verify, upsample,
-                model_path, threads, device):
+                flip_average, model_path, threads, device):
     """Mask-weighted mean of the normalised textures of many photos of one person
     (the paper's Figure 4). INPUTS are `mmstn normalize` output folders (their
     STEM_texture.png and STEM_mask.png) or photos and folders of photos, normalised here.
@@ -551,7 +573,8 @@ def average_cmd(inputs, checkpoint, out_path, batch_size, crop, min_score, verif
     from mmstn_runtime.learning.normalize import average_textures, collect_images, normalize_images, read_normalized
 
     _threads(threads)
-    loaded = _load_checkpoint(checkpoint, model_path, None, device) if checkpoint else None
+    loaded = (_load_checkpoint(checkpoint, model_path, None, device, flip_average)
+              if checkpoint else None)
     textures, masks, photos = [], [], []
     for d in inputs:
         try:  # a damaged STEM_texture.png / STEM_mask.png: one line naming it
@@ -568,7 +591,8 @@ def average_cmd(inputs, checkpoint, out_path, batch_size, crop, min_score, verif
         raise click.ClickException(f"{', '.join(photos)}: no photos and no `mmstn normalize` "
                                    f"textures (STEM_texture.png) to average")
     if paths:
-        stn, localiser, cfg = loaded or _load_checkpoint(checkpoint, model_path, None, device)
+        stn, localiser, cfg = loaded or _load_checkpoint(checkpoint, model_path, None, device,
+                                                         flip_average)
         try:
             res = normalize_images(stn, localiser, cfg, paths, None, batch_size, crop,
                                    detector=detector_factory(upsample, min_score, verify))

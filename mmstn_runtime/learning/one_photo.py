@@ -46,10 +46,13 @@ class NormalisedFace:
 _LOADED = {}
 
 
-def load_localiser(path=None, model_path=None, device=None, jaw=None):
+def load_localiser(path=None, model_path=None, device=None, jaw=None, flip_average=False):
     """``(stn, localiser)`` of a checkpoint or shipped file (default: the shipped localiser,
     trained on 300-W: research use only). Loaded once per arguments and reused; the training
     config rides along as ``localiser.config`` (the crop :func:`normalize_photo` needs).
+    ``flip_average``: the localiser wrapped in
+    :class:`~mmstn_runtime.learning.flip_average.FlipAveraged` (test-time flip averaging: each
+    crop also seen mirrored, one averaged theta; twice the localiser's cost).
 
     Raises:
         FileNotFoundError: no ``path`` and no shipped localiser (neither the source tree's
@@ -65,9 +68,12 @@ def load_localiser(path=None, model_path=None, device=None, jaw=None):
             raise FileNotFoundError(f"{DEFAULT_WEIGHTS}: no shipped localiser (a source tree has it "
                                     f"in weights/, a wheel built by `make wheel` as package data)")
     key = (os.path.abspath(os.fspath(path)), None if model_path is None else os.path.abspath(
-        os.fspath(model_path)), None if device is None else str(device), jaw)
+        os.fspath(model_path)), None if device is None else str(device), jaw, bool(flip_average))
     if key not in _LOADED:
         stn, localiser, cfg = load_for_inference(path, model_path, device=device, jaw=jaw)
+        if flip_average:
+            from mmstn_runtime.learning.flip_average import FlipAveraged
+            localiser = FlipAveraged(localiser, stn.model)
         localiser.config = cfg
         _LOADED[key] = (stn, localiser)
     return _LOADED[key]

@@ -23,13 +23,18 @@ def model_300w(sfm_300w_model):
     return sfm_300w_model
 
 
-def test_eval_without_checkpoint_uses_the_shipped_localiser(tmp_path, model_300w):
+def _twelve_faces(tmp_path):
     data = tmp_path / "faces"
     data.mkdir()
     stems = sorted(p[:-4] for p in os.listdir(TEST) if p.endswith(".pts"))[:12]
     for s in stems:
         for ext in (".jpg", ".pts"):
             os.symlink(TEST / (s + ext), data / (s + ext))
+    return data
+
+
+def test_eval_without_checkpoint_uses_the_shipped_localiser(tmp_path, model_300w):
+    data = _twelve_faces(tmp_path)
     r = CliRunner().invoke(mmstn, ["eval", str(data), "--model", str(model_300w),
                                    "--out", str(tmp_path / "e"), "--threads", "1"])
     assert r.exit_code == 0, r.output
@@ -48,6 +53,29 @@ def test_eval_without_checkpoint_uses_the_shipped_localiser(tmp_path, model_300w
     # these 12 faces measure 5.85 % with the shipped file of 2026-12-17 (configs/300w-lp-finetune.toml;
     # 5.63 % on all 554; the one before it measured 5.97 % here, an untrained localiser about 22 %)
     assert sub["outer_eye"]["mean"] < 0.0625, sub["outer_eye"]
+
+
+def test_flip_average_of_the_shipped_localiser(tmp_path, model_300w):
+    """`--flip-average` (learning/flip_average.py) on the same 12 faces: one averaged theta per
+    face, written as 68 finite points, scored lower than the plain localiser."""
+    data = _twelve_faces(tmp_path)
+    r = CliRunner().invoke(mmstn, ["eval", str(data), "--model", str(model_300w), "--flip-average",
+                                   "--out", str(tmp_path / "e"), "--threads", "1"])
+    assert r.exit_code == 0, r.output
+    sub = json.loads((tmp_path / "e" / "metrics.json").read_text())["landmarks_300w"]["subsets"]["68"]
+    assert sub["n_points"] == 68
+    # measured 5.70 % on these 12 faces (the plain localiser: 5.85 %, so the bound fails without
+    # the averaging); on all 554 5.47 % (5.63 %)
+    assert sub["outer_eye"]["mean"] < 0.058, sub["outer_eye"]
+    r = CliRunner().invoke(mmstn, ["eval", str(data), "--flip-average", "--predictions",
+                                   str(tmp_path / "e" / "predictions")])
+    assert r.exit_code == 2 and "--flip-average runs a localiser" in r.output
+    from mmstn_runtime import load_localiser
+    from mmstn_runtime.learning.flip_average import FlipAveraged
+
+    stn, loc = load_localiser(model_path=model_300w, flip_average=True)
+    assert isinstance(loc, FlipAveraged) and loc.config["data"]["input_size"] == 128
+    assert not isinstance(load_localiser(model_path=model_300w)[1], FlipAveraged)
 
 
 def test_a_missing_model_file_names_make_model_300w(tmp_path, monkeypatch):
