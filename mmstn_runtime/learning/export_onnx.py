@@ -18,9 +18,11 @@ trace ``MorphableSTN.forward`` as it is, for three reasons found with torch 2.13
    (``GuardOnDataDependentSymNode: Eq(u0, 1)``);
 2. the per-model caches (``GeometryImageModel.stacked_basis``, ``MorphableSTN._landmark_stencil``)
    key on ``Tensor.data_ptr()``, which a FakeTensor does not have;
-3. with those two out of the way, the decomposition step (step 2/3) fails on the in-place
+3. with those two out of the way, the decomposition step (step 2/3) failed on the in-place
    ``grid.masked_fill_(mask == 0, -4.0)`` on the permuted view of the grid ("Cannot view a
-   tensor with shape (2, 2, 12544) and strides (25088, 1, 2) as (4, 12544)").
+   tensor with shape (2, 2, 12544) and strides (25088, 1, 2) as (4, 12544)"); the STN now
+   hides masked samples with an in-place multiply-add on the grid planes
+   (``visibility.sampling_mask``, commit acc4ca8), not re-tried through torch.export.
 
 So :class:`ExportableSTN` recomposes the same stages from the same core functions
 (``projection_rows``, ``scale_rows``, ``project_rows``, ``vertex_normal_z``, ``grid_sample``)
