@@ -104,11 +104,8 @@ def test_under_require_data_a_missing_thing_fails(tmp_path):
     assert got["test_present"] == got["test_present_mark"] == ("passed", "")
 
 
-#: the plain skips left in tests/: genuinely conditional ones (CUDA, FIFOs on the platform), and
-#: test_shipped_default.py, whose shipped-weights skip is to be routed through ``require`` once
-#: that file (owned by the localiser's retraining today) may be edited
-ALLOWED = [("runtime/conftest.py", "torch.cuda.is_available()"), ("", "mkfifo"), ("", "no FIFOs on this system"),
-           ("training/test_shipped_default.py", "")]
+#: the plain skips left in tests/: genuinely conditional ones (CUDA, FIFOs on the platform)
+ALLOWED = [("runtime/conftest.py", "torch.cuda.is_available()"), ("", "mkfifo"), ("", "no FIFOs on this system")]
 
 
 def test_every_other_skip_in_tests_is_genuinely_conditional():

@@ -9,12 +9,12 @@ from click.testing import CliRunner
 
 from mmstn_runtime.cli.main import main as mmstn
 from mmstn_runtime.learning.shipped import DEFAULT_WEIGHTS
-from tests.conftest import SHARED_DATA
+from tests.conftest import SHARED_DATA, requires
 
 TEST = SHARED_DATA / "300w" / "testset" / "helen"
-pytestmark = [pytest.mark.skipif(not os.path.isfile(DEFAULT_WEIGHTS), reason="no shipped weights"),
-              pytest.mark.skipif(not TEST.is_dir(),
-                                 reason="../shared/data/300w is not present")]
+# skips locally, fails in CI (MMSTN_REQUIRE_DATA=1): the weights are committed, the data mirrored
+pytestmark = [requires(os.path.isfile(DEFAULT_WEIGHTS), f"{DEFAULT_WEIGHTS} (the shipped weights) is not present"),
+              requires(TEST.is_dir(), "../shared/data/300w is not present")]
 
 
 @pytest.fixture(scope="module")
