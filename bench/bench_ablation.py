@@ -11,7 +11,8 @@ chose it (``best_val`` of the checkpoint), then on ``--data`` (the 300-W common 
 figures only) NME 68 by the outer-eye distance, failure rate at 8 %, and the texture figures
 of ``learning/texture_metrics.py`` (flip consistency, bilateral symmetry: RMS in [0, 1] over the
 texels seen on both sides). Per arm: mean ± sample standard deviation and [min, max] over its
-seeds. Writes ``OUT/table.md`` and ``OUT/summary.json``.
+seeds. Writes ``OUT/table.md`` and ``OUT/summary.json`` (and ``OUT/ARM/RUN/score.json``, reused
+while it is newer than the run's ``best.pt``).
 """
 from __future__ import annotations
 
@@ -36,6 +37,10 @@ FIGURES = ("val_nme", "nme68", "failure8", "flip_consistency", "bilateral_symmet
 
 def score_run(label, run, data, out, threads):
     ckpt = os.path.join(run, "best.pt")
+    cached = os.path.join(out, "score.json")
+    if os.path.isfile(cached) and os.path.getmtime(cached) > os.path.getmtime(ckpt):
+        with open(cached) as f:  # scored before, from this very best.pt
+            return json.load(f)
     state = torch.load(ckpt, map_location="cpu", weights_only=True)
     val = state.get("best_val")  # the lowest validation NME of the run (the one best.pt holds)
     val_nme = float(val) if isinstance(val, (int, float)) else float("nan")
@@ -46,9 +51,11 @@ def score_run(label, run, data, out, threads):
     with open(os.path.join(out, "metrics.json")) as f:
         o68 = json.load(f)["landmarks_300w"]["subsets"]["68"]["outer_eye"]
     tex = texture_part(label, ckpt, data, out, threads)
-    return {"run": run, "step": int(state.get("step", -1)), "val_nme": val_nme,
-            "nme68": o68["mean"], "failure8": o68["failure_0.08"],
-            "flip_consistency": tex["flip_consistency"], "bilateral_symmetry": tex["bilateral_symmetry"]}
+    score = {"run": run, "step": int(state.get("step", -1)), "val_nme": val_nme,
+             "nme68": o68["mean"], "failure8": o68["failure_0.08"],
+             "flip_consistency": tex["flip_consistency"], "bilateral_symmetry": tex["bilateral_symmetry"]}
+    write_text(cached, json.dumps(score, indent=1) + "\n")
+    return score
 
 
 def spread(values):
