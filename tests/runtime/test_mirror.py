@@ -56,8 +56,8 @@ def test_mirrored_theta_draws_the_mirrored_grid_exactly():
     q, _ = theta_to_points(mirror_theta(theta, mirror, S), model.mean, model.basis)
     want = torch.stack([(S - 1) - p[..., 0], p[..., 1]], -1).flip(2)  # texel j <-> W - 1 - j
     err = float((q - want).abs().max())
-    assert err < 1e-9, err  # achieved 2e-13 px
-    assert float(mirror.residual.max()) < 1e-9  # the basis is closed
+    assert err < 1e-9, err  # achieved 2.8e-14 px
+    assert float(mirror.residual.max()) < 1e-9  # the basis is closed (achieved 1.3e-15)
     assert not torch.allclose(mirror.A, mirror.A.T, atol=1e-3)  # a transposed A would show
     # mirroring twice is the identity
     back = mirror_theta(mirror_theta(theta, mirror, S), mirror, S)
@@ -112,9 +112,9 @@ def test_flip_averaged_localiser_is_flip_equivariant():
     th = fa(images)
     th_flip = fa(images.flip(-1))
     err = float((th_flip - mirror_theta(th, fa.mirror, S)).abs().max().detach())
-    assert err < 1e-9, err  # achieved 1e-14
+    assert err < 1e-9, err  # achieved 1.8e-15
     plain = loc(images)
-    assert float((th - plain).abs().max().detach()) > 1e-2  # the average is not the plain prediction
+    assert float((th - plain).abs().max().detach()) > 1e-2  # the average is not the plain prediction (20.7 apart)
 
 
 @pytest.mark.slow
@@ -142,7 +142,8 @@ def test_sfm_mirror_map_moves_the_landmarks_with_the_mirror(sfm_300w_model):
     want = lm[:, perm].clone()
     want[..., 0] = 127 - want[..., 0]
     err = (lm_m - want).norm(dim=-1)  # px, on a face about 135 px wide
-    # achieved: mean 0.79 px, max 3.7 px (jaw); with alpha = 0 (no closure error) 0.32 px, which
-    # is the landmark definitions' own asymmetry on the SFM; alpha' = alpha instead of A alpha
-    # fails these bounds (seen), as does a sign error in yaw or roll
-    assert float(err.mean()) < 0.85 and float(err.max()) < 4.0, (float(err.mean()), float(err.max()))
+    # achieved: mean 0.79 px, max 2.21 px; with alpha = 0 (no closure error) mean 0.32, max
+    # 1.55 px, which is the landmark definitions' own asymmetry on the SFM; alpha' = alpha
+    # instead of A alpha gives mean 0.99, max 4.63 px and fails both bounds (seen), as does a
+    # sign error in yaw or roll
+    assert float(err.mean()) < 0.85 and float(err.max()) < 2.5, (float(err.mean()), float(err.max()))
