@@ -16,9 +16,9 @@ from mmstn_format.atomic import atomic_path
 from .contour import ContourCurves
 from .errors import AssetError
 from mmstn_format.files import not_a_regular_file
-from mmstn_format.ranges import attr_text, length_problem, unit_square_problem
+from mmstn_format.ranges import attr_text, length_problem, unit_square_problem, units_problem
 from mmstn_format.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, probe_readable, unsafe_object
-from mmstn_format.schema import MODEL_FORMAT as FORMAT, MODEL_FORMAT_VERSION as FORMAT_VERSION
+from mmstn_format.schema import MODEL_FORMAT as FORMAT, MODEL_FORMAT_VERSION as FORMAT_VERSION, MODEL_UNITS
 
 REQUIRED_ATTRS = ("format", "format_version", "units", "height", "width", "n_identity", "n_expression", "source", "provenance")
 
@@ -72,7 +72,7 @@ def write_model(path, image: GeometryImage) -> None:
     with atomic_path(path) as temporary:
         with h5py.File(temporary, "w") as f:
             f.attrs.update({
-                "format": FORMAT, "format_version": FORMAT_VERSION, "units": "mm",
+                "format": FORMAT, "format_version": FORMAT_VERSION, "units": MODEL_UNITS,
                 "height": image.height, "width": image.width,
                 "n_identity": image.n_identity, "n_expression": image.n_expression,
                 "source": image.source,
@@ -259,8 +259,9 @@ def validate_file(path) -> list[str]:
         version = numbers["format_version"]
         if version != FORMAT_VERSION:
             return [f"format_version {version} is not supported (this reader knows {FORMAT_VERSION})"]
-        if texts["units"] != "mm":
-            return [f"units are {texts['units']!r}, expected 'mm'"]
+        units = units_problem(f.attrs)
+        if units:
+            return [units]
         needed = ["mean", "basis", "basis_names", "faces", "valid", "source/vertices", "source/faces", "source/uv"]
         absent = [k for k in needed if k not in f]
         if absent:

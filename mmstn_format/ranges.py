@@ -11,7 +11,7 @@ from typing import Optional
 
 import numpy as np
 
-__all__ = ["MAX_ABS_MM", "length_problem", "unit_square_problem", "attr_text"]
+__all__ = ["MAX_ABS_MM", "length_problem", "unit_square_problem", "attr_text", "units_problem"]
 
 #: the largest |coordinate| in mm a model may hold in ``mean``, ``basis`` (mm per unit
 #: coefficient) and ``source/vertices``: 10 m. A head is about 0.25 m across (an SFM build
@@ -59,4 +59,21 @@ def attr_text(value) -> Optional[str]:
         return bytes(value).decode("utf-8", "replace")
     if isinstance(value, str):
         return str(value)
+    return None
+
+
+def units_problem(attrs) -> Optional[str]:
+    """None when the root attributes ``attrs`` hold ``units`` = :data:`~mmstn_format.schema.MODEL_UNITS`
+    (str or bytes), else the problem: missing, not one string, or another unit (the writer and
+    both readers, the asset checker and the runtime loader, apply this one rule)."""
+    from mmstn_format.schema import MODEL_UNITS
+
+    if "units" not in attrs:
+        return f"the units attribute is missing, expected {MODEL_UNITS!r}"
+    units = attr_text(attrs["units"])
+    if units is None:
+        return f"the units attribute is not a string, expected {MODEL_UNITS!r}"
+    if units != MODEL_UNITS:
+        return (f"units are {units!r}, expected {MODEL_UNITS!r} (the runtime reads every "
+                f"length in {MODEL_UNITS})")
     return None

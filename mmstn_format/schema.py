@@ -6,5 +6,7 @@ the reader (mmstn_runtime.core.model) both take them from here."""
 MODEL_FORMAT = "mmstn-geometry-image"
 #: ``format_version`` the writer stores; readers accept this major version
 MODEL_FORMAT_VERSION = 1
+#: root attribute ``units``: every length of the file (mean, basis, source vertices)
+MODEL_UNITS = "mm"
 
-__all__ = ["MODEL_FORMAT", "MODEL_FORMAT_VERSION"]
+__all__ = ["MODEL_FORMAT", "MODEL_FORMAT_VERSION", "MODEL_UNITS"]

@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from mmstn_format.files import not_a_regular_file
-from mmstn_format.ranges import attr_text, length_problem, unit_square_problem
+from mmstn_format.ranges import length_problem, unit_square_problem, units_problem
 from mmstn_format.safe_hdf5 import CHECKSUM_ATTR, datasets_sha256, probe_readable, unsafe_object
 from mmstn_format.schema import MODEL_FORMAT, MODEL_FORMAT_VERSION
 from mmstn_runtime.core.contour import JawCurves, contour_tensors, read_contour_group
@@ -183,14 +183,9 @@ class GeometryImageModel(nn.Module):
                     f"is not supported, expected {FORMAT_MAJOR}")
             # every length is read as mm (the STN's scale, the value ranges, the fit's prior):
             # a model in another unit would load and fit wrongly without a word
-            if "units" not in f.attrs:
-                raise ModelFormatError(f"{path}: the units attribute is missing, expected 'mm'")
-            units = attr_text(f.attrs["units"])
-            if units is None:
-                raise ModelFormatError(f"{path}: the units attribute is not a string, expected 'mm'")
-            if units != "mm":
-                raise ModelFormatError(f"{path}: units are {units!r}, expected 'mm' (the runtime "
-                                       "reads every length in mm)")
+            problem = units_problem(f.attrs)
+            if problem:
+                raise ModelFormatError(f"{path}: {problem}")
 
             def need(key, ndim, last=None):
                 if key not in f or not isinstance(f[key], h5py.Dataset):
