@@ -71,9 +71,7 @@ class ExportableSTN(nn.Module):
 
         if not isinstance(stn, MorphableSTN):
             raise ExportError(f"expected a MorphableSTN, got {type(stn).__name__}")
-        if stn.visibility not in STN_VISIBILITY:
-            raise ExportError(f"the STN's visibility {stn.visibility!r} is not exported (only "
-                              f"{', '.join(STN_VISIBILITY)}); export the localiser alone")
+        _check_visibility(stn)
         from mmstn_runtime.core.geometry import vertex_normal_z
 
         m = stn.model
@@ -113,6 +111,12 @@ class ExportableSTN(nn.Module):
         texture = F.grid_sample(images, planes.permute(0, 2, 3, 1), mode="bilinear",
                                 padding_mode="zeros", align_corners=True)
         return texture, mask
+
+
+def _check_visibility(stn) -> None:
+    if stn.visibility not in STN_VISIBILITY:
+        raise ExportError(f"the STN's visibility {stn.visibility!r} is not exported (only "
+                          f"{', '.join(STN_VISIBILITY)}); export the localiser alone (--no-stn)")
 
 
 def _require_exporter() -> None:
@@ -193,12 +197,13 @@ def export_stn(stn, image_size: int, path, overwrite: bool = False) -> str:
     """Write the STN's sampler as ONNX: ``images, theta -> texture, mask`` (:class:`ExportableSTN`)."""
     _require_exporter()
     path = _check_output(path, overwrite)
+    from mmstn_runtime.learning.localiser import theta_bias
+
     module = ExportableSTN(stn, image_size).eval()
     g = torch.Generator().manual_seed(0)
     images = torch.rand(2, 3, int(image_size), int(image_size), generator=g)
-    theta = torch.zeros(2, 6 + stn.model.n_basis)
-    theta[:, 3:5] = (image_size - 1) / 2.0
-    theta[:, 5] = float(torch.log(torch.tensor(0.6 * image_size / max(stn.model.width_mm(), 1e-6))))
+    # an example theta: a frontal face at the image centre, 60 % of its width
+    theta = theta_bias(stn.model.n_basis, int(image_size), stn.model.width_mm()).repeat(2, 1)
     _export(module, (images, theta), ("images", "theta"), ("texture", "mask"), path)
     return path
 
@@ -222,9 +227,8 @@ def export_loaded(stn, localiser, cfg, out_dir, with_stn: bool = True,
     loc_path = _check_output(os.path.join(out_dir, "localiser.onnx"), overwrite)
     stn_path = _check_output(os.path.join(out_dir, "stn.onnx"), overwrite) if with_stn else None
     meta_path = _check_output(os.path.join(out_dir, "export.json"), overwrite)
-    if with_stn and stn.visibility not in STN_VISIBILITY:
-        raise ExportError(f"the STN's visibility {stn.visibility!r} is not exported (only "
-                          f"{', '.join(STN_VISIBILITY)}); pass --no-stn")
+    if with_stn:
+        _check_visibility(stn)
     D = stn.model.n_basis
     export_localiser(localiser, size, loc_path, overwrite=True)
     if with_stn:
@@ -253,6 +257,5 @@ def export_checkpoint(checkpoint, out_dir, with_stn: bool = True, overwrite: boo
     ``torch.load(weights_only=True)``)."""
     from mmstn_runtime.learning.checkpoint import load_for_inference
 
-    _require_exporter()
     stn, localiser, cfg = load_for_inference(checkpoint, model_path=model_path)
     return export_loaded(stn, localiser, cfg, out_dir, with_stn, overwrite)
