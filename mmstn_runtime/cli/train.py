@@ -55,17 +55,8 @@ def _resolve_checkpoint(checkpoint):
 
 
 def _load_checkpoint(checkpoint, model_path, jaw=None, device="cpu", flip_average=False):
-    stn, localiser, cfg = _load_checkpoint_plain(checkpoint, model_path, jaw, device)
-    if flip_average:
-        from mmstn_runtime.learning.flip_average import FlipAveraged
-        try:
-            localiser = FlipAveraged(localiser, stn.model)
-        except ValueError as e:
-            raise click.ClickException(f"--flip-average: {e}") from None
-    return stn, localiser, cfg
-
-
-def _load_checkpoint_plain(checkpoint, model_path, jaw=None, device="cpu"):
+    """``(stn, localiser, cfg)`` of ``checkpoint`` (default: the shipped file) or a one-line
+    error; ``flip_average``: the localiser wrapped in learning/flip_average.FlipAveraged."""
     import pickle
 
     import torch
@@ -77,12 +68,19 @@ def _load_checkpoint_plain(checkpoint, model_path, jaw=None, device="cpu"):
     from mmstn_runtime.core.model import ModelFormatError
     from mmstn_runtime.learning.checkpoint import CheckpointError, load_for_inference
     try:
-        return load_for_inference(checkpoint, model_path, device=device, jaw=jaw)
+        stn, localiser, cfg = load_for_inference(checkpoint, model_path, device=device, jaw=jaw)
     except (ModelFormatError, CheckpointError) as e:
         raise _fail(e) from None
     except (ValueError, OSError, KeyError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
         text = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise click.ClickException(f"{checkpoint}: not a readable mmstn checkpoint ({type(e).__name__}: {text})") from None
+    if flip_average:
+        from mmstn_runtime.learning.flip_average import FlipAveraged
+        try:
+            localiser = FlipAveraged(localiser, stn.model)
+        except ValueError as e:  # a model whose geometry image is not mirror-symmetric
+            raise click.ClickException(f"--flip-average: {e}") from None
+    return stn, localiser, cfg
 
 
 def _texture_stn(stn, cfg, size: int):
