@@ -30,12 +30,13 @@ what the original meant with ``normalisation="original"``.
 """
 from __future__ import annotations
 
+import math
 from typing import Optional
 
 import torch
 
 __all__ = ["symmetry_loss", "siamese_loss", "landmark_loss", "prior_loss", "PAPER_WEIGHTS",
-           "NORMALISATIONS", "INTENSITY_SCALE", "SIAMESE_SIGNS"]
+           "NORMALISATIONS", "INTENSITY_SCALE", "SIAMESE_SIGNS", "LANDMARK_FORMS", "wing"]
 
 PAPER_WEIGHTS = {"landmark": 0.8998, "prior": 0.1, "siamese": 1e-4, "symmetry": 1e-4}
 #: how the image losses are normalised (see the module docstring)
@@ -44,6 +45,8 @@ NORMALISATIONS = ("original", "mean")
 INTENSITY_SCALE = 255.0
 #: the sign of the Siamese gradient on the flipped texture (see :func:`siamese_loss`)
 SIAMESE_SIGNS = ("true", "original")
+#: the per-point penalty of :func:`landmark_loss`
+LANDMARK_FORMS = ("squared", "wing")
 
 
 def _check_texture(texture: torch.Tensor, mask: Optional[torch.Tensor], name: str = "texture"):
@@ -172,21 +175,45 @@ def siamese_loss(texture: torch.Tensor, texture_flipped: torch.Tensor,
     return (delta ** 2).sum() / count
 
 
-def landmark_loss(predicted: torch.Tensor, target: torch.Tensor,
-                  confidence: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """Confidence-weighted sum of squared pixel errors, summed over the batch.
+def wing(distance: torch.Tensor, width: float = 10.0, curvature: float = 2.0) -> torch.Tensor:
+    """The wing penalty of a distance ``d >= 0`` (Feng et al., "Wing Loss for Robust Facial
+    Landmark Localisation with CNNs", CVPR 2018, eq. 5): ``w ln(1 + d / eps)`` for ``d < w``,
+    ``d - C`` beyond, ``C = w - w ln(1 + w / eps)`` (continuous at ``w``; the slope is
+    ``w / (eps + d)`` below ``w``, from ``w / eps`` at 0 down to ``w / (eps + w)``, and 1 past
+    it, as in the paper). Same units as ``d`` (px here).
 
-    ``sum_b sum_l c_bl · |p_bl - y_bl|²``. A zero confidence marks a missing landmark; its
-    target may be NaN (it is never touched).
+    Args:
+        distance: any shape, >= 0.
+        width: w > 0, where the log part ends.
+        curvature: eps > 0, the log part's scale (small: sharper near 0).
+    """
+    c = width - width * math.log1p(width / curvature)
+    return torch.where(distance < width, width * torch.log1p(distance / curvature), distance - c)
+
+
+def landmark_loss(predicted: torch.Tensor, target: torch.Tensor,
+                  confidence: Optional[torch.Tensor] = None, form: str = "squared",
+                  wing_width: float = 10.0, wing_curvature: float = 2.0) -> torch.Tensor:
+    """Confidence-weighted sum of per-point penalties, summed over the batch.
+
+    ``form="squared"`` (the paper's): ``sum_b sum_l c_bl · |p_bl - y_bl|²`` px².
+    ``form="wing"``: ``sum_b sum_l c_bl · wing(|p_bl - y_bl|)`` (:func:`wing` of the point's
+    Euclidean distance, px): errors of a few pixels weigh more, and outliers less, than under
+    the square. A zero confidence marks a missing landmark; its target may be NaN (it is never
+    touched).
 
     Args:
         predicted: ``(B, L, 2)`` pixels.
         target: ``(B, L, 2)`` pixels.
         confidence: ``(B, L)`` >= 0; None = all ones.
+        form: one of ``LANDMARK_FORMS``.
+        wing_width, wing_curvature: w and eps of :func:`wing`, px.
 
     Returns:
         scalar.
     """
+    if form not in LANDMARK_FORMS:
+        raise ValueError(f"form must be one of {', '.join(LANDMARK_FORMS)}, got {form!r}")
     if predicted.ndim != 3 or predicted.shape[-1] != 2:
         raise ValueError(f"predicted must be (B, L, 2), got {tuple(predicted.shape)}")
     if target.shape != predicted.shape:
@@ -197,8 +224,12 @@ def landmark_loss(predicted: torch.Tensor, target: torch.Tensor,
         raise ValueError(f"confidence must be {tuple(predicted.shape[:2])}, "
                          f"got {tuple(confidence.shape)}")
     use = confidence > 0
-    sq = ((predicted - torch.where(use[..., None], target, predicted.detach())) ** 2).sum(-1)
-    return torch.where(use, confidence.to(predicted.dtype) * sq, torch.zeros_like(sq)).sum()
+    per_point = ((predicted - torch.where(use[..., None], target, predicted.detach())) ** 2).sum(-1)
+    if form == "wing":
+        # sqrt's gradient at 0 is infinite: 1e-12 px^2 under the root (1e-6 px) keeps it finite
+        per_point = wing(torch.sqrt(per_point + 1e-12), wing_width, wing_curvature)
+    return torch.where(use, confidence.to(predicted.dtype) * per_point,
+                       torch.zeros_like(per_point)).sum()
 
 
 def prior_loss(alpha: torch.Tensor) -> torch.Tensor:

@@ -48,6 +48,7 @@ def build_localiser(cfg, model) -> Localiser:
                                dropout=lc.get("dropout", 0.5),
                                # checkpoints written before the key existed used "avg"
                                pool=lc.get("pool", "avg"),
+                               compact_blocks=lc.get("compact_blocks", 0),
                                # ... and before these, no input normalisation (the identity)
                                **Localiser.normalisation_kwargs(lc))
 

@@ -203,10 +203,23 @@ def load_for_inference(checkpoint, model_path=None, device=None, jaw=None):
     return stn, localiser, cfg
 
 
-def load_localiser_state(localiser, state: dict, checkpoint) -> None:
+#: the state-dict prefix of the compact backbone's residual blocks (localiser.compact_backbone)
+GROWN_PREFIX = "backbone.refine."
+
+
+def load_localiser_state(localiser, state: dict, checkpoint, grow: bool = False) -> int:
     """``localiser.load_state_dict(state)`` with a one-line CheckpointError naming the first
-    mismatching tensor (a checkpoint of another model size or architecture)."""
+    mismatching tensor (a checkpoint of another model size or architecture).
+
+    ``grow=True`` (fine-tuning, ``localiser.init_from``): the localiser may hold residual blocks
+    the checkpoint lacks (``localiser.compact_blocks``); they keep their identity start, so the
+    grown localiser computes what the checkpoint's did. Returns the number of such tensors."""
     own = localiser.state_dict()
+    if grow:
+        added = [k for k in own if k.startswith(GROWN_PREFIX) and k not in state]
+        own = {k: v for k, v in own.items() if k not in set(added)}
+    else:
+        added = []
     for key, value in state.items():
         if key in own and hasattr(value, "shape") and tuple(value.shape) != tuple(own[key].shape):
             raise CheckpointError(
@@ -219,4 +232,5 @@ def load_localiser_state(localiser, state: dict, checkpoint) -> None:
             f"{checkpoint}: the localiser does not match ("
             + (f"missing {missing[0]}" + (f" and {len(missing) - 1} more" if len(missing) > 1 else "")
                if missing else f"unexpected {unexpected[0]}") + ")")
-    localiser.load_state_dict(state)
+    localiser.load_state_dict(state, strict=not added)
+    return len(added)

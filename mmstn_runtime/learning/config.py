@@ -10,7 +10,7 @@ import copy
 import os
 from typing import Dict
 
-from mmstn_runtime.core.losses import NORMALISATIONS, SIAMESE_SIGNS
+from mmstn_runtime.core.losses import LANDMARK_FORMS, NORMALISATIONS, SIAMESE_SIGNS
 from mmstn_runtime.core.model import JAW_CONVENTIONS
 from mmstn_runtime.learning.localiser import (BACKBONES, CHANNEL_ORDERS, COMPACT_POOLS, HEAD_INITS,
                                               INPUT_RANGES)
@@ -29,6 +29,9 @@ DEFAULT_CONFIG: Dict[str, dict] = {
                 "occlusion": 0.3, "occlusion_size": 0.4},
     "localiser": {"backbone": "compact", "weights": "", "init_from": "", "fill": 0.6, "init_std": 1e-3,
                   "pool": "spatial",
+                  # residual blocks per stage of the compact backbone (0: none; a plain
+                  # checkpoint grows into them through init_from, localiser.compact_backbone)
+                  "compact_blocks": 0,
                   # switches to the original's localiser (docs/training.md, "Localiser"): the
                   # vgg16 backbone's Dropout between fc6 and fc7 (0: none, as the original's
                   # x36), and the head's initial weights ("original": xavier x 0.001)
@@ -39,6 +42,9 @@ DEFAULT_CONFIG: Dict[str, dict] = {
                   "input_std": [1.0, 1.0, 1.0]},
     "loss": {"normalisation": "original", "landmark": 0.8998, "prior": 0.1, "siamese": 1e-4,
              "symmetry": 1e-4,
+             # the landmark term per point: "squared" |p - y|^2 px^2 (the paper's), or "wing"
+             # (Feng et al., CVPR 2018) of the distance, w ln(1 + d / eps) below w, px of the input
+             "landmark_form": "squared", "wing_width": 10.0, "wing_curvature": 2.0,
              "equivariant_siamese": False,
              # "original": the flipped image's gradient has the image's sign, as the original's
              # repelem (layer/vl_nnsiamese.m; docs/runtime.md)
@@ -61,6 +67,7 @@ _CHOICES = {
     ("model", "source"): ("", "sfm", "generic", "bfm2009", "bfm2017", "matlab"),
     ("loss", "normalisation"): NORMALISATIONS,
     ("loss", "siamese_sign"): SIAMESE_SIGNS,
+    ("loss", "landmark_form"): LANDMARK_FORMS,
     ("localiser", "head_init"): HEAD_INITS,
     ("data", "kind"): ("auto", "ibug", "aflw", "unlabelled", "synthetic"),
     ("data", "crop"): ("auto", "rect", "landmarks", "none"),
@@ -84,9 +91,9 @@ _MINIMUM = {
     ("optim", "batch_size"): 1, ("optim", "epochs"): 1, ("optim", "max_steps"): 0,
     ("optim", "warmup_steps"): 0, ("optim", "grad_clip"): 0.0, ("log", "every"): 1,
     ("log", "checkpoint_every"): 0, ("log", "val_every_epochs"): 0,
-    ("log", "val_max_images"): 0, ("run", "threads"): 0,
+    ("log", "val_max_images"): 0, ("run", "threads"): 0, ("localiser", "compact_blocks"): 0,
 }
-_POSITIVE = {("data", "margin"), ("localiser", "fill"), ("optim", "lr"), ("optim", "head_lr_mult"),
+_POSITIVE = {("loss", "wing_width"), ("loss", "wing_curvature"), ("data", "margin"), ("localiser", "fill"), ("optim", "lr"), ("optim", "head_lr_mult"),
              ("optim", "head_bias_lr_mult")}
 _BELOW_ONE = {("data", "val_fraction"), ("optim", "momentum"), ("localiser", "dropout")}
 #: largest allowed value (inclusive): past these a run allocates without bound (a 100000 px grid
@@ -97,7 +104,8 @@ _MAXIMUM = {
     ("optim", "lr"): 10.0, ("optim", "head_lr_mult"): 1e4, ("optim", "head_bias_lr_mult"): 1e4,
     ("loss", "landmark"): 1e12, ("loss", "prior"): 1e12, ("loss", "siamese"): 1e12,
     ("loss", "symmetry"): 1e12, ("localiser", "init_std"): 10.0, ("data", "margin"): 100.0,
-    ("localiser", "fill"): 100.0,
+    ("localiser", "fill"): 100.0, ("localiser", "compact_blocks"): 8,
+    ("loss", "wing_width"): 1e4, ("loss", "wing_curvature"): 1e4,
 }
 
 

@@ -12,12 +12,12 @@ centre, scaled so the model's width fills ``fill`` (60 %) of the input width.
 from __future__ import annotations
 
 import math
-from typing import List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence
 
 import torch
 from torch import nn
 
-from mmstn_runtime.learning.backbones import build_backbone
+from mmstn_runtime.learning.backbones import BasicBlock, build_backbone
 
 __all__ = ["Localiser", "InputNormalisation", "compact_backbone", "theta_bias", "BACKBONES",
            "COMPACT_POOLS", "CHANNEL_ORDERS", "INPUT_RANGES", "KNOWN_INPUT_NORMALISATIONS",
@@ -122,9 +122,44 @@ class _CoordChannels(nn.Module):
 COMPACT_POOLS = ("avg", "spatial")
 
 
+class _CompactWithBlocks(nn.Sequential):
+    """The compact backbone's layers (the same names, so a state dict of the plain backbone
+    loads into it) with residual blocks after some of its ReLUs, held in ``refine`` (a
+    ModuleDict keyed by the index of the ReLU they follow)."""
+
+    def __init__(self, layers: List[nn.Module], refine: Dict[int, nn.Module]):
+        super().__init__(*layers)
+        self.refine = nn.ModuleDict({str(k): v for k, v in refine.items()})
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for name, layer in self._modules.items():
+            if name == "refine":
+                continue
+            x = layer(x)
+            if name in self.refine:
+                x = self.refine[name](x)
+        return x
+
+
+def _identity_blocks(channels: int, n: int) -> nn.Sequential:
+    """``n`` ResNet basic blocks (two 3 x 3 convs, stride 1) whose last BatchNorm scale is 0:
+    each is the identity on a ReLU's output (``relu(x + 0) = x`` for ``x >= 0``) until it
+    learns, so a grown localiser starts as the function it was grown from."""
+    blocks = [BasicBlock(channels, channels) for _ in range(n)]
+    for b in blocks:
+        nn.init.zeros_(b.bn2.weight)
+    return nn.Sequential(*blocks)
+
+
 def compact_backbone(in_channels: int = 3, width: int = 32, pool: str = "avg",
-                     grid: int = 4, reduce: int = 64) -> nn.Module:
+                     grid: int = 4, reduce: int = 64, blocks: int = 0) -> nn.Module:
     """A five-stage stride-2 CNN (3 x 3 conv, BatchNorm, ReLU).
+
+    ``blocks > 0``: that many residual basic blocks (stride 1, the stage's width) after each of
+    the last four stages (at 32, 16, 8 and 4 px of a 128 px input), initialised to the identity
+    (:func:`_identity_blocks`); the plain layers keep their names, so ``localiser.init_from`` can
+    grow a trained plain localiser into one with blocks (``blocks = 1``: 1,568,640 more
+    parameters; 105 M multiply-adds a 128 px image against the plain backbone's 30 M).
 
     ``pool="avg"``: global average pooling, features ``(B, 8 * width)``.
     ``pool="spatial"``: x / y coordinate channels on the input (CoordConv), a 1 x 1 conv to
@@ -139,17 +174,22 @@ def compact_backbone(in_channels: int = 3, width: int = 32, pool: str = "avg",
     if pool == "spatial":
         layers.append(_CoordChannels())
         c += 2
+    if blocks < 0:
+        raise ValueError(f"blocks must be >= 0, got {blocks}")
+    refine: Dict[int, nn.Module] = {}
     for i, out in enumerate([width, width, 2 * width, 4 * width, 8 * width]):
         layers += [nn.Conv2d(c, out, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(out),
                    nn.ReLU(inplace=True)]
         c = out
+        if blocks and i >= 1:
+            refine[len(layers) - 1] = _identity_blocks(out, blocks)
     if pool == "avg":
         layers += [nn.AdaptiveAvgPool2d(1), nn.Flatten()]
     else:
         layers += [nn.Conv2d(c, reduce, 1, bias=False), nn.BatchNorm2d(reduce),
                    nn.ReLU(inplace=True), nn.AdaptiveAvgPool2d(grid), nn.Flatten()]
         c = reduce * grid * grid
-    net = nn.Sequential(*layers)
+    net = _CompactWithBlocks(layers, refine) if refine else nn.Sequential(*layers)
     net.out_features = c
     return net
 
@@ -199,6 +239,8 @@ class Localiser(nn.Module):
             start at the image centre is ``theta_bias``).
         dropout: the vgg16 backbone's Dropout between fc6 and fc7; 0: none (the original's).
         pool: the compact backbone's pooling, one of ``COMPACT_POOLS``.
+        compact_blocks: the compact backbone's residual blocks per stage (``blocks`` of
+            :func:`compact_backbone`; 0: none, the shipped localiser).
         input_mean, input_std: ``(C,)`` per-channel mean and std of :class:`InputNormalisation`
             in ``input_range`` units and the backbone's channel order (None: 0 and 1).
         channel_order: "rgb" or "bgr", the order the backbone's weights expect.
@@ -210,12 +252,15 @@ class Localiser(nn.Module):
                  init_std: float = 1e-3, fill: float = 0.6, pool: str = "avg",
                  input_mean: Optional[Sequence[float]] = None,
                  input_std: Optional[Sequence[float]] = None, channel_order: str = "rgb",
-                 input_range: float = 1.0, head_init: str = "normal", dropout: float = 0.5):
+                 input_range: float = 1.0, head_init: str = "normal", dropout: float = 0.5,
+                 compact_blocks: int = 0):
         super().__init__()
         if backbone not in BACKBONES:
             raise ValueError(f"backbone must be one of {', '.join(BACKBONES)}, got {backbone!r}")
         if head_init not in HEAD_INITS:
             raise ValueError(f"head_init must be one of {', '.join(HEAD_INITS)}, got {head_init!r}")
+        if compact_blocks and backbone != "compact":
+            raise ValueError(f"compact_blocks applies to the compact backbone only, not {backbone!r}")
         if backbone == "compact":
             if weights is not None:
                 raise ValueError("weights apply to the vgg16 and resnet backbones only; load a "
@@ -225,7 +270,7 @@ class Localiser(nn.Module):
         self.normalise = InputNormalisation(in_channels, input_mean, input_std, channel_order,
                                             input_range)
         if backbone == "compact":
-            self.backbone = compact_backbone(in_channels, pool=pool)
+            self.backbone = compact_backbone(in_channels, pool=pool, blocks=compact_blocks)
         else:
             self.backbone = build_backbone(backbone, weights, dropout)
         self.head = nn.Linear(self.backbone.out_features, 6 + n_basis)

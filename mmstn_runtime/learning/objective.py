@@ -58,7 +58,9 @@ def loss_terms(out, batch, landmark_available: torch.Tensor, loss_cfg: dict) -> 
     B = batch["n"]
     conf = batch["confidence"] * landmark_available.to(out.landmarks.dtype)[None]
     target = torch.where(conf[..., None] > 0, batch["landmarks"], torch.zeros_like(batch["landmarks"]))
-    lm = landmark_loss(out.landmarks, target, conf)
+    # configs written before loss.landmark_form existed trained with the square
+    lm = landmark_loss(out.landmarks, target, conf, loss_cfg.get("landmark_form", "squared"),
+                       loss_cfg.get("wing_width", 10.0), loss_cfg.get("wing_curvature", 2.0))
     pr = prior_loss(out.theta[:, 6:])
     C = out.texture.shape[1]
     m = out.mask

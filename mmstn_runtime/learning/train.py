@@ -52,8 +52,9 @@ def resumed_from_checkpoint(out_dir, resume: bool) -> bool:
 
 def init_localiser_from(localiser, path) -> None:
     """``localiser.init_from``: start from the localiser weights of a training checkpoint or a
-    shipped file (fine-tuning; the same architecture and model size, checked strictly; the
-    optimiser and schedule start afresh).
+    shipped file (fine-tuning; the same architecture and model size, checked strictly, except
+    that a compact localiser with ``compact_blocks`` grows from one without: the blocks start as
+    the identity; the optimiser and schedule start afresh).
 
     Raises:
         CheckpointError: unreadable, not an mmstn checkpoint, or another architecture."""
@@ -62,8 +63,9 @@ def init_localiser_from(localiser, path) -> None:
     ck = read_checkpoint(path)
     if not isinstance(ck.get("localiser"), dict):
         raise CheckpointError(f"{path}: not an mmstn checkpoint (no localiser weights)")
-    load_localiser_state(localiser, ck["localiser"], path)
-    log.info("localiser initialised from %s", path)
+    added = load_localiser_state(localiser, ck["localiser"], path, grow=True)
+    log.info("localiser initialised from %s%s", path,
+             f" ({added} tensors of residual blocks it lacks start as the identity)" if added else "")
 
 
 def train_one_epoch(stn, localiser, optimizer, scheduler, loader, cfg, state, hooks) -> bool:

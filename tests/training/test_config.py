@@ -22,7 +22,10 @@ def test_paper_defaults():
     """The defaults are the paper's recipe, in the original's normalisation."""
     assert DEFAULT_CONFIG["loss"] == {"normalisation": "original", "landmark": 0.8998,
                                       "prior": 0.1, "siamese": 1e-4, "symmetry": 1e-4,
-                                      "equivariant_siamese": False, "siamese_sign": "true"}
+                                      "equivariant_siamese": False, "siamese_sign": "true",
+                                      "landmark_form": "squared", "wing_width": 10.0,
+                                      "wing_curvature": 2.0}
+    assert DEFAULT_CONFIG["localiser"]["compact_blocks"] == 0
     # the switches to the original's localiser are off by default (today's behaviour)
     assert DEFAULT_CONFIG["localiser"]["dropout"] == 0.5
     assert DEFAULT_CONFIG["localiser"]["head_init"] == "normal"
@@ -37,6 +40,9 @@ def test_paper_defaults():
     ("[optim]\nbatch_size = 3.5\n", "optim.batch_size must be int, got 3.5"),
     ("[localiser]\nbackbone = 'vgg19'\n", "localiser.backbone must be one of compact, vgg16"),
     ("[localiser]\npool = 'max'\n", "localiser.pool must be one of avg, spatial, got 'max'"),
+    ("[loss]\nlandmark_form = 'l1'\n", "loss.landmark_form must be one of squared, wing, got 'l1'"),
+    ("[loss]\nwing_curvature = 0.0\n", "loss.wing_curvature must be > 0"),
+    ("[localiser]\ncompact_blocks = -1\n", "localiser.compact_blocks must be >= 0"),
     ("[loss]\nsiamese_sign = 'repelem'\n",
      "loss.siamese_sign must be one of true, original, got 'repelem'"),
     ("[localiser]\nhead_init = 'xavier'\n",
