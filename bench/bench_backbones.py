@@ -1,13 +1,15 @@
 """Localiser backbones side by side: parameters, training throughput, inference cost.
 
     .venv/bin/python bench/bench_backbones.py [--model build/model-10-6.h5] [--grid 112]
-        [--input 128] [--batch 32] [--steps 5] [--threads 2] [--backbones compact,mobilenet_v2,resnet18]
+        [--input 128] [--batch 32] [--steps 5] [--threads 2] [--backbones compact,compact+1,mobilenet_v2,resnet18]
 
 Per backbone, in one run (rounds alternate between the backbones, median per backbone, so a
 noisy machine slows all alike): one training step as ``mmstn train`` takes it without data
 loading (localiser forward on B images + their B flips, the STN, the losses of
 configs/300w.toml, backward, Adam), and the inference of localiser + STN under ``no_grad`` at
 batch 1 and 64. Ratios are against the first backbone (the compact one) of the same run.
+``compact+N``: the compact backbone with ``localiser.compact_blocks = N`` residual blocks per
+stage (configs/300w-lp-deep.toml).
 """
 from __future__ import annotations
 
@@ -26,7 +28,7 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--steps", type=int, default=5, help="rounds (each times every backbone)")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--backbones", default="compact,mobilenet_v2,resnet18")
+    ap.add_argument("--backbones", default="compact,compact+1,mobilenet_v2,resnet18")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -47,7 +49,9 @@ def main(argv=None):
              "landmarks": torch.rand(2 * B, L, 2) * S, "confidence": torch.ones(2 * B, L)}
     runs = {}
     for name in names:
-        cfg = merge_config({**base, "localiser": {"backbone": name, "pool": "spatial"}})
+        backbone, _, blocks = name.partition("+")
+        cfg = merge_config({**base, "localiser": {"backbone": backbone, "pool": "spatial",
+                                                  "compact_blocks": int(blocks or 0)}})
         loc = build_localiser(cfg, model)
         runs[name] = (cfg, loc, make_optimizer(cfg, loc))
 
