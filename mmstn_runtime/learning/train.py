@@ -232,14 +232,12 @@ def _remove_failed_start(out_dir) -> None:
         log.warning("could not remove the failed run's outputs in %s: %s", out_dir, e)
 
 
-def _train(cfg: dict, data, out_dir, max_steps: Optional[int], resume: bool, val,
-           progress: Optional[bool], overwrite: bool) -> dict:
-    from mmstn_runtime.learning.evaluate import evaluate
-
+def _start_process(cfg: dict):
+    """The process's rank, world size and device (the process group started under torchrun),
+    threads, determinism and seeds of ``[run]``: ``(rank, world, device)``."""
     rank, world, local_rank = dist_info()
-    distributed = world > 1
     device = pick_device(cfg, local_rank)
-    if distributed and not dist.is_initialized():
+    if world > 1 and not dist.is_initialized():
         init_process_group("nccl" if device.type == "cuda" else "gloo")
     if device.type == "cuda":
         torch.cuda.set_device(device)
@@ -250,16 +248,205 @@ def _train(cfg: dict, data, out_dir, max_steps: Optional[int], resume: bool, val
         torch.use_deterministic_algorithms(True)
         torch.backends.cudnn.benchmark = False
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-    seed = rc["seed"]
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
+    random.seed(rc["seed"])
+    np.random.seed(rc["seed"])
+    torch.manual_seed(rc["seed"])
+    return rank, world, device
+
+
+def _horizon(cfg: dict, steps_per_epoch: int, max_steps: Optional[int]) -> int:
+    """The run's last step: ``optim.epochs`` epochs, capped by ``optim.max_steps`` and the
+    caller's ``max_steps`` (0 / None: no cap)."""
+    horizon = cfg["optim"]["epochs"] * steps_per_epoch
+    if cfg["optim"]["max_steps"]:
+        horizon = min(horizon, cfg["optim"]["max_steps"])
+    if max_steps:
+        horizon = min(horizon, max_steps)
+    return horizon
+
+
+def _loaders(cfg: dict, train_ds, val_ds, sampler, local_B: int, seed: int):
+    """``(train loader, validation loader or None)``.
+
+    Each DataLoader iterator draws a base seed; from its own generator, not the global torch
+    RNG, so starting an epoch's iterator mid-epoch after --resume leaves the global draws
+    (the checkpointed RNG state) exactly as in an uninterrupted run."""
+    loader = DataLoader(train_ds, batch_size=local_B, sampler=sampler,
+                        generator=torch.Generator().manual_seed(seed),
+                        num_workers=cfg["data"]["num_workers"], drop_last=True,
+                        collate_fn=functools.partial(collate_with_flips, scheme=train_ds.scheme))
+    if val_ds is None or not len(val_ds):
+        return loader, None
+    vds = val_ds
+    if cfg["log"]["val_max_images"] and len(vds) > cfg["log"]["val_max_images"]:
+        vds = torch.utils.data.Subset(vds, range(cfg["log"]["val_max_images"]))
+    val_loader = DataLoader(vds, batch_size=max(local_B, 16), shuffle=False,
+                            generator=torch.Generator().manual_seed(seed),
+                            num_workers=cfg["data"]["num_workers"],
+                            collate_fn=functools.partial(collate_with_flips, scheme=val_ds.scheme,
+                                                         flips=False))
+    return loader, val_loader
+
+
+def _tensorboard(cfg: dict, out_dir: str, rank: int):
+    """A SummaryWriter into ``out_dir/tensorboard`` on rank 0 when ``log.tensorboard`` (None
+    when tensorboard is not installed)."""
+    if rank != 0 or not cfg["log"]["tensorboard"]:
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+        return SummaryWriter(os.path.join(out_dir, "tensorboard"))
+    except Exception:  # tensorboard is optional
+        return None
+
+
+class _RunHooks:
+    """What a run does between and after its steps, on the state dict of :func:`_train`:
+    checkpoints (``checkpoint.pt``, and ``best.pt`` after a new best validation), metrics rows
+    (``metrics.csv`` and TensorBoard), validation and the progress bar. ``scheduler``,
+    ``sched_horizon`` and ``t_start`` are set by :func:`_train` before the first call."""
+
+    def __init__(self, cfg, out_dir: str, rank: int, world: int, model, stn, localiser,
+                 optimizer, val_loader, local_B: int, steps_per_epoch: int, state: dict,
+                 progress: Optional[bool]):
+        self.cfg, self.rank, self.world, self.model = cfg, rank, world, model
+        self.stn, self.localiser, self.optimizer, self.val_loader = stn, localiser, optimizer, val_loader
+        self.local_B, self.steps_per_epoch, self.state = local_B, steps_per_epoch, state
+        self.ckpt_path = os.path.join(out_dir, "checkpoint.pt")
+        self.best_path = os.path.join(out_dir, "best.pt")
+        self.metrics_path = os.path.join(out_dir, "metrics.csv")
+        self.scheduler, self.sched_horizon = None, None
+        self.t_start, self.first_step = time.perf_counter(), state["step"]
+        self.tb = _tensorboard(cfg, out_dir, rank)
+        show = cfg["log"]["progress"] if progress is None else progress
+        self.bar = None
+        if rank == 0 and show:
+            from tqdm import tqdm
+            self.bar = tqdm(total=state["max_steps"], initial=state["step"], desc="train",
+                            unit="step", dynamic_ncols=True)
+
+    def wall_s(self) -> float:
+        return self.state["wall0"] + time.perf_counter() - self.t_start
+
+    def checkpoint(self) -> None:
+        state, world = self.state, self.world
+        rng = rng_state()
+        if world > 1:
+            gathered = [None] * world
+            dist.all_gather_object(gathered, rng)
+            rng = gathered
+        if self.rank != 0:
+            return
+        seed = self.cfg["run"]["seed"]
+        obj = {
+            "localiser": self.localiser.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(), "step": state["step"],
+            "epoch": state["epoch"], "batch_in_epoch": state["batch_in_epoch"],
+            "sampler": {"epoch": state["epoch"], "skip": state["batch_in_epoch"] * self.local_B,
+                        "seed": seed, "world_size": world},
+            "horizon": self.sched_horizon, "skipped": state["skipped"], "config": self.cfg,
+            "rng": rng, "last_val": state["last_val"], "world_size": world,
+            "n_params": self.model.n_params, "input_size": self.cfg["data"]["input_size"],
+            "wall_s": self.wall_s(), "best_val": state["best_val"]}
+        save_checkpoint(self.ckpt_path, obj)
+        if state.pop("new_best", False):  # the checkpoint with the best validation NME
+            save_checkpoint(self.best_path, obj)  # the same bytes, written and fsynced alike
+
+    def write_row(self, val_figures=None) -> None:
+        if self.rank != 0:
+            return
+        state = self.state
+        avg = state["sums"] / max(state["n_sum"], 1)
+        row = {"step": state["step"], "epoch": state["epoch"], "wall_s": self.wall_s(),
+               "lr": self.optimizer.param_groups[0]["lr"],
+               "images_per_s": state["images"] / max(state["seconds"], 1e-9),
+               "skipped": state["skipped"]}
+        if state["n_sum"]:
+            row.update(loss=avg[0], landmark=avg[1], prior=avg[2], symmetry=avg[3], siamese=avg[4])
+        for k, v in (val_figures or {}).items():
+            row["val_" + k] = v
+        append_metrics(self.metrics_path, row)
+        if self.tb is not None:
+            for k, v in row.items():
+                if k not in ("step",) and v not in (None, "") and not (isinstance(v, float) and math.isnan(v)):
+                    self.tb.add_scalar(k, v, state["step"])
+        state["sums"][:] = 0
+        state["n_sum"] = 0
+        state["images"] = 0.0
+        state["seconds"] = 0.0
+
+    def validate(self) -> dict:
+        from mmstn_runtime.learning.evaluate import evaluate
+
+        state, figs = self.state, {}
+        if self.rank == 0 and self.val_loader is not None:
+            figs = evaluate(self.stn, self.localiser, self.val_loader, state["device"])["summary"]
+            state["last_val"] = figs
+            score = figs.get("nme", math.nan)
+            if not math.isfinite(score):
+                score = figs.get("landmark_px", math.nan)
+            if math.isfinite(score) and score < state["best_val"] and state["step"] > 0:
+                state["best_val"] = score
+                state["new_best"] = True
+        if self.world > 1:
+            dist.barrier()
+        return figs
+
+    def after_step(self, st) -> None:
+        bar, log_cfg = self.bar, self.cfg["log"]
+        if bar is not None:
+            if math.isfinite(st["deadline"]):  # the bar's end (and ETA): the budget's last step
+                now = time.perf_counter()
+                done = st["step"] - self.first_step
+                if done > 0:
+                    reach = st["step"] + int(max(0.0, st["deadline"] - now) * done / (now - self.t_start))
+                    bar.total = min(st["max_steps"], max(reach, st["step"]))
+            bar.update(1)
+            if st["n_sum"]:
+                bar.set_postfix(loss=f"{st['sums'][0] / st['n_sum']:.4g}")
+        epoch_end = st["batch_in_epoch"] >= self.steps_per_epoch
+        val_next = epoch_end and log_cfg["val_every_epochs"] \
+            and (st["epoch"] + 1) % log_cfg["val_every_epochs"] == 0
+        if st["step"] % log_cfg["every"] == 0 and st["step"] < st["max_steps"] and not val_next:
+            self.write_row()  # (a validation row follows at the end of an epoch: one row per step)
+        if log_cfg["checkpoint_every"] and st["step"] % log_cfg["checkpoint_every"] == 0:
+            self.checkpoint()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _write_pictures(out_dir: str, stn, localiser, val_loader, skipped: int) -> None:
+    """The run's pictures and report (rank 0): curves.png, val_textures.png, report.html; a
+    failure to draw is a warning, never a lost run."""
+    try:
+        write_curves(os.path.join(out_dir, "metrics.csv"), os.path.join(out_dir, "curves.png"))
+    except Exception as e:  # a plotting failure must not lose the run
+        log.warning("could not write curves.png: %s", e)
+    if val_loader is not None:
+        try:  # the validation crops over their normalised textures, for the report
+            write_texture_sheet(stn, localiser, val_loader, os.path.join(out_dir, "val_textures.png"))
+        except Exception as e:
+            log.warning("could not write val_textures.png: %s", e)
+    try:
+        write_report(out_dir)
+    except Exception as e:
+        log.warning("could not write report.html: %s", e)
+    if skipped:
+        log.warning("%d unreadable image(s) were skipped", skipped)
+
+
+def _train(cfg: dict, data, out_dir, max_steps: Optional[int], resume: bool, val,
+           progress: Optional[bool], overwrite: bool) -> dict:
+    rank, world, device = _start_process(cfg)
+    seed = cfg["run"]["seed"]
     out_dir = os.fspath(out_dir)
     if rank == 0:
         os.makedirs(out_dir, exist_ok=True)
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")
-    metrics_path = os.path.join(out_dir, "metrics.csv")
-    best_path = os.path.join(out_dir, "best.pt")
 
     model = load_model(cfg, device)
     train_ds, val_ds = make_datasets(cfg, data, val, model.n_params)
@@ -274,7 +461,7 @@ def _train(cfg: dict, data, out_dir, max_steps: Optional[int], resume: bool, val
     stn = MorphableSTN(model, None, cfg["model"]["landmark_set"], cfg["model"]["visibility"],
                        jaw=cfg["model"]["jaw"])
     train_loc = localiser
-    if distributed:
+    if world > 1:
         sync_batchnorm(localiser, device)
         train_loc = torch.nn.parallel.DistributedDataParallel(
             localiser, device_ids=[device.index] if device.type == "cuda" else None)
@@ -291,19 +478,14 @@ def _train(cfg: dict, data, out_dir, max_steps: Optional[int], resume: bool, val
     if steps_per_epoch < 1:
         raise DatasetError(f"{_label(data)}: {len(train_ds)} training images are fewer than one batch "
                            f"of {B}")
-    horizon = cfg["optim"]["epochs"] * steps_per_epoch
-    if cfg["optim"]["max_steps"]:
-        horizon = min(horizon, cfg["optim"]["max_steps"])
-    if max_steps:
-        horizon = min(horizon, max_steps)
+    horizon = _horizon(cfg, steps_per_epoch, max_steps)
     state = {"step": 0, "epoch": 0, "batch_in_epoch": 0, "world": world, "device": device,
              "max_steps": horizon, "sums": np.zeros(5), "n_sum": 0, "images": 0.0,
              "seconds": 0.0, "skipped": 0, "last_val": {}, "wall0": 0.0, "best_val": math.inf}
     if resume and not os.path.isfile(ckpt_path):
         raise ValueError(f"{ckpt_path}: --resume given but there is no checkpoint to continue from")
-    resumed = resume
     sched_horizon = horizon
-    if resumed:
+    if resume:
         ck = read_checkpoint(ckpt_path)
         if ck.get("world_size", 1) != world:
             log.warning("checkpoint was written with %s process(es), resuming with %d: the "
@@ -311,7 +493,7 @@ def _train(cfg: dict, data, out_dir, max_steps: Optional[int], resume: bool, val
         scheduler, sched_horizon = _restore(ck, ckpt_path, localiser, optimizer, cfg, state,
                                             max_steps, rank)
         if rank == 0:
-            truncate_metrics(metrics_path, state["step"])
+            truncate_metrics(os.path.join(out_dir, "metrics.csv"), state["step"])
             log.info("resumed from %s at step %d (epoch %d, batch %d)", ckpt_path,
                      state["step"], state["epoch"], state["batch_in_epoch"])
     else:
@@ -321,140 +503,31 @@ def _train(cfg: dict, data, out_dir, max_steps: Optional[int], resume: bool, val
     if rank == 0:
         write_text(os.path.join(out_dir, "config.json"), json.dumps(cfg, indent=1) + "\n")
 
-    # Each DataLoader iterator draws a base seed; from its own generator, not the global torch
-    # RNG, so starting an epoch's iterator mid-epoch after --resume leaves the global draws
-    # (the checkpointed RNG state) exactly as in an uninterrupted run.
-    loader = DataLoader(train_ds, batch_size=local_B, sampler=sampler,
-                        generator=torch.Generator().manual_seed(seed),
-                        num_workers=cfg["data"]["num_workers"], drop_last=True,
-                        collate_fn=functools.partial(collate_with_flips, scheme=train_ds.scheme))
-    val_loader = None
-    if val_ds is not None and len(val_ds):
-        vds = val_ds
-        if cfg["log"]["val_max_images"] and len(vds) > cfg["log"]["val_max_images"]:
-            vds = torch.utils.data.Subset(vds, range(cfg["log"]["val_max_images"]))
-        val_loader = DataLoader(vds, batch_size=max(local_B, 16), shuffle=False,
-                                generator=torch.Generator().manual_seed(seed),
-                                num_workers=cfg["data"]["num_workers"],
-                                collate_fn=functools.partial(collate_with_flips, scheme=val_ds.scheme,
-                                                               flips=False))
-    tb = None
-    if rank == 0 and cfg["log"]["tensorboard"]:
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-            tb = SummaryWriter(os.path.join(out_dir, "tensorboard"))
-        except Exception:  # tensorboard is optional
-            tb = None
-    show = cfg["log"]["progress"] if progress is None else progress
-    bar = None
-    if rank == 0 and show:
-        from tqdm import tqdm
-        bar = tqdm(total=state["max_steps"], initial=state["step"], desc="train", unit="step",
-                   dynamic_ncols=True)
-
-    def checkpoint():
-        rng = rng_state()
-        if distributed:
-            gathered = [None] * world
-            dist.all_gather_object(gathered, rng)
-            rng = gathered
-        if rank == 0:
-            obj = {
-                "localiser": localiser.state_dict(), "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(), "step": state["step"],
-                "epoch": state["epoch"], "batch_in_epoch": state["batch_in_epoch"],
-                "sampler": {"epoch": state["epoch"], "skip": state["batch_in_epoch"] * local_B,
-                            "seed": seed, "world_size": world},
-                "horizon": sched_horizon, "skipped": state["skipped"], "config": cfg,
-                "rng": rng, "last_val": state["last_val"], "world_size": world,
-                "n_params": model.n_params, "input_size": cfg["data"]["input_size"],
-                "wall_s": state["wall0"] + time.perf_counter() - t_start,
-                "best_val": state["best_val"]}
-            save_checkpoint(ckpt_path, obj)
-            if state.pop("new_best", False):  # the checkpoint with the best validation NME
-                save_checkpoint(best_path, obj)  # the same bytes, written and fsynced alike
-
-    def write_row(val_figures=None):
-        if rank != 0:
-            return
-        n = max(state["n_sum"], 1)
-        avg = state["sums"] / n
-        row = {"step": state["step"], "epoch": state["epoch"],
-               "wall_s": state["wall0"] + time.perf_counter() - t_start,
-               "lr": optimizer.param_groups[0]["lr"],
-               "images_per_s": state["images"] / max(state["seconds"], 1e-9),
-               "skipped": state["skipped"]}
-        if state["n_sum"]:
-            row.update(loss=avg[0], landmark=avg[1], prior=avg[2], symmetry=avg[3], siamese=avg[4])
-        for k, v in (val_figures or {}).items():
-            row["val_" + k] = v
-        append_metrics(metrics_path, row)
-        if tb is not None:
-            for k, v in row.items():
-                if k not in ("step",) and v not in (None, "") and not (isinstance(v, float) and math.isnan(v)):
-                    tb.add_scalar(k, v, state["step"])
-        state["sums"][:] = 0
-        state["n_sum"] = 0
-        state["images"] = 0.0
-        state["seconds"] = 0.0
-
-    def validate():
-        figs = {}
-        if rank == 0 and val_loader is not None:
-            figs = evaluate(stn, localiser, val_loader, device)["summary"]
-            state["last_val"] = figs
-            score = figs.get("nme", math.nan)
-            if not math.isfinite(score):
-                score = figs.get("landmark_px", math.nan)
-            if math.isfinite(score) and score < state["best_val"] and state["step"] > 0:
-                state["best_val"] = score
-                state["new_best"] = True
-        if distributed:
-            dist.barrier()
-        return figs
-
-    def after_step(st):
-        if bar is not None:
-            if math.isfinite(st["deadline"]):  # the bar's end (and ETA): the budget's last step
-                now = time.perf_counter()
-                done = st["step"] - first_step
-                if done > 0:
-                    reach = st["step"] + int(max(0.0, st["deadline"] - now) * done / (now - t_start))
-                    bar.total = min(st["max_steps"], max(reach, st["step"]))
-            bar.update(1)
-            if st["n_sum"]:
-                bar.set_postfix(loss=f"{st['sums'][0] / st['n_sum']:.4g}")
-        epoch_end = st["batch_in_epoch"] >= steps_per_epoch
-        val_next = epoch_end and cfg["log"]["val_every_epochs"] \
-            and (st["epoch"] + 1) % cfg["log"]["val_every_epochs"] == 0
-        if st["step"] % cfg["log"]["every"] == 0 and st["step"] < st["max_steps"] and not val_next:
-            write_row()  # (a validation row follows at the end of an epoch: one row per step)
-        if cfg["log"]["checkpoint_every"] and st["step"] % cfg["log"]["checkpoint_every"] == 0:
-            checkpoint()
-
-    t_start = time.perf_counter()
-    first_step = state["step"]
+    loader, val_loader = _loaders(cfg, train_ds, val_ds, sampler, local_B, seed)
+    hooks = _RunHooks(cfg, out_dir, rank, world, model, stn, localiser, optimizer, val_loader,
+                      local_B, steps_per_epoch, state, progress)
+    hooks.scheduler, hooks.sched_horizon = scheduler, sched_horizon
+    t_start = hooks.t_start = time.perf_counter()
     # run.max_minutes: a wall-clock budget for this invocation (0 = none); the run then ends
     # as at its last step (validation, checkpoint), with the schedule where it is
     budget = cfg["run"]["max_minutes"]
     state["deadline"] = t_start + 60.0 * budget if budget > 0 else math.inf
-    if not resumed and cfg["log"]["val_at_start"] and val_loader is not None:
-        write_row(validate())  # the untrained localiser, for reference
+    if not resume and cfg["log"]["val_at_start"] and val_loader is not None:
+        hooks.write_row(hooks.validate())  # the untrained localiser, for reference
     # --resume of a run already at its last step: its last row and checkpoint stand as written
-    finished_before = resumed and state["step"] >= state["max_steps"]
+    finished_before = resume and state["step"] >= state["max_steps"]
     while state["step"] < state["max_steps"]:
-        skip = state["batch_in_epoch"] * local_B
-        sampler.set_epoch(state["epoch"], skip)
+        sampler.set_epoch(state["epoch"], state["batch_in_epoch"] * local_B)
         finished = train_one_epoch(stn, train_loc, optimizer, scheduler, loader, cfg, state,
-                                   {"after_step": after_step})
+                                   {"after_step": hooks.after_step})
         if finished and state["batch_in_epoch"] >= steps_per_epoch:
             state["epoch"] += 1
             state["batch_in_epoch"] = 0
             end = state["step"] >= state["max_steps"]
             if not end and cfg["log"]["val_every_epochs"] \
                     and state["epoch"] % cfg["log"]["val_every_epochs"] == 0:
-                write_row(validate())
-                checkpoint()
+                hooks.write_row(hooks.validate())
+                hooks.checkpoint()
         elif not finished:
             break
     if finished_before:
@@ -462,32 +535,14 @@ def _train(cfg: dict, data, out_dir, max_steps: Optional[int], resume: bool, val
         if rank == 0:
             log.info("the run had already reached step %d: nothing to do", state["step"])
     else:
-        figs = validate()
-        write_row(figs)
-        checkpoint()
+        figs = hooks.validate()
+        hooks.write_row(figs)
+        hooks.checkpoint()
     wall = time.perf_counter() - t_start
-    if bar is not None:
-        bar.close()
-    if tb is not None:
-        tb.close()
+    hooks.close()
     if rank == 0:
-        try:
-            write_curves(metrics_path, os.path.join(out_dir, "curves.png"))
-        except Exception as e:  # a plotting failure must not lose the run
-            log.warning("could not write curves.png: %s", e)
-        if val_loader is not None:
-            try:  # the validation crops over their normalised textures, for the report
-                write_texture_sheet(stn, localiser, val_loader,
-                                    os.path.join(out_dir, "val_textures.png"))
-            except Exception as e:
-                log.warning("could not write val_textures.png: %s", e)
-        try:
-            write_report(out_dir)
-        except Exception as e:
-            log.warning("could not write report.html: %s", e)
-        if state["skipped"]:
-            log.warning("%d unreadable image(s) were skipped", state["skipped"])
-    if distributed:
+        _write_pictures(out_dir, stn, localiser, val_loader, state["skipped"])
+    if world > 1:
         dist.barrier()
         dist.destroy_process_group()
     return {"step": state["step"], "epoch": state["epoch"], "val": figs, "wall_s": wall,
