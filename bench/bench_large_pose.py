@@ -11,7 +11,8 @@ failure rate at 8 %, AUC at 8 %, the mean signed offset) and ``aflw2000-val`` (`
 box crop as ``mmstn eval`` takes it; and the localiser + STN inference cost per face at batch 1
 and 64 (1 thread, median of 5, random crops at the checkpoint's input size). ``--predictions
 LABEL=DIR`` scores a folder of ``.pts`` predictions on AFLW (an anchor such as dlib's);
-``--flip-average`` adds a row per checkpoint with test-time flip averaging. Writes
+``--flip-average`` adds a row per checkpoint with test-time flip averaging; ``--photos DIR``
+(default ``../shared/data/faces``) scores its photos through detection (``normalize_photo``). Writes
 ``table.md`` and, per checkpoint, the eval folders (``ced.png``, ``ced_yaw.png``, predictions)
 and ``turned.png``: the normalised textures of the 16 validation faces of largest |yaw|
 (AFLW2000-3D faces: research use only, never to be committed).
@@ -117,7 +118,43 @@ def _turned(checkpoint, aflw, out_png, n=16, flip=False):
         os.replace(os.path.join(norm, "contact_sheet.png"), out_png)
 
 
-def _row(label, w300, aflw, ms, val=None):
+def _photos_nme(checkpoint, photos, flip=False):
+    """Through detection, as a user runs it: ``normalize_photo`` on every photo of ``photos``
+    with a ``STEM.pts`` beside it (dlib finds the faces; the .pts only scores), the face whose
+    68 points lie nearest the annotation's centre, NME over the 68 points by the outer-eye
+    distance of the annotation (0-based pixel centres, as read_pts gives). Returns
+    ``({stem: NME}, mean)``; a photo where no face is found counts as missing (None)."""
+    import glob
+
+    import numpy as np
+
+    from mmstn_runtime import normalize_photo
+    from mmstn_runtime.io import read_pts
+    from mmstn_runtime.learning.data.schemes import OUTER_EYE_CORNERS
+    from mmstn_runtime.learning.one_photo import load_localiser
+
+    stn, localiser = load_localiser(checkpoint, flip_average=flip)
+    e0, e1 = OUTER_EYE_CORNERS["ibug68"]
+    out = {}
+    for pts in sorted(glob.glob(os.path.join(photos, "*.pts"))):
+        stem = os.path.splitext(pts)[0]
+        image = next((stem + e for e in (".jpg", ".png", ".ppm", ".jpeg") if os.path.isfile(stem + e)), None)
+        if image is None:
+            continue
+        truth = read_pts(pts)
+        faces = normalize_photo(image, stn=stn, localiser=localiser)
+        if not faces:
+            out[os.path.basename(stem)] = None
+            continue
+        got = min((np.asarray(f.landmarks, dtype=np.float64) for f in faces),
+                  key=lambda p: np.linalg.norm(p.mean(0) - truth.mean(0)))
+        d = np.linalg.norm(truth[e0] - truth[e1])
+        out[os.path.basename(stem)] = float(np.linalg.norm(got - truth, axis=1).mean() / d)
+    found = [v for v in out.values() if v is not None]
+    return out, (sum(found) / len(found) if found else None)
+
+
+def _row(label, w300, aflw, ms, val=None, photos=None):
     cells = [label, f"{100 * val[0]:.2f} % ({val[1]})" if val else "—"]
     if w300 is not None:
         s = w300["landmarks_300w"]["subsets"]["68"]
@@ -132,6 +169,12 @@ def _row(label, w300, aflw, ms, val=None):
         cells += [" / ".join(f"{100 * x['mean']:.2f}" for x in b["bins"]), f"**{100 * b['balanced']:.2f} %**"]
     else:
         cells += ["—", "—"]
+    if photos is not None:
+        per, mean = photos
+        cells.append(" / ".join("—" if v is None else f"{100 * v:.2f}" for v in per.values())
+                     + (f", mean **{100 * mean:.2f} %**" if mean is not None else ""))
+    else:
+        cells.append("—")
     cells += [f"{ms[1]:.2f} / {ms[64]:.2f}" if ms else "—"]
     return "| " + " | ".join(cells) + " |"
 
@@ -145,6 +188,9 @@ def main(argv=None):
     ap.add_argument("--train", default=os.path.join(SHARED, "300w", "trainset"),
                     help="the training set whose validation split is scored (as training drew it)")
     ap.add_argument("--out", default="bench_out/large-pose")
+    ap.add_argument("--photos", default=os.path.join(SHARED, "faces"),
+                    help="photos with STEM.pts beside them, scored through detection (normalize_photo); "
+                         "'' to skip")
     ap.add_argument("--flip-average", action="store_true",
                     help="also a row per checkpoint with test-time flip averaging (LABEL+flip)")
     a = ap.parse_args(argv)
@@ -160,15 +206,21 @@ def main(argv=None):
             aflw = _eval(["--checkpoint", path, "--jaw", "3d", a.aflw] + opt,
                          os.path.join(a.out, name, "aflw"))
             _turned(path, a.aflw, os.path.join(a.out, name, "turned.png"), flip=flip)
-            rows.append(_row(name, w300, aflw, _infer_ms(path, flip), _val_nme(path, a.train, flip)))
+            photos = _photos_nme(path, a.photos, flip) if a.photos else None
+            rows.append(_row(name, w300, aflw, _infer_ms(path, flip), _val_nme(path, a.train, flip),
+                             photos))
             print(f"{name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     for spec in a.predictions:
         label, _, path = spec.partition("=")
         aflw = _eval(["--predictions", path, a.aflw], os.path.join(a.out, label, "aflw"))
         rows.append(_row(label, None, aflw, None))
+    import glob
+    photo_names = ", ".join(os.path.splitext(os.path.basename(p))[0]
+                            for p in sorted(glob.glob(os.path.join(a.photos, "*.pts")))) if a.photos else "none"
     head = ("| localiser | 300-W validation NME | 300-W common NME 68 / outer eye | failure @ 8 % | AUC @ 8 % | mean offset "
-            "| AFLW2000-val NME 68 / box [0,30) / [30,60) / [60,90] | balanced | ms per face, batch 1 / 64 |\n"
-            "|---|---|---|---|---|---|---|---|---|")
+            "| AFLW2000-val NME 68 / box [0,30) / [30,60) / [60,90] | balanced "
+            f"| photos through detection, NME 68 / outer eye ({photo_names}) | ms per face, batch 1 / 64 |\n"
+            "|---|---|---|---|---|---|---|---|---|---|")
     text = head + "\n" + "\n".join(rows) + "\n"
     with open(os.path.join(a.out, "table.md"), "w") as f:
         f.write(text)
