@@ -30,7 +30,7 @@ def export_cmd(onnx_dir, checkpoint, model_path, with_stn, overwrite):
 
     Example: mmstn export --onnx onnx/ --checkpoint runs/300w/best.pt --no-stn
     """
-    from mmstn_runtime.cli.train import _load_checkpoint
+    from mmstn_runtime.cli.common import _load_checkpoint
     from mmstn_runtime.learning.export_onnx import ExportError, export_loaded
 
     stn, localiser, cfg = _load_checkpoint(checkpoint, model_path)
