@@ -240,7 +240,8 @@ class Localiser(nn.Module):
         dropout: the vgg16 backbone's Dropout between fc6 and fc7; 0: none (the original's).
         pool: the compact backbone's pooling, one of ``COMPACT_POOLS``.
         compact_blocks: the compact backbone's residual blocks per stage (``blocks`` of
-            :func:`compact_backbone`; 0: none, the shipped localiser).
+            :func:`compact_backbone`; 0: none, as the files shipped before 2026-12-21; the one
+            shipped since has 1).
         input_mean, input_std: ``(C,)`` per-channel mean and std of :class:`InputNormalisation`
             in ``input_range`` units and the backbone's channel order (None: 0 and 1).
         channel_order: "rgb" or "bgr", the order the backbone's weights expect.
