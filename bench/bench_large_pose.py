@@ -118,38 +118,38 @@ def _turned(checkpoint, aflw, out_png, n=16, flip=False):
         os.replace(os.path.join(norm, "contact_sheet.png"), out_png)
 
 
-def _photos_nme(checkpoint, photos, flip=False):
-    """Through detection, as a user runs it: ``normalize_photo`` on every photo of ``photos``
-    with a ``STEM.pts`` beside it (dlib finds the faces; the .pts only scores), the face whose
-    68 points lie nearest the annotation's centre, NME over the 68 points by the outer-eye
-    distance of the annotation (0-based pixel centres, as read_pts gives). Returns
-    ``({stem: NME}, mean)``; a photo where no face is found counts as missing (None)."""
-    import glob
+def _photo_records(photos):
+    """The faces of ``photos`` that have 68 annotated points (``read_ibug_folder``: 0-based)."""
+    from mmstn_runtime.learning.data.readers import read_ibug_folder
 
+    return [r for r in read_ibug_folder(photos) if r.confidence is not None and (r.confidence > 0).all()]
+
+
+def _photos_nme(checkpoint, records, flip=False):
+    """Through detection, as a user runs it: ``normalize_photo`` on each record's photo (dlib
+    finds the faces; the annotation only scores), the face whose 68 points lie nearest the
+    annotation's centre, NME over the 68 points by the annotation's outer-eye distance.
+    Returns ``({stem: NME}, mean)``; a photo where no face is found counts as missing (None)."""
     import numpy as np
 
     from mmstn_runtime import normalize_photo
-    from mmstn_runtime.io import read_pts
     from mmstn_runtime.learning.data.schemes import OUTER_EYE_CORNERS
     from mmstn_runtime.learning.one_photo import load_localiser
 
     stn, localiser = load_localiser(checkpoint, flip_average=flip)
     e0, e1 = OUTER_EYE_CORNERS["ibug68"]
     out = {}
-    for pts in sorted(glob.glob(os.path.join(photos, "*.pts"))):
-        stem = os.path.splitext(pts)[0]
-        image = next((stem + e for e in (".jpg", ".png", ".ppm", ".jpeg") if os.path.isfile(stem + e)), None)
-        if image is None:
-            continue
-        truth = read_pts(pts)
-        faces = normalize_photo(image, stn=stn, localiser=localiser)
+    for rec in records:
+        truth = rec.landmarks.astype(np.float64)
+        stem = os.path.splitext(os.path.basename(rec.path))[0]
+        faces = normalize_photo(rec.path, stn=stn, localiser=localiser)
         if not faces:
-            out[os.path.basename(stem)] = None
+            out[stem] = None
             continue
         got = min((np.asarray(f.landmarks, dtype=np.float64) for f in faces),
                   key=lambda p: np.linalg.norm(p.mean(0) - truth.mean(0)))
-        d = np.linalg.norm(truth[e0] - truth[e1])
-        out[os.path.basename(stem)] = float(np.linalg.norm(got - truth, axis=1).mean() / d)
+        out[stem] = float(np.linalg.norm(got - truth, axis=1).mean()
+                          / np.linalg.norm(truth[e0] - truth[e1]))
     found = [v for v in out.values() if v is not None]
     return out, (sum(found) / len(found) if found else None)
 
@@ -195,6 +195,8 @@ def main(argv=None):
                     help="also a row per checkpoint with test-time flip averaging (LABEL+flip)")
     a = ap.parse_args(argv)
     os.makedirs(a.out, exist_ok=True)
+    photo_records = _photo_records(a.photos) if a.photos else []
+    photo_names = ", ".join(os.path.splitext(os.path.basename(r.path))[0] for r in photo_records) or "none"
     rows = []
     for spec in a.checkpoint:
         label, _, path = spec.partition("=")
@@ -206,7 +208,7 @@ def main(argv=None):
             aflw = _eval(["--checkpoint", path, "--jaw", "3d", a.aflw] + opt,
                          os.path.join(a.out, name, "aflw"))
             _turned(path, a.aflw, os.path.join(a.out, name, "turned.png"), flip=flip)
-            photos = _photos_nme(path, a.photos, flip) if a.photos else None
+            photos = _photos_nme(path, photo_records, flip) if photo_records else None
             rows.append(_row(name, w300, aflw, _infer_ms(path, flip), _val_nme(path, a.train, flip),
                              photos))
             print(f"{name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
@@ -214,9 +216,6 @@ def main(argv=None):
         label, _, path = spec.partition("=")
         aflw = _eval(["--predictions", path, a.aflw], os.path.join(a.out, label, "aflw"))
         rows.append(_row(label, None, aflw, None))
-    import glob
-    photo_names = ", ".join(os.path.splitext(os.path.basename(p))[0]
-                            for p in sorted(glob.glob(os.path.join(a.photos, "*.pts")))) if a.photos else "none"
     head = ("| localiser | 300-W validation NME | 300-W common NME 68 / outer eye | failure @ 8 % | AUC @ 8 % | mean offset "
             "| AFLW2000-val NME 68 / box [0,30) / [30,60) / [60,90] | balanced "
             f"| photos through detection, NME 68 / outer eye ({photo_names}) | ms per face, batch 1 / 64 |\n"

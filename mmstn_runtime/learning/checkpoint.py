@@ -203,10 +203,6 @@ def load_for_inference(checkpoint, model_path=None, device=None, jaw=None):
     return stn, localiser, cfg
 
 
-#: the state-dict prefix of the compact backbone's residual blocks (localiser.compact_backbone)
-GROWN_PREFIX = "backbone.refine."
-
-
 def load_localiser_state(localiser, state: dict, checkpoint, grow: bool = False) -> int:
     """``localiser.load_state_dict(state)`` with a one-line CheckpointError naming the first
     mismatching tensor (a checkpoint of another model size or architecture).
@@ -214,12 +210,11 @@ def load_localiser_state(localiser, state: dict, checkpoint, grow: bool = False)
     ``grow=True`` (fine-tuning, ``localiser.init_from``): the localiser may hold residual blocks
     the checkpoint lacks (``localiser.compact_blocks``); they keep their identity start, so the
     grown localiser computes what the checkpoint's did. Returns the number of such tensors."""
+    from mmstn_runtime.learning.localiser import GROWN_PREFIX
+
     own = localiser.state_dict()
-    if grow:
-        added = [k for k in own if k.startswith(GROWN_PREFIX) and k not in state]
-        own = {k: v for k, v in own.items() if k not in set(added)}
-    else:
-        added = []
+    added = {k for k in own if k.startswith(GROWN_PREFIX) and k not in state} if grow else set()
+    own = {k: v for k, v in own.items() if k not in added}
     for key, value in state.items():
         if key in own and hasattr(value, "shape") and tuple(value.shape) != tuple(own[key].shape):
             raise CheckpointError(

@@ -93,8 +93,8 @@ _MINIMUM = {
     ("log", "checkpoint_every"): 0, ("log", "val_every_epochs"): 0,
     ("log", "val_max_images"): 0, ("run", "threads"): 0, ("localiser", "compact_blocks"): 0,
 }
-_POSITIVE = {("loss", "wing_width"), ("loss", "wing_curvature"), ("data", "margin"), ("localiser", "fill"), ("optim", "lr"), ("optim", "head_lr_mult"),
-             ("optim", "head_bias_lr_mult")}
+_POSITIVE = {("data", "margin"), ("localiser", "fill"), ("optim", "lr"), ("optim", "head_lr_mult"),
+             ("optim", "head_bias_lr_mult"), ("loss", "wing_width"), ("loss", "wing_curvature")}
 _BELOW_ONE = {("data", "val_fraction"), ("optim", "momentum"), ("localiser", "dropout")}
 #: largest allowed value (inclusive): past these a run allocates without bound (a 100000 px grid
 #: or input asked for 240 GB), starts thousands of threads, or overflows at step 1 (lr 1e300)

@@ -19,7 +19,7 @@ from torch import nn
 
 from mmstn_runtime.learning.backbones import BasicBlock, build_backbone
 
-__all__ = ["Localiser", "InputNormalisation", "compact_backbone", "theta_bias", "BACKBONES",
+__all__ = ["Localiser", "InputNormalisation", "compact_backbone", "theta_bias", "BACKBONES", "GROWN_PREFIX",
            "COMPACT_POOLS", "CHANNEL_ORDERS", "INPUT_RANGES", "KNOWN_INPUT_NORMALISATIONS",
            "HEAD_INITS", "original_head_std"]
 
@@ -120,6 +120,10 @@ class _CoordChannels(nn.Module):
 #: pooling of the compact backbone: "avg" (global average pooling, the first version) or
 #: "spatial" (CoordConv input, a 4 x 4 grid of features flattened: keeps where things are)
 COMPACT_POOLS = ("avg", "spatial")
+
+
+#: the state-dict prefix of the compact backbone's residual blocks (``Localiser.backbone.refine``)
+GROWN_PREFIX = "backbone.refine."
 
 
 class _CompactWithBlocks(nn.Sequential):

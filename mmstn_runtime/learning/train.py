@@ -303,20 +303,19 @@ def _tensorboard(cfg: dict, out_dir: str, rank: int):
 class _RunHooks:
     """What a run does between and after its steps, on the state dict of :func:`_train`:
     checkpoints (``checkpoint.pt``, and ``best.pt`` after a new best validation), metrics rows
-    (``metrics.csv`` and TensorBoard), validation and the progress bar. ``scheduler``,
-    ``sched_horizon`` and ``t_start`` are set by :func:`_train` before the first call."""
+    (``metrics.csv`` and TensorBoard), validation and the progress bar. ``t_start``: the run's
+    clock starts when the hooks are made (just before the first step)."""
 
     def __init__(self, cfg, out_dir: str, rank: int, world: int, model, stn, localiser,
-                 optimizer, val_loader, local_B: int, steps_per_epoch: int, state: dict,
-                 progress: Optional[bool]):
+                 optimizer, scheduler, sched_horizon: int, val_loader, local_B: int,
+                 steps_per_epoch: int, state: dict, progress: Optional[bool]):
         self.cfg, self.rank, self.world, self.model = cfg, rank, world, model
         self.stn, self.localiser, self.optimizer, self.val_loader = stn, localiser, optimizer, val_loader
+        self.scheduler, self.sched_horizon = scheduler, sched_horizon
         self.local_B, self.steps_per_epoch, self.state = local_B, steps_per_epoch, state
         self.ckpt_path = os.path.join(out_dir, "checkpoint.pt")
         self.best_path = os.path.join(out_dir, "best.pt")
         self.metrics_path = os.path.join(out_dir, "metrics.csv")
-        self.scheduler, self.sched_horizon = None, None
-        self.t_start, self.first_step = time.perf_counter(), state["step"]
         self.tb = _tensorboard(cfg, out_dir, rank)
         show = cfg["log"]["progress"] if progress is None else progress
         self.bar = None
@@ -324,6 +323,7 @@ class _RunHooks:
             from tqdm import tqdm
             self.bar = tqdm(total=state["max_steps"], initial=state["step"], desc="train",
                             unit="step", dynamic_ncols=True)
+        self.t_start, self.first_step = time.perf_counter(), state["step"]
 
     def wall_s(self) -> float:
         return self.state["wall0"] + time.perf_counter() - self.t_start
@@ -504,10 +504,9 @@ def _train(cfg: dict, data, out_dir, max_steps: Optional[int], resume: bool, val
         write_text(os.path.join(out_dir, "config.json"), json.dumps(cfg, indent=1) + "\n")
 
     loader, val_loader = _loaders(cfg, train_ds, val_ds, sampler, local_B, seed)
-    hooks = _RunHooks(cfg, out_dir, rank, world, model, stn, localiser, optimizer, val_loader,
-                      local_B, steps_per_epoch, state, progress)
-    hooks.scheduler, hooks.sched_horizon = scheduler, sched_horizon
-    t_start = hooks.t_start = time.perf_counter()
+    hooks = _RunHooks(cfg, out_dir, rank, world, model, stn, localiser, optimizer, scheduler,
+                      sched_horizon, val_loader, local_B, steps_per_epoch, state, progress)
+    t_start = hooks.t_start
     # run.max_minutes: a wall-clock budget for this invocation (0 = none); the run then ends
     # as at its last step (validation, checkpoint), with the schedule where it is
     budget = cfg["run"]["max_minutes"]
