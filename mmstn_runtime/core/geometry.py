@@ -14,6 +14,8 @@ from __future__ import annotations
 from collections import OrderedDict
 from typing import NamedTuple, Optional, Tuple
 
+import math
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -23,6 +25,8 @@ from mmstn_runtime.core.tolerances import SMALL_ANGLE_SQ
 __all__ = [
     "skew",
     "axis_angle_to_matrix",
+    "axis_angle_to_matrix_np",
+    "rodrigues_coefficients_np",
     "matrix_to_axis_angle",
     "morphable",
     "rotate",
@@ -94,6 +98,50 @@ def axis_angle_to_matrix(r: torch.Tensor) -> torch.Tensor:
     K = skew(r)
     eye = torch.eye(3, dtype=r.dtype, device=r.device).expand(K.shape)
     return eye + a * K + b * (K @ K)
+
+
+# d @ _SKEW = [d]x, row-major
+_SKEW = np.zeros((3, 9))
+_SKEW[2, 1], _SKEW[1, 2], _SKEW[2, 3] = -1.0, 1.0, 1.0
+_SKEW[0, 5], _SKEW[1, 6], _SKEW[0, 7] = -1.0, -1.0, 1.0
+_EYE3 = np.eye(3)
+
+
+def rodrigues_coefficients_np(theta2: np.ndarray) -> np.ndarray:
+    """``(N, 2, 1, 1)``: ``(sin θ / θ, (1 - cos θ) / θ²)`` at θ² ``(N,)`` as
+    :func:`axis_angle_to_matrix` evaluates them (Taylor series below ``SMALL_ANGLE_SQ``), in
+    NumPy float64 (no gradient); Python floats for a few rotations (cheaper than array ops)."""
+    if len(theta2) > 16:
+        x = theta2
+        small = x < SMALL_ANGLE_SQ
+        a = 1.0 - x / 6.0 + x * x / 120.0 - x * x * x / 5040.0
+        b = 0.5 - x / 24.0 + x * x / 720.0 - x * x * x / 40320.0
+        if not small.all():
+            theta = np.sqrt(np.where(small | ~np.isfinite(x), 1.0, x))
+            half = 0.5 * theta
+            a = np.where(small, a, np.sin(theta) / theta)
+            b = np.where(small, b, 0.5 * (np.sin(half) / half) ** 2)
+        return np.stack([a, b], -1).reshape(-1, 2, 1, 1)
+    out = []
+    for x in theta2.tolist():
+        if x < SMALL_ANGLE_SQ:
+            out.append((1.0 - x / 6.0 + x * x / 120.0 - x * x * x / 5040.0,
+                        0.5 - x / 24.0 + x * x / 720.0 - x * x * x / 40320.0))
+        elif math.isfinite(x):
+            theta = math.sqrt(x)
+            half = 0.5 * theta
+            out.append((math.sin(theta) / theta, 0.5 * (math.sin(half) / half) ** 2))
+        else:
+            out.append((math.nan, math.nan))
+    return np.array(out).reshape(-1, 2, 1, 1)
+
+
+def axis_angle_to_matrix_np(r: np.ndarray) -> np.ndarray:
+    """:func:`axis_angle_to_matrix` in NumPy float64 (the same formula and series, no
+    gradient): ``r (N, 3)`` rad -> ``(N, 3, 3)``."""
+    K = (r @ _SKEW).reshape(-1, 3, 3)
+    ab = rodrigues_coefficients_np((r * r).sum(-1))
+    return _EYE3 + ab[:, 0] * K + ab[:, 1] * (K @ K)
 
 
 def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from typing import NamedTuple, Optional
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -15,6 +16,7 @@ from mmstn_runtime.core.geometry import (axis_angle_to_matrix, morphable, projec
 
 __all__ = ["ThetaParts", "split_theta", "check_theta", "theta_to_points", "stack_basis",
            "theta_to_points2d", "project_stacked", "projection_rows", "project_rows", "scale_rows",
+           "rows_from_rotation_np",
            "GridGenerator"]
 
 
@@ -149,6 +151,20 @@ def projection_rows(theta: torch.Tensor, factor: Optional[torch.Tensor] = None,
     c = torch.cat([torch.ones_like(log_s[:, None]), alpha], 1)  # (B, D + 1); D may be 0
     K = (M[:, :, None, :] * c[:, None, :, None]).reshape(B, 2, 3 * (D + 1))  # (B, 2, Q - 1)
     return torch.cat([K, t[:, :, None]], 2)  # (B, 2, Q)
+
+
+def rows_from_rotation_np(R: np.ndarray, t: np.ndarray, log_s: np.ndarray,
+                          alpha: np.ndarray) -> np.ndarray:
+    """:func:`projection_rows` in NumPy float64 from a rotation: ``R (N, 3, 3)``, ``t (N, 2)`` px,
+    ``log_s (N,)``, ``alpha (N, D)`` -> ``(N, 2, 3 (D + 1) + 1)`` (no gradient)."""
+    N = R.shape[0]
+    M = R[:, :2] * (np.exp(log_s)[:, None, None] * _FLIP_Y2)  # s [[1, 0, 0], [0, -1, 0]] R
+    c = np.concatenate([np.ones((N, 1)), alpha], 1)  # (N, D + 1)
+    K = (M[:, :, None, :] * c[:, None, :, None]).reshape(N, 2, -1)
+    return np.concatenate([K, t[:, :, None]], 2)
+
+
+_FLIP_Y2 = np.array([1.0, -1.0])[:, None]  # the rows of [[1, 0, 0], [0, -1, 0]] R: y negated
 
 
 def scale_rows(rows: torch.Tensor, factor: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:

@@ -22,11 +22,12 @@ import torch
 from scipy.linalg.lapack import dposv as _dposv
 
 from mmstn_runtime.core.contour import JawCurves, curve_columns, select_positions_with
-from mmstn_runtime.core.geometry import axis_angle_to_matrix, landmark_weights
+from mmstn_runtime.core.geometry import axis_angle_to_matrix, axis_angle_to_matrix_np, landmark_weights
 from mmstn_runtime._threads import intra_op_threads
 from mmstn_runtime.core.losses import PAPER_WEIGHTS
+from mmstn_runtime.core.grid import rows_from_rotation_np
 from mmstn_runtime.core.model import check_jaw
-from mmstn_runtime.core.tolerances import MIN_LANDMARKS, MIN_SPREAD_PX, SMALL_ANGLE_SQ
+from mmstn_runtime.core.tolerances import MIN_LANDMARKS, MIN_SPREAD_PX
 
 __all__ = ["FitResult", "fit_landmarks", "procrustes_pose", "project_landmarks", "model_landmarks"]
 
@@ -231,54 +232,12 @@ def _tables(model, landmark_set: str, jaw_convention: str, curves) -> _Tables:
 # problems, or ``(N, D + 1, Lu, 3)``: one per problem (its own jaw nodes).
 
 _FLIP_Y = np.array([1.0, -1.0, 1.0])[:, None]  # diag(1, -1, 1) on R's rows
-_EYE3 = np.eye(3)
 # Ys = s diag(1, -1, 1) R X = (a, b, c) -> the rotation and log s columns of the two rows:
 # px: (0, c, b, a), py: (c, 0, -a, b) (left increment R <- exp([d]x) R: d(sRX)/dd = -s [RX]x)
 _ROT_COLUMNS = np.zeros((3, 8))
 _ROT_COLUMNS[2, 1] = _ROT_COLUMNS[1, 2] = _ROT_COLUMNS[0, 3] = 1.0
 _ROT_COLUMNS[2, 4] = _ROT_COLUMNS[1, 7] = 1.0
 _ROT_COLUMNS[0, 6] = -1.0
-# d @ _SKEW = [d]x, row-major
-_SKEW = np.zeros((3, 9))
-_SKEW[2, 1], _SKEW[1, 2], _SKEW[2, 3] = -1.0, 1.0, 1.0
-_SKEW[0, 5], _SKEW[1, 6], _SKEW[0, 7] = -1.0, -1.0, 1.0
-
-
-def _rodrigues_coefficients(theta2: np.ndarray) -> np.ndarray:
-    """``(N, 2, 1, 1)``: ``(sin θ / θ, (1 - cos θ) / θ²)`` at θ² as :func:`axis_angle_to_matrix`
-    evaluates them (Taylor series below ``SMALL_ANGLE_SQ``); Python floats for a few problems."""
-    if len(theta2) > 16:
-        x = theta2
-        small = x < SMALL_ANGLE_SQ
-        a = 1.0 - x / 6.0 + x * x / 120.0 - x * x * x / 5040.0
-        b = 0.5 - x / 24.0 + x * x / 720.0 - x * x * x / 40320.0
-        if not small.all():
-            theta = np.sqrt(np.where(small | ~np.isfinite(x), 1.0, x))
-            half = 0.5 * theta
-            a = np.where(small, a, np.sin(theta) / theta)
-            b = np.where(small, b, 0.5 * (np.sin(half) / half) ** 2)
-        return np.stack([a, b], -1).reshape(-1, 2, 1, 1)
-    out = []
-    for x in theta2.tolist():
-        if x < SMALL_ANGLE_SQ:
-            out.append((1.0 - x / 6.0 + x * x / 120.0 - x * x * x / 5040.0,
-                        0.5 - x / 24.0 + x * x / 720.0 - x * x * x / 40320.0))
-        elif math.isfinite(x):
-            theta = math.sqrt(x)
-            half = 0.5 * theta
-            out.append((math.sin(theta) / theta, 0.5 * (math.sin(half) / half) ** 2))
-        else:
-            out.append((math.nan, math.nan))
-    return np.array(out).reshape(-1, 2, 1, 1)
-
-
-def _increment(d: np.ndarray) -> np.ndarray:
-    """``exp([d]x)`` ``(N, 3, 3)`` for ``d (N, 3)`` (Rodrigues)."""
-    K = (d @ _SKEW).reshape(-1, 3, 3)
-    ab = _rodrigues_coefficients((d * d).sum(-1))
-    return _EYE3 + ab[:, 0] * K + ab[:, 1] * (K @ K)
-
-
 class _Problem(NamedTuple):
     """N landmark problems for LM: the model ``Z``, the weights ``sw (N, Lu)`` (square roots
     of landmark weight x confidence), the weighted targets ``yw = sw y (N, Lu, 2)`` and the
@@ -393,7 +352,7 @@ def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol: float):
         scale = diag + 1e-12 * np.maximum.reduce(diag, axis=-1, keepdims=True) + 1e-300
         diag += lam[:, None] * scale
         sol = _solve_damped(A, g)  # the step is -sol
-        R_new = _increment(-sol[:, :3]) @ R
+        R_new = axis_angle_to_matrix_np(-sol[:, :3]) @ R
         x_new = x - sol
         c_new, M_new = _evaluate(pb, R_new, x_new)
         if few:
@@ -440,11 +399,7 @@ def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol: float):
 
 def _rows(R, x, D: int) -> torch.Tensor:
     """``(N, 2, 3 (D + 1) + 1)``: :func:`~mmstn_runtime.core.grid.projection_rows` of the state."""
-    N = R.shape[0]
-    M = R[:, :2] * (np.exp(x[:, 3])[:, None, None] * _FLIP_Y[:2])  # s [[1, 0, 0], [0, -1, 0]] R
-    c = np.concatenate([np.ones((N, 1)), x[:, 4:4 + D]], 1)  # (N, D + 1)
-    K = (M[:, :, None, :] * c[:, None, :, None]).reshape(N, 2, 3 * (D + 1))
-    return torch.from_numpy(np.concatenate([K, x[:, 4 + D:, None]], 2))
+    return torch.from_numpy(rows_from_rotation_np(R, x[:, 4 + D:], x[:, 3], x[:, 4:4 + D]))
 
 
 def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Tensor] = None,
