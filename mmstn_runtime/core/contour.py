@@ -22,9 +22,11 @@ import torch
 
 from mmstn_runtime.core.geometry import axis_angle_to_matrix
 from mmstn_runtime.core.grid import project_rows, projection_rows, split_theta
+from mmstn_runtime._threads import matmul_one_thread
 
 __all__ = ["JawCurves", "CONTOUR_DATASETS", "read_contour_group", "contour_tensors",
-           "curve_columns", "select_nodes", "select_nodes_with", "select_positions_with", "project_nodes",
+           "curve_columns", "select_nodes", "select_nodes_with", "select_positions_with",
+           "select_positions_np", "project_nodes",
            "project_nodes_with", "contour_landmarks", "with_contour"]
 
 CONTOUR_DATASETS = ("point", "uv", "count", "outward", "frontal")
@@ -155,6 +157,24 @@ def select_positions_with(rows: torch.Tensor, curves: JawCurves, columns: torch.
     any_visible = visible.any(-1, keepdim=True)
     score = torch.where(visible | ~any_visible, score, torch.full_like(score, -torch.inf))
     return score.argmax(-1)  # (B, K); ties: the outermost (first) node
+
+
+def select_positions_np(rows: np.ndarray, outward: np.ndarray, columns: np.ndarray,
+                        K: int, C: int) -> np.ndarray:
+    """:func:`select_positions_with` in NumPy (no gradient; the STN's no-grad path and the
+    fit's node choices, where a torch op's dispatch costs more than its arithmetic):
+    ``rows (B, 2, Q)``, the curves' ``outward (K, 3)``, their :func:`curve_columns`
+    ``(Q, 3 K C)`` -> ``(B, K)`` positions along the curves (int64)."""
+    p = matmul_one_thread(rows, columns)  # (B, 2, 3 K C)
+    B = p.shape[0]
+    centre = p[:, :, :K * C].reshape(B, 2, K, C)
+    du = p[:, :, K * C:2 * K * C].reshape(B, 2, K, C)  # along +col
+    dv = p[:, :, 2 * K * C:].reshape(B, 2, K, C)  # along +row
+    visible = du[:, 0] * dv[:, 1] - du[:, 1] * dv[:, 0] > 0  # (B, K, C)
+    direction = rows[:, :, :3] @ outward.T  # (B, 2, K): M o_k
+    score = (centre * direction[..., None]).sum(1)  # (B, K, C)
+    score[~(visible | ~visible.any(-1, keepdims=True))] = -np.inf
+    return score.argmax(-1)  # (B, K); ties: the outermost (first) node, as torch.argmax
 
 
 def project_nodes(theta: torch.Tensor, stacked: torch.Tensor, nodes: torch.Tensor) -> torch.Tensor:

@@ -11,12 +11,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from mmstn_runtime.core.geometry import (axis_angle_to_matrix, morphable, project_orthographic, rotate, scale,
+from mmstn_runtime.core.geometry import (axis_angle_to_matrix, axis_angle_to_matrix_np, morphable, project_orthographic, rotate, scale,
                        translate)
 
 __all__ = ["ThetaParts", "split_theta", "check_theta", "theta_to_points", "stack_basis",
            "theta_to_points2d", "project_stacked", "projection_rows", "project_rows", "scale_rows",
-           "rows_from_rotation_np",
+           "rows_from_rotation_np", "projection_rows_np", "scale_rows_np",
            "GridGenerator"]
 
 
@@ -165,6 +165,23 @@ def rows_from_rotation_np(R: np.ndarray, t: np.ndarray, log_s: np.ndarray,
 
 
 _FLIP_Y2 = np.array([1.0, -1.0])[:, None]  # the rows of [[1, 0, 0], [0, -1, 0]] R: y negated
+
+
+def projection_rows_np(theta: np.ndarray) -> np.ndarray:
+    """:func:`projection_rows` in NumPy float64 (the STN's no-grad path, where eager torch
+    spends most of the time on the dispatch of some 80 ops on 3 x 3 matrices): ``theta
+    (N, 6 + D)`` -> ``(N, 2, 3 (D + 1) + 1)``."""
+    theta = np.asarray(theta, np.float64)
+    return rows_from_rotation_np(axis_angle_to_matrix_np(theta[:, :3]), theta[:, 3:5], theta[:, 5],
+                                 theta[:, 6:])
+
+
+def scale_rows_np(rows: np.ndarray, factor: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """:func:`scale_rows` in NumPy: the rows of ``points2d * factor + offset`` (``(N, 2, Q)``;
+    ``factor``, ``offset`` ``(2,)``)."""
+    scaled = rows * factor[None, :, None]
+    scaled[..., -1] += offset[None, :]
+    return scaled
 
 
 def scale_rows(rows: torch.Tensor, factor: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:

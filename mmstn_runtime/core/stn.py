@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from typing import NamedTuple, Optional
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -15,23 +16,51 @@ import torch.nn.functional as F
 from mmstn_runtime.core.contour import curve_columns, with_contour
 from mmstn_runtime.core.geometry import landmark_weights
 from mmstn_runtime.core.model import check_jaw
-from mmstn_runtime.core.grid import (check_theta, project_rows, projection_rows, scale_rows,
-                                     theta_to_points)
+from mmstn_runtime.core.grid import (check_theta, project_rows, projection_rows, projection_rows_np,
+                                     scale_rows, scale_rows_np, theta_to_points)
 from mmstn_runtime._threads import intra_op_threads
 from mmstn_runtime.core.visibility import VISIBILITY_MODES, sampling_mask, visibility_mask
 
-__all__ = ["STNOutput", "MorphableSTN", "check_images"]
+__all__ = ["STNOutput", "MorphableSTN", "check_images", "numpy_path"]
+
+
+class StencilArrays(NamedTuple):
+    """What the no-grad path (:func:`numpy_path`) gathers from the grid's coordinate planes,
+    NumPy: ``gather`` the flat grid indices to take, in this order: each landmark's four
+    corners (``4 L``), then with the contour every curve node (``K C``) and their neighbours on
+    the left, right, above and below (``4 K C``: four blocks of ``K C``); ``weight (L, 4)`` the corners' bilinear
+    weights (float64); with the contour ``point (K,)`` the landmarks of the curves and
+    ``outward (K, 3)`` (float64), else None."""
+    gather: np.ndarray
+    weight: np.ndarray
+    point: Optional[np.ndarray]
+    outward: Optional[np.ndarray]
 
 
 class LandmarkStencil(NamedTuple):
     """The model's part of the landmarks, independent of theta (:meth:`MorphableSTN._landmark_stencil`):
     ``columns (Q, 4 L)`` the stacked columns of each landmark's four grid corners,
     ``weight (L, 4)`` their bilinear weights, ``curves`` the jaw curves (None: fixed jaw
-    points), ``curve_columns (Q, 3 K C)`` or None."""
+    points), ``curve_columns (Q, 3 K C)`` or None; ``arrays`` the same in NumPy."""
     columns: torch.Tensor
     weight: torch.Tensor
     curves: Optional[object]
     curve_columns: Optional[torch.Tensor]
+    arrays: StencilArrays
+
+
+def numpy_path(theta: torch.Tensor, stacked: torch.Tensor) -> bool:
+    """Whether :class:`MorphableSTN` computes its small per-call arithmetic (the projection
+    rows, the landmarks' corners, the contour choice) in NumPy float64: on the CPU, when no
+    gradient to theta or to the model is recorded, outside a trace, script or compile. There
+    a few hundred small torch ops cost their dispatch, not their arithmetic (issue 17); the
+    large ones (the grid product, the mask, the sample) stay torch. Otherwise the torch path
+    (differentiable, any device)."""
+    if theta.device.type != "cpu" or stacked.device.type != "cpu":
+        return False
+    if torch.is_grad_enabled() and (theta.requires_grad or stacked.requires_grad):
+        return False
+    return not (torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling())
 
 
 class STNOutput:
@@ -148,15 +177,26 @@ class MorphableSTN(nn.Module):
         theta = theta.to(dt)
         Hm, Wm = m.height, m.width
         H, W = images.shape[-2:]
-        stacked = m.stacked_basis()
-        # grid_sample's coordinates straight from the product: x_n = 2 x / (W - 1) - 1
-        factor = torch.tensor([2.0 / (W - 1), 2.0 / (H - 1)], dtype=dt, device=theta.device)
-        offset = -torch.ones_like(factor)
-        images = images.to(dt)
-        rows = projection_rows(theta)  # (B, 2, Q) px: built once, used by grid and landmarks
         B = theta.shape[0]
-        planes = project_rows(scale_rows(rows, factor, offset), stacked).view(B, 2, Hm, Wm)
+        stacked = m.stacked_basis()
+        images = images.to(dt)
+        # grid_sample's coordinates straight from the product: x_n = 2 x / (W - 1) - 1
+        factor = (2.0 / (W - 1), 2.0 / (H - 1))
+        rows_np = None
+        if numpy_path(theta, stacked):  # the same rows in NumPy float64 (a few ops, not 80)
+            rows_np = projection_rows_np(theta.detach().numpy())  # (B, 2, Q) px
+            rows = torch.from_numpy(rows_np).to(dt)
+            scaled = torch.from_numpy(scale_rows_np(rows_np, np.array(factor), -np.ones(2))).to(dt)
+        else:
+            rows = projection_rows(theta)  # (B, 2, Q) px: built once, used by grid and landmarks
+            f = torch.tensor(factor, dtype=dt, device=theta.device)
+            scaled = scale_rows(rows, f, -torch.ones_like(f))
+        planes = project_rows(scaled, stacked).view(B, 2, Hm, Wm)
         grid = planes.permute(0, 2, 3, 1)  # (B, H', W', 2), as theta_to_points2d(theta, ..., factor, offset)
+        lms = None
+        if rows_np is not None and self.landmark_set is not None:  # before the mask hides samples
+            lms = torch.from_numpy(self._landmarks_np(planes.numpy().reshape(B, 2, -1), factor, rows_np,
+                                                      stacked)).to(dt)
         # the mask (B, 1, H', W'), no gradient; masked-out vertices sample far outside the
         # image, where grid_sample (zeros padding) returns 0 with zero gradient to image and
         # grid: texture = sampled * mask exactly, without a multiply forward and backward.
@@ -166,21 +206,20 @@ class MorphableSTN(nn.Module):
                                 align_corners=True)  # (B, C, H', W')
 
         def make_sampled():  # the grid again (the texture's was masked in place), same ops
-            g = project_rows(scale_rows(rows, factor, offset), stacked).view(B, 2, Hm, Wm) \
-                .permute(0, 2, 3, 1)
+            g = project_rows(scaled, stacked).view(B, 2, Hm, Wm).permute(0, 2, 3, 1)
             return F.grid_sample(images, g, mode="bilinear", padding_mode="zeros",
                                  align_corners=True)
 
         def make_points():  # (B, H', W', 2) px
             return project_rows(rows, stacked).view(B, 2, Hm, Wm).permute(0, 2, 3, 1)
 
-        if self.landmark_set is not None:
+        if self.landmark_set is None:
+            lms = theta.new_zeros(theta.shape[0], 0, 2)
+        elif lms is None:
             # (B, 2, 4 L) corners and (B, K, C) contour scores: small ops, where each parallel
             # region can wait a scheduler slice for its second thread on a busy machine (_threads)
             with intra_op_threads(1, theta.device):
                 lms = self._landmarks(theta, rows, stacked)
-        else:
-            lms = theta.new_zeros(theta.shape[0], 0, 2)
         return STNOutput(texture, mask, lms, theta, make_sampled, make_points)
 
     def _landmarks(self, theta: torch.Tensor, rows: torch.Tensor, stacked: torch.Tensor) -> torch.Tensor:
@@ -190,6 +229,40 @@ class MorphableSTN(nn.Module):
         lms = (corners.view(-1, 2, *prep.weight.shape) * prep.weight).sum(-1).transpose(1, 2)  # (B, L, 2)
         if self.jaw == "contour":
             lms = with_contour(lms, theta, stacked, prep.curves, prep.curve_columns, rows)
+        return lms
+
+    def _landmarks_np(self, planes: np.ndarray, factor, rows: np.ndarray,
+                      stacked: torch.Tensor) -> np.ndarray:
+        """:meth:`_landmarks` on the no-grad path: ``(B, L, 2)`` px (float64), gathered from the
+        grid's normalised coordinate planes ``planes (B, 2, H' W')`` (``x_n = x factor - 1``,
+        before the mask hides any) instead of projected again: the corners weighted, the
+        contour chosen as :func:`~mmstn_runtime.core.contour.select_positions_with` chooses
+        (visible: the cross product of the central differences, whose sign the positive
+        factors keep, is > 0; then the largest projection on the curve's outward direction,
+        in px). ``rows (B, 2, Q)`` px: the outward directions' projection."""
+        a = self._landmark_stencil(stacked).arrays
+        B = planes.shape[0]
+        L = a.weight.shape[0]
+        # one take from the (2 B, H' W') planes (NumPy's take along the last axis of a 2-D
+        # array: 13 us for 8,448 nodes, where indexing a 3-D array's last axis took 98)
+        taken = np.take(planes.reshape(2 * B, -1), a.gather, axis=1).astype(np.float64).reshape(B, 2, -1)
+        to_px = 1.0 / np.asarray(factor, np.float64)[:, None]  # (2, 1)
+        lms = (taken[:, :, :4 * L].reshape(B, 2, L, 4) * a.weight).sum(-1)
+        lms = ((lms + 1.0) * to_px).transpose(0, 2, 1)  # (B, L, 2) px
+        if a.point is None:
+            return lms
+        K = len(a.point)
+        KC = (taken.shape[2] - 4 * L) // 5
+        centre = ((taken[:, :, 4 * L:4 * L + KC] + 1.0) * to_px).reshape(B, 2, K, -1)
+        left, right, up, down = taken[:, :, 4 * L + KC:].reshape(B, 2, 4, KC).transpose(2, 0, 1, 3)
+        du, dv = right - left, down - up  # (B, 2, K C): along +col, +row
+        visible = (du[:, 0] * dv[:, 1] > du[:, 1] * dv[:, 0]).reshape(B, K, -1)
+        direction = rows[:, :, :3] @ a.outward.T  # (B, 2, K): M o_k
+        score = centre[:, 0] * direction[:, 0, :, None] + centre[:, 1] * direction[:, 1, :, None]  # (B, K, C)
+        best = np.where(visible | ~visible.any(-1, keepdims=True), score, -np.inf).argmax(-1)  # (B, K)
+        # ties: the outermost (first) node, as torch.argmax
+        chosen = np.take_along_axis(centre, best[:, None, :, None], 3)[..., 0]  # (B, 2, K)
+        lms[:, a.point] = chosen.transpose(0, 2, 1)
         return lms
 
     def _landmark_stencil(self, stacked: torch.Tensor) -> "LandmarkStencil":
@@ -208,9 +281,19 @@ class MorphableSTN(nn.Module):
         curves = m.contour(self.landmark_set) if self.jaw == "contour" else None
         # never an inference tensor in the cache (a later training step could not save it)
         with torch.inference_mode(False):
-            stencil = LandmarkStencil(
-                stacked.index_select(1, index.reshape(-1)), weight.to(stacked.dtype), curves,
-                None if curves is None else curve_columns(stacked, curves))
+            columns = stacked.index_select(1, index.reshape(-1))
+            cc = None if curves is None else curve_columns(stacked, curves)
+
+            corners = index.reshape(-1).cpu().numpy()
+            if curves is None:
+                arrays = StencilArrays(corners, weight.cpu().numpy().astype(np.float64), None, None)
+            else:
+                arrays = StencilArrays(
+                    np.concatenate([corners, curves.nodes.reshape(-1).cpu().numpy(),
+                                    curves.neighbours.reshape(-1, 4).T.reshape(-1).cpu().numpy()]),
+                    weight.cpu().numpy().astype(np.float64), curves.point.cpu().numpy(),
+                    curves.outward.cpu().numpy().astype(np.float64))
+            stencil = LandmarkStencil(columns, weight.to(stacked.dtype), curves, cc, arrays)
         if not stacked.requires_grad:
             self._stencil_cache = (key, stencil)
         return stencil

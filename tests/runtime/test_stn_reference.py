@@ -14,7 +14,7 @@ import torch.nn.functional as F
 
 from mmstn_runtime.core.grid import theta_to_points
 from mmstn_runtime.core.model import GeometryImageModel
-from mmstn_runtime.core.stn import MorphableSTN
+from mmstn_runtime.core.stn import MorphableSTN, numpy_path
 from mmstn_runtime.core.visibility import visibility_mask, yaw_pitch_to_axis_angle
 
 D64 = torch.float64
@@ -102,22 +102,57 @@ def reference_forward(model, images, theta, landmark_set, jaw):
 
 @pytest.mark.parametrize("B", [1, 7])
 @pytest.mark.parametrize("jaw", ["contour", "3d"])
-def test_fast_path_equals_the_reference(sfm64, B, jaw):
-    """Achieved: points and landmarks agree to about 1e-12 px (float64), texture to 1e-12;
+@pytest.mark.parametrize("path", ["numpy", "torch"])
+def test_fast_path_equals_the_reference(sfm64, B, jaw, path):
+    """Both paths: "numpy" (no gradient recorded: the rows, corners and contour in NumPy,
+    gathered from the grid planes) and "torch" (theta requires grad: the differentiable path).
+    Achieved: points and landmarks agree to about 1e-12 px (float64), texture to 1e-12;
     bounds 1e-5 px and 1e-9. The masks are equal."""
     theta = random_thetas(sfm64, B, torch.Generator().manual_seed(B))
+    if path == "torch":
+        theta.requires_grad_(True)
     g = torch.Generator().manual_seed(1)
     images = torch.rand(B, 3, 240, 230, generator=g, dtype=D64)
     stn = MorphableSTN(sfm64, landmark_set="ibug68", visibility="normals", jaw=jaw)
+    assert numpy_path(theta, sfm64.stacked_basis()) == (path == "numpy")
+    with torch.no_grad():
+        texture, mask, points2d, lms = reference_forward(sfm64, images, theta.detach(), "ibug68", jaw)
     for _ in range(2):  # the second call takes the cached columns
         out = stn(images, theta)
-        texture, mask, points2d, lms = reference_forward(sfm64, images, theta, "ibug68", jaw)
         avail = stn.landmark_available.numpy()
         got = out.landmarks.detach().numpy()
         assert np.abs(got[:, avail] - lms[:, avail]).max() < 1e-5
         assert torch.equal(out.mask, mask)
         assert (out.points - points2d).abs().max() < 1e-5
         assert (out.texture - texture).abs().max() < 1e-9
+        assert (out.sampled * out.mask - texture).abs().max() < 1e-9
+
+
+def test_the_numpy_path_is_taken_only_without_a_recorded_gradient(sfm64):
+    theta = torch.zeros(1, sfm64.n_params, dtype=D64)
+    stacked = sfm64.stacked_basis()
+    assert numpy_path(theta, stacked)
+    assert numpy_path(theta.requires_grad_(True), stacked) is False
+    with torch.no_grad():
+        assert numpy_path(theta, stacked)
+    with torch.inference_mode():
+        assert numpy_path(torch.zeros(1, sfm64.n_params, dtype=D64), stacked)
+
+
+def test_the_numpy_path_landmarks_match_the_torch_path_in_float32(sfm_model_path):
+    """The shipped form (a float32 model): the NumPy landmarks (float64 arithmetic on the float32
+    planes) against the torch path's. Achieved about 3e-5 px at ~120 px (float32 rounding of
+    the planes and rows); bound 2e-4 px. Contour choices equal at these poses."""
+    model = GeometryImageModel.from_file(sfm_model_path)
+    theta = random_thetas(model, 7, torch.Generator().manual_seed(11)).float()
+    images = torch.rand(7, 3, 240, 230)
+    stn = MorphableSTN(model, jaw="contour")
+    with torch.no_grad():
+        fast = stn(images, theta)
+    slow = stn(images, theta.clone().requires_grad_(True))
+    assert (fast.landmarks - slow.landmarks).abs().max() < 2e-4
+    assert torch.equal(fast.mask, slow.mask)
+    assert (fast.texture - slow.texture.detach()).abs().max() < 1e-4
 
 
 def test_the_jaw_moves_along_its_curves_in_this_test(sfm64):
