@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from scipy.linalg.lapack import dposv as _dposv
 
-from mmstn_runtime.core.contour import JawCurves, curve_columns, select_positions_with
+from mmstn_runtime.core.contour import JawCurves, curve_columns, select_positions_np
 from mmstn_runtime.core.geometry import axis_angle_to_matrix, axis_angle_to_matrix_np, landmark_weights
 from mmstn_runtime._threads import intra_op_threads
 from mmstn_runtime.core.losses import PAPER_WEIGHTS
@@ -183,7 +183,7 @@ class _Tables(NamedTuple):
     X0: torch.Tensor  # (L, 3) mean at the landmarks, mm
     Xb: torch.Tensor  # (D, L, 3) basis at the landmarks
     curves: Optional[JawCurves]  # the set's jaw curves, on the CPU; None without the contour
-    columns: Optional[torch.Tensor]  # (3 (D + 1) + 1, 3 K C) curve_columns, the model's dtype (as select_nodes)
+    columns: Optional[np.ndarray]  # (3 (D + 1) + 1, 3 K C) curve_columns, float64 (for select_positions_np)
     nodes: Optional[torch.Tensor]  # (K C, D + 1, 3): the model at node curves.nodes[k, c] (row k C + c)
 
 
@@ -212,7 +212,7 @@ def _tables(model, landmark_set: str, jaw_convention: str, curves) -> _Tables:
         columns = nodes = cpu_curves = None
         if curves is not None:
             cpu_curves = JawCurves(*(x.to(dev) for x in curves))
-            columns = curve_columns(model.stacked_basis().detach(), curves).to(dev)
+            columns = curve_columns(model.stacked_basis().detach(), curves).cpu().numpy().astype(np.float64)
             H, W, D = model.height, model.width, model.n_basis
             k = curves.nodes.reshape(-1).to(model.mean.device)
             both = torch.cat([model.mean.detach().reshape(1, H * W, 3),
@@ -397,9 +397,9 @@ def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol: float):
     return out_R, out_x, out_cost, it
 
 
-def _rows(R, x, D: int) -> torch.Tensor:
+def _rows(R, x, D: int) -> np.ndarray:
     """``(N, 2, 3 (D + 1) + 1)``: :func:`~mmstn_runtime.core.grid.projection_rows` of the state."""
-    return torch.from_numpy(rows_from_rotation_np(R, x[:, 4 + D:], x[:, 3], x[:, 4:4 + D]))
+    return rows_from_rotation_np(R, x[:, 4 + D:], x[:, 3], x[:, 4:4 + D])
 
 
 def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Tensor] = None,
@@ -574,15 +574,16 @@ def _solve_contour(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, conto
     Q = columns.shape[0]
     if len(used) < K:  # the curves the images use
         curves = JawCurves(*(field[used] for field in curves))
-        columns = columns.view(Q, 3, K, C)[:, :, used].reshape(Q, 3 * len(used) * C)
+        columns = columns.reshape(Q, 3, K, C)[:, :, used.numpy()].reshape(Q, 3 * len(used) * C)
         table = table.view(K, C, -1, 3)[used].reshape(len(used) * C, -1, 3)
     if 3 * (D + 1) + 1 < Q:  # fit_shape=False: alpha = 0
-        columns = torch.cat([columns[:3 * (D + 1)], columns[-1:]], 0)
+        columns = np.concatenate([columns[:3 * (D + 1)], columns[-1:]], 0)
     solved = _Jaw(curves.point, table[:, :D + 1], None)
+    outward = curves.outward.numpy().astype(np.float64)
     Zn = np.broadcast_to(Z, (len(x),) + Z.shape).copy()
     positions = None
     for _ in range(max(1, contour_rounds)):
-        chosen = select_positions_with(_rows(R, x, D).to(columns.dtype), curves, columns)  # (N, K')
+        chosen = torch.from_numpy(select_positions_np(_rows(R, x, D), outward, columns, len(used), C))  # (N, K')
         if positions is not None and bool((chosen == positions).all()):
             break
         positions = chosen
