@@ -21,3 +21,10 @@ MIN_LANDMARKS = 4
 #: smallest RMS extent (px) of the usable landmarks along their minor axis for fit_landmarks
 #: (below it they are all at one point or on one line: no scale or pose fits them)
 MIN_SPREAD_PX = 0.5
+
+
+#: fit_landmarks with the jaw contour: the starts whose fixed-point cost is within this factor
+#: of their image's best go on to the contour rounds (the rest cannot win: on 600 300-W
+#: training faces the fits with and without this pruning were equal to 1.4e-15 in cost; a
+#: factor 1 (the best start only) lost the optimum on 6 of them)
+CONTOUR_START_COST_RATIO = 1.5

@@ -27,7 +27,7 @@ from mmstn_runtime._threads import intra_op_threads
 from mmstn_runtime.core.losses import PAPER_WEIGHTS
 from mmstn_runtime.core.grid import rows_from_rotation_np
 from mmstn_runtime.core.model import check_jaw
-from mmstn_runtime.core.tolerances import MIN_LANDMARKS, MIN_SPREAD_PX
+from mmstn_runtime.core.tolerances import CONTOUR_START_COST_RATIO, MIN_LANDMARKS, MIN_SPREAD_PX
 
 __all__ = ["FitResult", "fit_landmarks", "procrustes_pose", "project_landmarks", "model_landmarks"]
 
@@ -420,9 +420,10 @@ def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Ten
     returned in the landmarks' dtype and device.
 
     Jaw contour (``contour`` and curves in the model, core/contour.py): the first round fits
-    the other points only; then, up to ``contour_rounds`` times, every start's jaw points are
-    chosen on their curves for its current theta (outermost visible node) and LM continues
-    with them fixed, until no choice changes. Cost, errors and ``landmarks`` use the last
+    the other points only; then the starts whose cost is within ``CONTOUR_START_COST_RATIO``
+    (1.5, core/tolerances.py) of their image's best go on: up to ``contour_rounds`` times, each
+    one's jaw points are chosen on their curves for its current theta (outermost visible node)
+    and LM continues with them fixed, until no choice changes. Cost, errors and ``landmarks`` use the last
     choice. Without curves (or ``contour=False``) the jaw points are unavailable.
     ``jaw="3d"``: the landmarks follow the 3D convention (AFLW2000-3D): the jaw points are
     fixed surface points (the frontal contour's nodes), fitted as any other point, hidden or not.
@@ -560,14 +561,32 @@ class _Jaw(NamedTuple):
         return self.table[torch.arange(len(self.point)) * C + positions]
 
 
-def _solve_contour(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, contour_rounds):
-    """LM on the fixed points, then up to ``contour_rounds`` re-selections of the jaw points
-    on their curves, each followed by LM: ``(R, x, cost, _Jaw)``."""
+def _solve_contour(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, contour_rounds, S):
+    """LM on the fixed points of all ``S`` starts of every image, then, for the starts within
+    ``CONTOUR_START_COST_RATIO`` of their image's best cost (always the best), up to
+    ``contour_rounds`` re-selections of the jaw points on their curves, each followed by LM:
+    ``(R, x, cost, _Jaw)`` over all starts (cost inf for the starts left out, their positions 0)."""
+    inner = swS.copy()
+    inner[:, jaw[1].numpy()] = 0
+    R, x, cost, _ = _levenberg_marquardt(Z, yS, inner, R, x, prior, n_iter, tol)
+    by_image = cost.reshape(-1, S)
+    keep = (by_image <= CONTOUR_START_COST_RATIO * by_image.min(1, keepdims=True))
+    keep[np.arange(len(by_image)), by_image.argmin(1)] = True  # NaN costs: still one start
+    keep = np.nonzero(keep.reshape(-1))[0]
+    Rk, xk, ck, solved = _contour_rounds(tb, Z, yS[keep], swS[keep], R[keep], x[keep], jaw, prior,
+                                         n_iter, tol, contour_rounds)
+    R, x, cost = R.copy(), x.copy(), np.full(len(x), np.inf)
+    R[keep], x[keep], cost[keep] = Rk, xk, ck
+    positions = solved.positions.new_zeros((len(x),) + tuple(solved.positions.shape[1:]))
+    positions[torch.from_numpy(keep)] = solved.positions
+    return R, x, cost, solved._replace(positions=positions)
+
+
+def _contour_rounds(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, contour_rounds):
+    """Up to ``contour_rounds`` re-selections of the jaw points on their curves (stopping when
+    no choice changes), each followed by LM on all the points: ``(R, x, cost, _Jaw)``."""
     used, jcols = jaw
     jcols = jcols.numpy()
-    inner = swS.copy()
-    inner[:, jcols] = 0
-    R, x, cost, _ = _levenberg_marquardt(Z, yS, inner, R, x, prior, n_iter, tol)
     D = x.shape[1] - 6
     curves, columns, table = tb.curves, tb.columns, tb.nodes
     K, C = curves.nodes.shape
@@ -581,7 +600,7 @@ def _solve_contour(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, conto
     solved = _Jaw(curves.point, table[:, :D + 1], None)
     outward = curves.outward.numpy().astype(np.float64)
     Zn = np.broadcast_to(Z, (len(x),) + Z.shape).copy()
-    positions = None
+    positions = cost = None
     for _ in range(max(1, contour_rounds)):
         chosen = torch.from_numpy(select_positions_np(_rows(R, x, D), outward, columns, len(used), C))  # (N, K')
         if positions is not None and bool((chosen == positions).all()):
@@ -610,7 +629,7 @@ def _solve(tb: _Tables, tg: _Targets, Rs, t, log_s, landmark_weight, prior_weigh
     if jaw is None:
         R, x, cost, _ = _levenberg_marquardt(Z, yS, swS, R, x, float(prior_weight), n_iter, tol)
         return R, x, cost, None
-    return _solve_contour(tb, Z, yS, swS, R, x, jaw, float(prior_weight), n_iter, tol, contour_rounds)
+    return _solve_contour(tb, Z, yS, swS, R, x, jaw, float(prior_weight), n_iter, tol, contour_rounds, S)
 
 
 def _result(model, tb: _Tables, tg: _Targets, R, x, jaw: Optional[_Jaw], landmark_weight,

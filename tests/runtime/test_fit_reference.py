@@ -460,3 +460,28 @@ def test_noise_free_equals_the_reference(sfm64, B):
     got = fit_landmarks(sfm64, lm, conf, prior_weight=0.0, contour=False)
     assert float(ref.mean_error.max()) < 1e-6
     assert_same(got, ref)
+
+
+def test_the_contour_rounds_prune_the_starts_and_keep_the_result(sfm64, monkeypatch):
+    """The reference (every start through the contour rounds) agrees with the fast path
+    above (test_fast_path_equals_the_reference); this test shows the pruning it agrees with
+    is real: of 16 faces x 4 starts, fewer problems enter the contour rounds (measured 62 of
+    64 at seed 5: these random faces leave most starts near the best; on the four photos 7 of
+    16, on 300-W about half), and without the pruning (ratio inf) the result is the same."""
+    import mmstn_runtime.fitting.fit as fit_module
+
+    lm, conf = random_faces(sfm64, 16, seed=5)
+    entered = []
+    rounds = fit_module._contour_rounds
+
+    def counting(tb, Z, yS, *args):
+        entered.append(len(yS))
+        return rounds(tb, Z, yS, *args)
+
+    monkeypatch.setattr(fit_module, "_contour_rounds", counting)
+    pruned = fit_landmarks(sfm64, lm, conf)
+    assert entered[-1] < 16 * 4, entered
+    monkeypatch.setattr(fit_module, "CONTOUR_START_COST_RATIO", float("inf"))
+    full = fit_landmarks(sfm64, lm, conf)
+    assert entered[-1] == 16 * 4
+    assert_same(pruned, full)
