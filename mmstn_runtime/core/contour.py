@@ -164,14 +164,16 @@ def select_positions_np(rows: np.ndarray, outward: np.ndarray, columns: np.ndarr
     """:func:`select_positions_with` in NumPy (no gradient; the STN's no-grad path and the
     fit's node choices, where a torch op's dispatch costs more than its arithmetic):
     ``rows (B, 2, Q)``, the curves' ``outward (K, 3)``, their :func:`curve_columns`
-    ``(Q, 3 K C)`` -> ``(B, K)`` positions along the curves (int64)."""
+    ``(Q, 3 K C)`` -> ``(B, K)`` positions along the curves (int64). Computed in the dtype of
+    ``columns`` (the model's, as :func:`select_nodes`: float32 halves the product's time)."""
+    rows = rows.astype(columns.dtype, copy=False)
     p = matmul_one_thread(rows, columns)  # (B, 2, 3 K C)
     B = p.shape[0]
     centre = p[:, :, :K * C].reshape(B, 2, K, C)
     du = p[:, :, K * C:2 * K * C].reshape(B, 2, K, C)  # along +col
     dv = p[:, :, 2 * K * C:].reshape(B, 2, K, C)  # along +row
     visible = du[:, 0] * dv[:, 1] - du[:, 1] * dv[:, 0] > 0  # (B, K, C)
-    direction = rows[:, :, :3] @ outward.T  # (B, 2, K): M o_k
+    direction = rows[:, :, :3] @ outward.T.astype(columns.dtype)  # (B, 2, K): M o_k
     score = (centre * direction[..., None]).sum(1)  # (B, K, C)
     score[~(visible | ~visible.any(-1, keepdims=True))] = -np.inf
     return score.argmax(-1)  # (B, K); ties: the outermost (first) node, as torch.argmax

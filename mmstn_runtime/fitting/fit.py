@@ -183,7 +183,7 @@ class _Tables(NamedTuple):
     X0: torch.Tensor  # (L, 3) mean at the landmarks, mm
     Xb: torch.Tensor  # (D, L, 3) basis at the landmarks
     curves: Optional[JawCurves]  # the set's jaw curves, on the CPU; None without the contour
-    columns: Optional[np.ndarray]  # (3 (D + 1) + 1, 3 K C) curve_columns, float64 (for select_positions_np)
+    columns: Optional[np.ndarray]  # (3 (D + 1) + 1, 3 K C) curve_columns, the model's dtype (for select_positions_np)
     nodes: Optional[torch.Tensor]  # (K C, D + 1, 3): the model at node curves.nodes[k, c] (row k C + c)
 
 
@@ -212,7 +212,7 @@ def _tables(model, landmark_set: str, jaw_convention: str, curves) -> _Tables:
         columns = nodes = cpu_curves = None
         if curves is not None:
             cpu_curves = JawCurves(*(x.to(dev) for x in curves))
-            columns = curve_columns(model.stacked_basis().detach(), curves).cpu().numpy().astype(np.float64)
+            columns = curve_columns(model.stacked_basis().detach(), curves).cpu().numpy()
             H, W, D = model.height, model.width, model.n_basis
             k = curves.nodes.reshape(-1).to(model.mean.device)
             both = torch.cat([model.mean.detach().reshape(1, H * W, 3),
@@ -598,7 +598,7 @@ def _contour_rounds(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, cont
     if 3 * (D + 1) + 1 < Q:  # fit_shape=False: alpha = 0
         columns = np.concatenate([columns[:3 * (D + 1)], columns[-1:]], 0)
     solved = _Jaw(curves.point, table[:, :D + 1], None)
-    outward = curves.outward.numpy().astype(np.float64)
+    outward = curves.outward.numpy()
     Zn = np.broadcast_to(Z, (len(x),) + Z.shape).copy()
     positions = cost = None
     for _ in range(max(1, contour_rounds)):
