@@ -93,7 +93,7 @@ def main(argv=None) -> int:
             for norm in sums:
                 c = copy.deepcopy(cfg)
                 c["loss"]["normalisation"] = norm
-                _, terms, _ = step_losses(stn, loc, batch, c, 1)
+                _, terms, _ = step_losses(stn, loc, batch, c, 1, image_terms="always")
                 sums[norm] += terms.numpy()
             out = stn(batch["images"], loc(batch["images"]), batch["image_mask"])
             texels += float(out.mask.sum()) * out.texture.shape[1]

@@ -1,12 +1,17 @@
 """Training throughput of the compact localiser and the STN's share of a step.
 
     .venv/bin/python bench/bench_train.py [--model build/model.h5] [--grid 112] [--input 128]
-        [--batch 32] [--steps 10] [--threads 1] [--pool spatial|avg]
+        [--batch 32] [--steps 10] [--threads 1] [--pool spatial|avg] [--zero-image-weights]
 
 One step = localiser forward on B images + their B flips, the STN (grid generator, sampler,
 mask), the four losses, backward and an Adam step: the loop of ``mmstn train`` without data
 loading (random images). The STN's share is the time of its forward + backward (from theta,
 with the localiser's output detached) over the time of the whole step, in the same run.
+
+``--zero-image-weights``: the Siamese and symmetry weights 0, as every 300-W recipe has them;
+``step_losses`` then asks the STN for the landmarks alone, and the STN part is also timed
+computing the texture anyway (``image_terms="always"``, what training did before) for the
+ratio in the same run.
 """
 from __future__ import annotations
 
@@ -26,6 +31,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--pool", default="spatial", help="compact backbone pooling: spatial, avg")
+    ap.add_argument("--zero-image-weights", action="store_true",
+                    help="loss.siamese = loss.symmetry = 0 (the 300-W recipes)")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -36,7 +43,8 @@ def main(argv=None):
 
     cfg = merge_config({"model": {"path": a.model, "grid_size": a.grid},
                         "data": {"input_size": a.input}, "optim": {"lr": 1e-4},
-                        "localiser": {"pool": a.pool}})
+                        "localiser": {"pool": a.pool},
+                        "loss": {"siamese": 0.0, "symmetry": 0.0} if a.zero_image_weights else {}})
     model = load_model(cfg)
     loc = build_localiser(cfg, model)
     stn = MorphableSTN(model, None, cfg["model"]["landmark_set"])
@@ -64,9 +72,9 @@ def main(argv=None):
     with torch.no_grad():
         theta0 = loc(batch["images"])
 
-    def stn_step():
+    def stn_step(image_terms="weighted"):
         th = theta0.clone().requires_grad_(True)
-        loss, _, _ = step_losses(stn, Fixed(th), batch, cfg, 1)
+        loss, _, _ = step_losses(stn, Fixed(th), batch, cfg, 1, image_terms=image_terms)
         loss.backward()
 
     def timed(fn):
@@ -80,6 +88,7 @@ def main(argv=None):
 
     t_step = timed(full_step)
     t_stn = timed(stn_step)
+    t_always = timed(lambda: stn_step("always")) if a.zero_image_weights else None
     print(f"model {a.model} grid {model.height}x{model.width}, input {S}px, batch {B} + {B} "
           f"flips, {a.threads} thread(s), median of {a.steps}")
     print(f"step (localiser + STN + losses + backward + Adam): {1000 * t_step:.1f} ms")
@@ -87,6 +96,10 @@ def main(argv=None):
     print(f"training images/s (with flips): {2 * B / t_step:.1f}   "
           f"(photos/s: {B / t_step:.1f})")
     print(f"STN share of a step: {100 * t_stn / t_step:.1f} %")
+    if t_always is not None:
+        print(f"STN + losses with the texture computed anyway:    {1000 * t_always:.1f} ms "
+              f"(landmarks alone: {t_stn / t_always:.2f}x of it; the step without it: "
+              f"{1000 * (t_step - t_stn + t_always):.1f} ms, {(t_step - t_stn + t_always) / t_step:.2f}x)")
 
 
 if __name__ == "__main__":

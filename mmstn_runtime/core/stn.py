@@ -222,6 +222,17 @@ class MorphableSTN(nn.Module):
                 lms = self._landmarks(theta, rows, stacked)
         return STNOutput(texture, mask, lms, theta, make_sampled, make_points)
 
+    def landmarks(self, theta: torch.Tensor) -> torch.Tensor:
+        """``(B, L, 2)`` px: :attr:`STNOutput.landmarks` of ``theta (B, 6 + D)`` alone (the same
+        function, differentiable), without the grid, mask and texture: what the landmark and
+        prior terms of training need."""
+        if self.landmark_set is None:
+            raise ValueError("MorphableSTN has no landmark set")
+        check_theta(theta, self.model.n_basis)
+        theta = theta.to(self.model.mean.dtype)
+        with intra_op_threads(1, theta.device):
+            return self._landmarks(theta, projection_rows(theta), self.model.stacked_basis())
+
     def _landmarks(self, theta: torch.Tensor, rows: torch.Tensor, stacked: torch.Tensor) -> torch.Tensor:
         """``(B, L, 2)`` px: the landmark set bilinearly on the grid, the jaw along its contour."""
         prep = self._landmark_stencil(stacked)

@@ -12,7 +12,7 @@ by W; per-texel means use the all-reduced mask count of the global batch.
 """
 from __future__ import annotations
 
-from typing import Dict, Tuple
+from typing import Dict, NamedTuple, Tuple
 
 import torch
 
@@ -23,6 +23,14 @@ __all__ = ["step_losses", "TERM_NAMES", "loss_terms", "balance_warning"]
 
 #: the order of the per-term values that :func:`step_losses` returns
 TERM_NAMES = ("landmark", "prior", "symmetry", "siamese")
+
+
+class LandmarkOutput(NamedTuple):
+    """What :func:`loss_terms` reads of an STN output when the image terms weigh 0:
+    ``landmarks (B, L, 2)`` px and ``theta (B, 6 + D)``; no texture."""
+    landmarks: torch.Tensor
+    theta: torch.Tensor
+    texture: None = None
 
 
 def balance_warning(loss_cfg: dict):
@@ -49,7 +57,7 @@ def loss_terms(out, batch, landmark_available: torch.Tensor, loss_cfg: dict) -> 
 
     Args:
         out: the STN output of ``batch["images"]`` (B images, then their B flips when the
-            batch has them: ``(2B, C, H, W)``).
+            batch has them: ``(2B, C, H, W)``); ``out.texture`` None: the image terms are 0.
         batch: ``n`` (B), ``landmarks (2B, L, 2)`` px, ``confidence (2B, L)``.
         landmark_available: ``(L,)`` bool, the points the model defines.
         loss_cfg: the config's ``[loss]`` table.
@@ -62,6 +70,9 @@ def loss_terms(out, batch, landmark_available: torch.Tensor, loss_cfg: dict) -> 
     lm = landmark_loss(out.landmarks, target, conf, loss_cfg.get("landmark_form", "squared"),
                        loss_cfg.get("wing_width", 10.0), loss_cfg.get("wing_curvature", 2.0))
     pr = prior_loss(out.theta[:, 6:])
+    if out.texture is None:  # not computed: both image terms weigh 0 (step_losses)
+        zero, one = pr.new_zeros(()), pr.new_ones(()).detach()
+        return torch.stack([lm, pr, zero, zero]), {"symmetry": one, "siamese": one}
     C = out.texture.shape[1]
     m = out.mask
     sym = symmetry_loss(out.texture, m, norm)
@@ -79,18 +90,27 @@ def loss_terms(out, batch, landmark_available: torch.Tensor, loss_cfg: dict) -> 
     return torch.stack([lm, pr, sym, si]), {"symmetry": n_sym, "siamese": n_si}
 
 
-def step_losses(stn, localiser, batch, cfg, world: int):
+def step_losses(stn, localiser, batch, cfg, world: int, image_terms: str = "weighted"):
     """Forward one batch; returns ``(loss for backward, per-term global values (4,) float64 no
     grad, weights (4,) float64)``, terms in the order of :data:`TERM_NAMES`.
 
     The global values are what one process would compute on the global batch; ``loss`` is this
     rank's share times ``world``, so that DDP's gradient average equals the gradient of the
     one-process loss.
+
+    ``image_terms="weighted"``: when ``loss.siamese`` and ``loss.symmetry`` are both 0 (every
+    300-W recipe) the STN computes the landmarks only (``MorphableSTN.landmarks``: no grid,
+    mask, texture or their backward) and those two terms are reported as 0; the loss and its
+    gradient are the same. ``"always"``: the texture and both terms are computed whatever
+    their weights (bench/bench_objective.py reports their values at weight 0).
     """
     lc = cfg["loss"]
     images = batch["images"]
     theta = localiser(images)
-    out = stn(images, theta, batch.get("image_mask"))  # crops' padding is not image
+    if image_terms == "weighted" and lc["siamese"] == 0 and lc["symmetry"] == 0:
+        out = LandmarkOutput(stn.landmarks(theta), theta)
+    else:
+        out = stn(images, theta, batch.get("image_mask"))  # crops' padding is not image
     terms, counts = loss_terms(out, batch, stn.landmark_available, lc)
     if lc["normalisation"] == "mean":
         total = all_reduce(torch.stack([counts["symmetry"], counts["siamese"]]).double())

@@ -257,3 +257,33 @@ def test_siamese_sign_reaches_the_texture_gradient(setup, sign):
     assert np.abs(ref[B:]).max() > 0
     want = w["siamese"] * hand_terms(stn, loc, batch)["original"]["siamese"]
     assert float(loss.detach()) == pytest.approx(want, rel=1e-9)
+
+
+@pytest.mark.parametrize("normalisation", ["original", "mean"])
+def test_zero_image_weights_skip_the_texture_with_the_same_loss_and_gradient(setup, normalisation,
+                                                                            monkeypatch):
+    """Every 300-W recipe weighs the Siamese and symmetry terms 0: step_losses then asks the
+    STN for the landmarks alone (no texture, mask or their backward); the loss and the
+    localiser's gradient equal the full computation's (measured equal to 1e-16 relative; bound
+    1e-12), the two image terms are reported as 0, and the STN's forward is not called."""
+    path, stn, loc = setup
+    batch = _batch(3)
+    batch["images"] = batch["images"].double()
+    cfg = _cfg(path, {**WEIGHTS[normalisation], "siamese": 0.0, "symmetry": 0.0}, normalisation)
+    results = {}
+    for mode in ("always", "weighted"):
+        calls = []
+        forward = type(stn).forward
+        monkeypatch.setattr(type(stn), "forward", lambda self, *a, **k: calls.append(1) or forward(self, *a, **k))
+        loc.zero_grad()
+        loss, terms, _ = step_losses(stn, loc, batch, cfg, 1, image_terms=mode)
+        loss.backward()
+        monkeypatch.undo()
+        results[mode] = (float(loss), terms.numpy(), [p.grad.clone() for p in loc.parameters()], len(calls))
+    (l_full, t_full, g_full, n_full), (l_fast, t_fast, g_fast, n_fast) = results["always"], results["weighted"]
+    assert n_full == 1 and n_fast == 0
+    assert l_fast == pytest.approx(l_full, rel=1e-12)
+    np.testing.assert_allclose(t_fast[:2], t_full[:2], rtol=1e-12)
+    assert t_full[2] > 0 and t_full[3] > 0 and t_fast[2] == 0 and t_fast[3] == 0
+    for a, b in zip(g_fast, g_full):
+        assert (a - b).abs().max() <= 1e-12 * b.abs().max()
