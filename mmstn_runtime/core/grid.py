@@ -160,7 +160,7 @@ def rows_from_rotation_np(R: np.ndarray, t: np.ndarray, log_s: np.ndarray,
     N = R.shape[0]
     M = R[:, :2] * (np.exp(log_s)[:, None, None] * _FLIP_Y2)  # s [[1, 0, 0], [0, -1, 0]] R
     c = np.concatenate([np.ones((N, 1)), alpha], 1)  # (N, D + 1)
-    K = (M[:, :, None, :] * c[:, None, :, None]).reshape(N, 2, -1)
+    K = (M[:, :, None, :] * c[:, None, :, None]).reshape(N, 2, 3 * c.shape[1])
     return np.concatenate([K, t[:, :, None]], 2)
 
 

@@ -195,7 +195,7 @@ class MorphableSTN(nn.Module):
         grid = planes.permute(0, 2, 3, 1)  # (B, H', W', 2), as theta_to_points2d(theta, ..., factor, offset)
         lms = None
         if rows_np is not None and self.landmark_set is not None:  # before the mask hides samples
-            lms = torch.from_numpy(self._landmarks_np(planes.numpy().reshape(B, 2, -1), factor, rows_np,
+            lms = torch.from_numpy(self._landmarks_np(planes.numpy().reshape(B, 2, Hm * Wm), factor, rows_np,
                                                       stacked)).to(dt)
         # the mask (B, 1, H', W'), no gradient; masked-out vertices sample far outside the
         # image, where grid_sample (zeros padding) returns 0 with zero gradient to image and
@@ -256,18 +256,19 @@ class MorphableSTN(nn.Module):
         L = a.weight.shape[0]
         # one take from the (2 B, H' W') planes (NumPy's take along the last axis of a 2-D
         # array: 13 us for 8,448 nodes, where indexing a 3-D array's last axis took 98)
-        taken = np.take(planes.reshape(2 * B, -1), a.gather, axis=1).astype(np.float64).reshape(B, 2, -1)
+        n = len(a.gather)
+        taken = np.take(planes.reshape(2 * B, planes.shape[2]), a.gather, axis=1).astype(np.float64).reshape(B, 2, n)
         to_px = 1.0 / np.asarray(factor, np.float64)[:, None]  # (2, 1)
         lms = (taken[:, :, :4 * L].reshape(B, 2, L, 4) * a.weight).sum(-1)
         lms = ((lms + 1.0) * to_px).transpose(0, 2, 1)  # (B, L, 2) px
         if a.point is None:
             return lms
         K = len(a.point)
-        KC = (taken.shape[2] - 4 * L) // 5
-        centre = ((taken[:, :, 4 * L:4 * L + KC] + 1.0) * to_px).reshape(B, 2, K, -1)
+        KC = (n - 4 * L) // 5
+        centre = ((taken[:, :, 4 * L:4 * L + KC] + 1.0) * to_px).reshape(B, 2, K, KC // K)
         left, right, up, down = taken[:, :, 4 * L + KC:].reshape(B, 2, 4, KC).transpose(2, 0, 1, 3)
         du, dv = right - left, down - up  # (B, 2, K C): along +col, +row
-        visible = (du[:, 0] * dv[:, 1] > du[:, 1] * dv[:, 0]).reshape(B, K, -1)
+        visible = (du[:, 0] * dv[:, 1] > du[:, 1] * dv[:, 0]).reshape(B, K, KC // K)
         direction = rows[:, :, :3] @ a.outward.T  # (B, 2, K): M o_k
         score = centre[:, 0] * direction[:, 0, :, None] + centre[:, 1] * direction[:, 1, :, None]  # (B, K, C)
         best = np.where(visible | ~visible.any(-1, keepdims=True), score, -np.inf).argmax(-1)  # (B, K)
