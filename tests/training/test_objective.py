@@ -279,7 +279,7 @@ def test_zero_image_weights_skip_the_texture_with_the_same_loss_and_gradient(set
         loss, terms, _ = step_losses(stn, loc, batch, cfg, 1, image_terms=mode)
         loss.backward()
         monkeypatch.undo()
-        results[mode] = (float(loss), terms.numpy(), [p.grad.clone() for p in loc.parameters()], len(calls))
+        results[mode] = (float(loss.detach()), terms.numpy(), [p.grad.clone() for p in loc.parameters()], len(calls))
     (l_full, t_full, g_full, n_full), (l_fast, t_fast, g_fast, n_fast) = results["always"], results["weighted"]
     assert n_full == 1 and n_fast == 0
     assert l_fast == pytest.approx(l_full, rel=1e-12)
