@@ -32,7 +32,7 @@ BENCHES = {
                              "--single-target", "0"]),
     "fit_300w": ("bench_fit_300w.py", ["--components", "5+5", "--limit", "200", "--rounds", "3",
                                        "--faces", os.path.join(W300, "trainset")]),
-    "train": ("bench_train.py", ["--model", "build/model-10-6.h5", "--steps", "4"]),
+    "train": ("bench_train.py", ["--model", "build/model-10-6.h5", "--steps", "4", "--zero-image-weights"]),
     "backbones": ("bench_backbones.py", ["--steps", "2", "--backbones", "compact,compact+1,mobilenet_v2",
                                          "--threads", "1"]),
     "objective": ("bench_objective.py", ["configs/300w.toml", "--data", os.path.join(W300, "trainset"),
