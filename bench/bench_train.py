@@ -97,9 +97,10 @@ def main(argv=None):
           f"(photos/s: {B / t_step:.1f})")
     print(f"STN share of a step: {100 * t_stn / t_step:.1f} %")
     if t_always is not None:
+        old_step = t_step - t_stn + t_always  # the step as it was, computing the texture
         print(f"STN + losses with the texture computed anyway:    {1000 * t_always:.1f} ms "
-              f"(landmarks alone: {t_stn / t_always:.2f}x of it; the step without it: "
-              f"{1000 * (t_step - t_stn + t_always):.1f} ms, {(t_step - t_stn + t_always) / t_step:.2f}x)")
+              f"(landmarks alone: {t_stn / t_always:.2f}x of it; the step with the texture, "
+              f"estimated: {1000 * old_step:.1f} ms, {old_step / t_step:.2f}x the step without it)")
 
 
 if __name__ == "__main__":

@@ -37,9 +37,10 @@ def matmul_one_thread(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``a @ b`` of NumPy arrays, computed by torch on one intra-op thread.
 
     NumPy's OpenBLAS starts its own thread pool (which ``torch.set_num_threads`` does not
-    govern) for products of more than about 2.6e5 multiply-adds; on a busy machine its threads
-    wait for cores: the STN at batch 1 took 4.7-8.0 ms with its contour product
-    ``(2, 52) @ (52, 6336)`` in NumPy, 1.35-1.47 ms with OpenBLAS on one thread (2 cores
-    running two trainings)."""
+    govern) for large enough products (above about 2.6e5 multiply-adds for its gemm, by its
+    threading threshold); on a busy machine its threads wait for cores: the STN at batch 1 took
+    4.7-8.0 ms with the contour's ``(2, 52) @ (52, 6336)`` product in NumPy, 1.35-1.47 ms with
+    OpenBLAS on one thread (2 cores running two trainings). Used for the fit's node choices
+    (``contour.select_positions_np``); any size goes through it."""
     with intra_op_threads(1):
         return (torch.from_numpy(a) @ torch.from_numpy(b)).numpy()

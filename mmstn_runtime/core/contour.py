@@ -161,8 +161,9 @@ def select_positions_with(rows: torch.Tensor, curves: JawCurves, columns: torch.
 
 def select_positions_np(rows: np.ndarray, outward: np.ndarray, columns: np.ndarray,
                         K: int, C: int) -> np.ndarray:
-    """:func:`select_positions_with` in NumPy (no gradient; the STN's no-grad path and the
-    fit's node choices, where a torch op's dispatch costs more than its arithmetic):
+    """:func:`select_positions_with` in NumPy (no gradient; the fit's node choices, where a
+    torch op's dispatch costs more than its arithmetic; the STN's no-grad path gathers the same
+    rule's inputs from its grid planes instead, ``MorphableSTN._landmarks_np``):
     ``rows (B, 2, Q)``, the curves' ``outward (K, 3)``, their :func:`curve_columns`
     ``(Q, 3 K C)`` -> ``(B, K)`` positions along the curves (int64). Computed in the dtype of
     ``columns`` (the model's, as :func:`select_nodes`: float32 halves the product's time)."""

@@ -9,6 +9,7 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 import torch
+import torch.autograd.forward_ad as _forward_ad
 from torch import nn
 
 import torch.nn.functional as F
@@ -41,18 +42,18 @@ class LandmarkStencil(NamedTuple):
     """The model's part of the landmarks, independent of theta (:meth:`MorphableSTN._landmark_stencil`):
     ``columns (Q, 4 L)`` the stacked columns of each landmark's four grid corners,
     ``weight (L, 4)`` their bilinear weights, ``curves`` the jaw curves (None: fixed jaw
-    points), ``curve_columns (Q, 3 K C)`` or None; ``arrays`` the same in NumPy."""
+    points), ``curve_columns (Q, 3 K C)`` or None."""
     columns: torch.Tensor
     weight: torch.Tensor
     curves: Optional[object]
     curve_columns: Optional[torch.Tensor]
-    arrays: StencilArrays
 
 
 def numpy_path(theta: torch.Tensor, stacked: torch.Tensor) -> bool:
     """Whether :class:`MorphableSTN` computes its small per-call arithmetic (the projection
     rows, the landmarks' corners, the contour choice) in NumPy float64: on the CPU, when no
-    gradient to theta or to the model is recorded, outside a trace, script or compile. There
+    gradient to theta or to the model is recorded (by autograd, forward-mode AD or a torch.func
+    transform), outside a trace, script or compile. There
     a few hundred small torch ops cost their dispatch, not their arithmetic (issue 17); the
     large ones (the grid product, the mask, the sample) stay torch. Otherwise the torch path
     (differentiable, any device)."""
@@ -60,6 +61,8 @@ def numpy_path(theta: torch.Tensor, stacked: torch.Tensor) -> bool:
         return False
     if torch.is_grad_enabled() and (theta.requires_grad or stacked.requires_grad):
         return False
+    if torch._C._are_functorch_transforms_active() or _forward_ad.unpack_dual(theta).tangent is not None:
+        return False  # vmap / grad / jvp of torch.func, forward-mode AD: their tensors need torch ops
     return not (torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling())
 
 
@@ -195,8 +198,8 @@ class MorphableSTN(nn.Module):
         grid = planes.permute(0, 2, 3, 1)  # (B, H', W', 2), as theta_to_points2d(theta, ..., factor, offset)
         lms = None
         if rows_np is not None and self.landmark_set is not None:  # before the mask hides samples
-            lms = torch.from_numpy(self._landmarks_np(planes.numpy().reshape(B, 2, Hm * Wm), factor, rows_np,
-                                                      stacked)).to(dt)
+            lms = torch.from_numpy(self._landmarks_np(planes.numpy().reshape(B, 2, Hm * Wm), factor,
+                                                      rows_np)).to(dt)
         # the mask (B, 1, H', W'), no gradient; masked-out vertices sample far outside the
         # image, where grid_sample (zeros padding) returns 0 with zero gradient to image and
         # grid: texture = sampled * mask exactly, without a multiply forward and backward.
@@ -242,8 +245,7 @@ class MorphableSTN(nn.Module):
             lms = with_contour(lms, theta, stacked, prep.curves, prep.curve_columns, rows)
         return lms
 
-    def _landmarks_np(self, planes: np.ndarray, factor, rows: np.ndarray,
-                      stacked: torch.Tensor) -> np.ndarray:
+    def _landmarks_np(self, planes: np.ndarray, factor, rows: np.ndarray) -> np.ndarray:
         """:meth:`_landmarks` on the no-grad path: ``(B, L, 2)`` px (float64), gathered from the
         grid's normalised coordinate planes ``planes (B, 2, H' W')`` (``x_n = x factor - 1``,
         before the mask hides any) instead of projected again: the corners weighted, the
@@ -251,7 +253,7 @@ class MorphableSTN(nn.Module):
         (visible: the cross product of the central differences, whose sign the positive
         factors keep, is > 0; then the largest projection on the curve's outward direction,
         in px). ``rows (B, 2, Q)`` px: the outward directions' projection."""
-        a = self._landmark_stencil(stacked).arrays
+        a = self._stencil_arrays()
         B = planes.shape[0]
         L = a.weight.shape[0]
         # one take from the (2 B, H' W') planes (NumPy's take along the last axis of a 2-D
@@ -277,6 +279,33 @@ class MorphableSTN(nn.Module):
         lms[:, a.point] = chosen.transpose(0, 2, 1)
         return lms
 
+    def _stencil_arrays(self) -> StencilArrays:
+        """The no-grad path's :class:`StencilArrays`, built on its first use and kept while the
+        model's landmark and curve tensors are unchanged (indices and weights only: a new mean
+        or basis does not change them)."""
+        m = self.model
+        uv, _ = m.landmarks(self.landmark_set, self.jaw)
+        curves = m.contour(self.landmark_set) if self.jaw == "contour" else None
+        if curves is not None and len(curves.point) == 0:
+            curves = None
+        key = (self.landmark_set, self.jaw, m.height, m.width) + tuple(
+            (t.data_ptr(), t._version) for t in ((uv,) + (tuple(curves) if curves is not None else ())))
+        cached = getattr(self, "_arrays_cache", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        index, weight = landmark_weights(uv, m.height, m.width)  # (L, 4)
+        corners = index.reshape(-1).cpu().numpy()
+        weight = weight.detach().cpu().numpy().astype(np.float64)
+        if curves is None:
+            arrays = StencilArrays(corners, weight, None, None)
+        else:
+            arrays = StencilArrays(
+                np.concatenate([corners, curves.nodes.reshape(-1).cpu().numpy(),
+                                curves.neighbours.reshape(-1, 4).T.reshape(-1).cpu().numpy()]),
+                weight, curves.point.cpu().numpy(), curves.outward.detach().cpu().numpy().astype(np.float64))
+        self._arrays_cache = (key, arrays)
+        return arrays
+
     def _landmark_stencil(self, stacked: torch.Tensor) -> "LandmarkStencil":
         """What the landmarks need of the model and does not depend on theta, gathered once
         per ``stacked`` (rebuilt when the model's mean or basis change, or every call when they
@@ -296,16 +325,7 @@ class MorphableSTN(nn.Module):
             columns = stacked.index_select(1, index.reshape(-1))
             cc = None if curves is None else curve_columns(stacked, curves)
 
-            corners = index.reshape(-1).cpu().numpy()
-            if curves is None:
-                arrays = StencilArrays(corners, weight.cpu().numpy().astype(np.float64), None, None)
-            else:
-                arrays = StencilArrays(
-                    np.concatenate([corners, curves.nodes.reshape(-1).cpu().numpy(),
-                                    curves.neighbours.reshape(-1, 4).T.reshape(-1).cpu().numpy()]),
-                    weight.cpu().numpy().astype(np.float64), curves.point.cpu().numpy(),
-                    curves.outward.cpu().numpy().astype(np.float64))
-            stencil = LandmarkStencil(columns, weight.to(stacked.dtype), curves, cc, arrays)
+            stencil = LandmarkStencil(columns, weight.to(stacked.dtype), curves, cc)
         if not stacked.requires_grad:
             self._stencil_cache = (key, stencil)
         return stencil

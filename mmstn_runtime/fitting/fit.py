@@ -569,9 +569,12 @@ def _solve_contour(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, conto
     inner = swS.copy()
     inner[:, jaw[1].numpy()] = 0
     R, x, cost, _ = _levenberg_marquardt(Z, yS, inner, R, x, prior, n_iter, tol)
-    by_image = cost.reshape(-1, S)
-    keep = (by_image <= CONTOUR_START_COST_RATIO * by_image.min(1, keepdims=True))
-    keep[np.arange(len(by_image)), by_image.argmin(1)] = True  # NaN costs: still one start
+    by_image = np.where(np.isnan(cost), np.inf, cost).reshape(-1, S)  # NaN: the worst
+    if math.isinf(CONTOUR_START_COST_RATIO):
+        keep = np.ones(by_image.shape, dtype=bool)
+    else:  # an image whose starts all failed (inf) keeps them all
+        keep = by_image <= CONTOUR_START_COST_RATIO * by_image.min(1, keepdims=True)
+    keep[np.arange(len(by_image)), by_image.argmin(1)] = True
     keep = np.nonzero(keep.reshape(-1))[0]
     Rk, xk, ck, solved = _contour_rounds(tb, Z, yS[keep], swS[keep], R[keep], x[keep], jaw, prior,
                                          n_iter, tol, contour_rounds)

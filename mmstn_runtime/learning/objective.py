@@ -104,6 +104,8 @@ def step_losses(stn, localiser, batch, cfg, world: int, image_terms: str = "weig
     gradient are the same. ``"always"``: the texture and both terms are computed whatever
     their weights (bench/bench_objective.py reports their values at weight 0).
     """
+    if image_terms not in ("weighted", "always"):
+        raise ValueError(f"image_terms must be 'weighted' or 'always', got {image_terms!r}")
     lc = cfg["loss"]
     images = batch["images"]
     theta = localiser(images)

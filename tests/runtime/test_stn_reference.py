@@ -141,16 +141,25 @@ def test_the_numpy_path_is_taken_only_without_a_recorded_gradient(sfm64):
 
 def test_the_numpy_path_landmarks_match_the_torch_path_in_float32(sfm_model_path):
     """The shipped form (a float32 model): the NumPy landmarks (float64 arithmetic on the float32
-    planes) against the torch path's. Achieved about 3e-5 px at ~120 px (float32 rounding of
-    the planes and rows); bound 2e-4 px. Contour choices equal at these poses."""
+    planes) against the torch path's at 64 poses. The fixed points agree to float32 rounding
+    (measured with build/model.h5: 4.6e-5 px at ~120 px; bound 2e-4). A jaw point can take the
+    neighbouring node where a node is within rounding of edge-on (the NumPy path differences
+    float32 plane values, the torch path projects difference columns): measured with
+    build/model.h5, 3 of 8,704 jaw points at 512 poses, at most 0.22 px; bounds: at most 1 % of
+    the jaw points, none by more than 1 px."""
     model = GeometryImageModel.from_file(sfm_model_path)
-    theta = random_thetas(model, 7, torch.Generator().manual_seed(11)).float()
-    images = torch.rand(7, 3, 240, 230)
+    theta = random_thetas(model, 64, torch.Generator().manual_seed(11)).float()
+    images = torch.rand(1, 3, 240, 230).expand(64, 3, 240, 230)
     stn = MorphableSTN(model, jaw="contour")
     with torch.no_grad():
         fast = stn(images, theta)
     slow = stn(images, theta.clone().requires_grad_(True))
-    assert (fast.landmarks - slow.landmarks).abs().max() < 2e-4
+    d = (fast.landmarks - slow.landmarks.detach()).norm(dim=-1)  # (64, 68) px
+    jaw = torch.zeros(68, dtype=torch.bool)
+    jaw[model.contour("ibug68").point] = True
+    assert d[:, ~jaw].max() < 2e-4
+    assert int((d[:, jaw] > 1e-3).sum()) <= 0.01 * 64 * int(jaw.sum())
+    assert d[:, jaw].max() < 1.0
     assert torch.equal(fast.mask, slow.mask)
     assert (fast.texture - slow.texture.detach()).abs().max() < 1e-4
 
