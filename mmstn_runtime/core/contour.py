@@ -26,7 +26,7 @@ from mmstn_runtime._threads import matmul_one_thread
 
 __all__ = ["JawCurves", "CONTOUR_DATASETS", "read_contour_group", "contour_tensors",
            "curve_columns", "select_nodes", "select_nodes_with", "select_positions_with",
-           "select_positions_np", "project_nodes",
+           "select_positions_np", "choose_positions_np", "project_nodes",
            "project_nodes_with", "contour_landmarks", "with_contour"]
 
 CONTOUR_DATASETS = ("point", "uv", "count", "outward", "frontal")
@@ -168,16 +168,22 @@ def select_positions_np(rows: np.ndarray, outward: np.ndarray, columns: np.ndarr
     ``(Q, 3 K C)`` -> ``(B, K)`` positions along the curves (int64). Computed in the dtype of
     ``columns`` (the model's, as :func:`select_nodes`: float32 halves the product's time)."""
     rows = rows.astype(columns.dtype, copy=False)
-    p = matmul_one_thread(rows, columns)  # (B, 2, 3 K C)
-    B = p.shape[0]
-    centre = p[:, :, :K * C].reshape(B, 2, K, C)
-    du = p[:, :, K * C:2 * K * C].reshape(B, 2, K, C)  # along +col
-    dv = p[:, :, 2 * K * C:].reshape(B, 2, K, C)  # along +row
-    visible = du[:, 0] * dv[:, 1] - du[:, 1] * dv[:, 0] > 0  # (B, K, C)
+    p = matmul_one_thread(rows, columns).reshape(rows.shape[0], 2, 3, K, C)  # (B, 2, 3, K, C)
     direction = rows[:, :, :3] @ outward.T.astype(columns.dtype)  # (B, 2, K): M o_k
-    score = (centre * direction[..., None]).sum(1)  # (B, K, C)
-    score[~(visible | ~visible.any(-1, keepdims=True))] = -np.inf
-    return score.argmax(-1)  # (B, K); ties: the outermost (first) node, as torch.argmax
+    return choose_positions_np(p[:, :, 0], p[:, :, 1], p[:, :, 2], direction)
+
+
+def choose_positions_np(centre: np.ndarray, du: np.ndarray, dv: np.ndarray,
+                        direction: np.ndarray) -> np.ndarray:
+    """The choice of :func:`select_positions_with` from projected curve nodes: ``centre``,
+    their central differences along the grid's columns ``du`` and rows ``dv`` (each
+    ``(B, 2, K, C)``; x and y may be scaled by any positive factors, which keep the visibility's
+    sign) and the curves' outward directions on the image ``direction (B, 2, K)`` (in the
+    frame of ``centre``) -> ``(B, K)``: the outermost visible node, else the outermost node;
+    ties go to the first, as torch.argmax."""
+    visible = du[:, 0] * dv[:, 1] > du[:, 1] * dv[:, 0]  # (B, K, C)
+    score = centre[:, 0] * direction[:, 0, :, None] + centre[:, 1] * direction[:, 1, :, None]
+    return np.where(visible | ~visible.any(-1, keepdims=True), score, -np.inf).argmax(-1)
 
 
 def project_nodes(theta: torch.Tensor, stacked: torch.Tensor, nodes: torch.Tensor) -> torch.Tensor:

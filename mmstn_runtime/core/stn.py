@@ -14,7 +14,7 @@ from torch import nn
 
 import torch.nn.functional as F
 
-from mmstn_runtime.core.contour import curve_columns, with_contour
+from mmstn_runtime.core.contour import choose_positions_np, curve_columns, with_contour
 from mmstn_runtime.core.geometry import landmark_weights
 from mmstn_runtime.core.model import check_jaw
 from mmstn_runtime.core.grid import (check_theta, project_rows, projection_rows, projection_rows_np,
@@ -268,13 +268,9 @@ class MorphableSTN(nn.Module):
         K = len(a.point)
         KC = (n - 4 * L) // 5
         centre = ((taken[:, :, 4 * L:4 * L + KC] + 1.0) * to_px).reshape(B, 2, K, KC // K)
-        left, right, up, down = taken[:, :, 4 * L + KC:].reshape(B, 2, 4, KC).transpose(2, 0, 1, 3)
-        du, dv = right - left, down - up  # (B, 2, K C): along +col, +row
-        visible = (du[:, 0] * dv[:, 1] > du[:, 1] * dv[:, 0]).reshape(B, K, KC // K)
+        left, right, up, down = taken[:, :, 4 * L + KC:].reshape(B, 2, 4, K, KC // K).transpose(2, 0, 1, 3, 4)
         direction = rows[:, :, :3] @ a.outward.T  # (B, 2, K): M o_k
-        score = centre[:, 0] * direction[:, 0, :, None] + centre[:, 1] * direction[:, 1, :, None]  # (B, K, C)
-        best = np.where(visible | ~visible.any(-1, keepdims=True), score, -np.inf).argmax(-1)  # (B, K)
-        # ties: the outermost (first) node, as torch.argmax
+        best = choose_positions_np(centre, right - left, down - up, direction)  # (B, K)
         chosen = np.take_along_axis(centre, best[:, None, :, None], 3)[..., 0]  # (B, 2, K)
         lms[:, a.point] = chosen.transpose(0, 2, 1)
         return lms
@@ -284,15 +280,18 @@ class MorphableSTN(nn.Module):
         model's landmark and curve tensors are unchanged (indices and weights only: a new mean
         or basis does not change them)."""
         m = self.model
+        # keyed on the model's own buffers (the set's uv and its curves): landmarks(set, "3d")
+        # builds a new uv tensor on every call
+        raw = (m.landmarks(self.landmark_set)[0],) + tuple(m.contour(self.landmark_set) or ())
+        key = (self.landmark_set, self.jaw, m.height, m.width) + tuple(
+            (t.data_ptr(), t._version) for t in raw)
+        cached = getattr(self, "_arrays_cache", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
         uv, _ = m.landmarks(self.landmark_set, self.jaw)
         curves = m.contour(self.landmark_set) if self.jaw == "contour" else None
         if curves is not None and len(curves.point) == 0:
             curves = None
-        key = (self.landmark_set, self.jaw, m.height, m.width) + tuple(
-            (t.data_ptr(), t._version) for t in ((uv,) + (tuple(curves) if curves is not None else ())))
-        cached = getattr(self, "_arrays_cache", None)
-        if cached is not None and cached[0] == key:
-            return cached[1]
         index, weight = landmark_weights(uv, m.height, m.width)  # (L, 4)
         corners = index.reshape(-1).cpu().numpy()
         weight = weight.detach().cpu().numpy().astype(np.float64)
@@ -322,10 +321,9 @@ class MorphableSTN(nn.Module):
         curves = m.contour(self.landmark_set) if self.jaw == "contour" else None
         # never an inference tensor in the cache (a later training step could not save it)
         with torch.inference_mode(False):
-            columns = stacked.index_select(1, index.reshape(-1))
-            cc = None if curves is None else curve_columns(stacked, curves)
-
-            stencil = LandmarkStencil(columns, weight.to(stacked.dtype), curves, cc)
+            stencil = LandmarkStencil(
+                stacked.index_select(1, index.reshape(-1)), weight.to(stacked.dtype), curves,
+                None if curves is None else curve_columns(stacked, curves))
         if not stacked.requires_grad:
             self._stencil_cache = (key, stencil)
         return stencil

@@ -578,7 +578,7 @@ def _solve_contour(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, conto
     keep = np.nonzero(keep.reshape(-1))[0]
     Rk, xk, ck, solved = _contour_rounds(tb, Z, yS[keep], swS[keep], R[keep], x[keep], jaw, prior,
                                          n_iter, tol, contour_rounds)
-    R, x, cost = R.copy(), x.copy(), np.full(len(x), np.inf)
+    cost = np.full(len(x), np.inf)  # R and x are the LM's own arrays: updated in place
     R[keep], x[keep], cost[keep] = Rk, xk, ck
     positions = solved.positions.new_zeros((len(x),) + tuple(solved.positions.shape[1:]))
     positions[torch.from_numpy(keep)] = solved.positions

@@ -142,11 +142,11 @@ def test_the_numpy_path_is_taken_only_without_a_recorded_gradient(sfm64):
 def test_the_numpy_path_landmarks_match_the_torch_path_in_float32(sfm_model_path):
     """The shipped form (a float32 model): the NumPy landmarks (float64 arithmetic on the float32
     planes) against the torch path's at 64 poses. The fixed points agree to float32 rounding
-    (measured with build/model.h5: 4.6e-5 px at ~120 px; bound 2e-4). A jaw point can take the
-    neighbouring node where a node is within rounding of edge-on (the NumPy path differences
-    float32 plane values, the torch path projects difference columns): measured with
-    build/model.h5, 3 of 8,704 jaw points at 512 poses, at most 0.22 px; bounds: at most 1 % of
-    the jaw points, none by more than 1 px."""
+    (measured here: 3.8e-5 px at ~120 px; bound 2e-4). A jaw point can take the neighbouring
+    node where a node is within rounding of edge-on (the NumPy path differences float32 plane
+    values, the torch path projects difference columns): measured here 1 of 1,024 jaw points,
+    by 0.80 px (with build/model.h5: 3 of 8,704 at 512 poses, at most 0.22 px); bounds: at most
+    1 % of the jaw points, none by more than 1 px (a node step)."""
     model = GeometryImageModel.from_file(sfm_model_path)
     theta = random_thetas(model, 64, torch.Generator().manual_seed(11)).float()
     images = torch.rand(1, 3, 240, 230).expand(64, 3, 240, 230)
@@ -190,3 +190,26 @@ def test_a_changed_basis_refreshes_the_cached_columns(sfm_model_path):
     avail = stn.landmark_available.numpy()
     assert (after - before).abs().max() > 1.0
     assert np.abs(after.detach().numpy()[:, avail] - lms[:, avail]).max() < 1e-5
+
+
+@pytest.mark.parametrize("jaw", ["contour", "3d"])
+def test_the_numpy_path_builds_its_index_arrays_once(sfm64, jaw, monkeypatch):
+    """The no-grad path's index arrays are built on the first call and reused (keyed on the
+    model's own uv and curve buffers: landmarks(set, "3d") makes a new uv tensor per call, and
+    a key on it rebuilt them on 4 calls of 5), and rebuilt when a landmark buffer changes."""
+    import mmstn_runtime.core.stn as stn_module
+
+    builds = []
+    weights = stn_module.landmark_weights
+    monkeypatch.setattr(stn_module, "landmark_weights", lambda *a: builds.append(1) or weights(*a))
+    stn = MorphableSTN(sfm64, jaw=jaw)
+    theta = random_thetas(sfm64, 1, torch.Generator().manual_seed(2))
+    images = torch.rand(1, 3, 240, 230, dtype=D64)
+    with torch.no_grad():
+        for _ in range(5):
+            stn(images, theta)
+        assert len(builds) == 1
+        uv, _ = sfm64.landmarks("ibug68")
+        uv.add_(0.0)  # a new version of the buffer
+        stn(images, theta)
+    assert len(builds) == 2
