@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from scipy.linalg.lapack import dposv as _dposv
 
-from mmstn_runtime.core.contour import JawCurves, curve_columns, select_positions_np
+from mmstn_runtime.core.contour import curve_columns, select_positions_np
 from mmstn_runtime.core.geometry import axis_angle_to_matrix, axis_angle_to_matrix_np, landmark_weights
 from mmstn_runtime._threads import intra_op_threads
 from mmstn_runtime.core.losses import PAPER_WEIGHTS
@@ -65,7 +65,7 @@ def project_landmarks(theta: torch.Tensor, X0: torch.Tensor, Xb: torch.Tensor) -
 
 def procrustes_pose(X: torch.Tensor, y: torch.Tensor, w: torch.Tensor):
     """Weighted orthographic similarity fit ``y ≈ s P R X + t`` (affine fit, then the nearest
-    scaled rotation).
+    scaled rotation); :func:`procrustes_pose_np` on tensors.
 
     Args:
         X: ``(L, 3)`` model points, mm.
@@ -73,32 +73,56 @@ def procrustes_pose(X: torch.Tensor, y: torch.Tensor, w: torch.Tensor):
         w: ``(B, L)`` weights >= 0.
 
     Returns:
-        ``(R (B, 3, 3), t (B, 2), log_s (B,))``.
+        ``(R (B, 3, 3), t (B, 2), log_s (B,))`` in y's dtype and device.
     """
+    def arr(a):
+        return a.detach().cpu().to(torch.float64).numpy()
+
+    out = procrustes_pose_np(arr(X), arr(y), arr(w))
+    return tuple(torch.from_numpy(a).to(y.device, y.dtype) for a in out)
+
+
+def procrustes_pose_np(X: np.ndarray, y: np.ndarray, w: np.ndarray):
+    """:func:`procrustes_pose` in NumPy float64: the affine fit by LAPACK's ``gelsd`` per
+    image (the minimum-norm solution where it is rank deficient), then the nearest matrix with
+    orthonormal rows; a degenerate fit (e.g. collinear points) falls back to a frontal pose.
+    ``X (L, 3)``, ``y (B, L, 2)``, ``w (B, L)`` -> ``(R (B, 3, 3), t (B, 2), log_s (B,))``."""
     B, L, _ = y.shape
-    M = torch.cat([X, torch.ones_like(X[:, :1])], -1).expand(B, L, 4)  # (B, L, 4)
-    sw = w.sqrt()[..., None]
-    sol = torch.linalg.lstsq((sw * M).cpu(), (sw * y).cpu(), driver="gelsd").solution.to(y.device)
-    A = sol[:, :3].transpose(1, 2)  # (B, 2, 3)
+    M = np.concatenate([X, np.ones((L, 1))], 1)  # (L, 4)
+    sw = np.sqrt(w)[..., None]
+    sol = np.stack([np.linalg.lstsq(sw[b] * M, sw[b] * y[b], rcond=None)[0] for b in range(B)])
+    A = sol[:, :3].transpose(0, 2, 1)  # (B, 2, 3)
     t = sol[:, 3]  # (B, 2)
-    rows = torch.stack([A[:, 0], -A[:, 1]], 1)  # (B, 2, 3) = s * R[:2]
-    s = torch.linalg.vector_norm(rows, dim=-1).mean(-1)  # (B,)
-    U, _, Vh = torch.linalg.svd(rows, full_matrices=False)  # (B, 2, 2), (B, 2, 3)
-    R2 = U @ Vh  # nearest matrix with orthonormal rows
-    R = torch.cat([R2, torch.linalg.cross(R2[:, 0], R2[:, 1])[:, None]], 1)
-    # a degenerate fit (e.g. collinear points) falls back to a frontal pose
-    bad = ~torch.isfinite(R).all(-1).all(-1) | ~(s > 0)
-    if bool(bad.any()):
-        eye = torch.eye(3, dtype=y.dtype, device=y.device).expand(B, 3, 3)
-        R = torch.where(bad[:, None, None], eye, R)
-        spread = (w[..., None] * (y - (w[..., None] * y).sum(1, keepdim=True)
-                                  / w.sum(1)[:, None, None]) ** 2).sum((1, 2)) / w.sum(1)
+    rows = np.stack([A[:, 0], -A[:, 1]], 1)  # (B, 2, 3) = s * R[:2]
+    s = np.sqrt((rows * rows).sum(-1)).mean(-1)  # (B,)
+    with np.errstate(invalid="ignore"):
+        try:
+            U, _, Vh = np.linalg.svd(rows, full_matrices=False)  # (B, 2, 2), (B, 2, 3)
+            R2 = U @ Vh
+        except np.linalg.LinAlgError:  # NaN rows
+            R2 = np.full((B, 2, 3), np.nan)
+    R = np.concatenate([R2, np.cross(R2[:, 0], R2[:, 1])[:, None]], 1)
+    bad = ~np.isfinite(R).all((1, 2)) | ~(s > 0)
+    if bad.any():
+        R = np.where(bad[:, None, None], np.eye(3), R)
+        ws = w.sum(1)
+        centre = (w[..., None] * y).sum(1, keepdims=True) / ws[:, None, None]
+        spread = (w[..., None] * (y - centre) ** 2).sum((1, 2)) / ws
         xspread = ((X - X.mean(0)) ** 2).sum(-1).mean()
-        s = torch.where(bad, (spread / xspread).sqrt(), s)
-    return R, t, torch.log(s)
+        s = np.where(bad, np.sqrt(spread / xspread), s)
+    with np.errstate(divide="ignore"):
+        return R, t, np.log(s)
 
 
-def _check_inputs(model, landmarks, confidence, landmark_set, available):
+class _Checked(NamedTuple):
+    """The caller's landmarks, checked, in float64 NumPy: ``y (B, L, 2)`` px (NaN allowed where
+    not usable), ``w (B, L)`` confidence, ``usable (B, L)`` bool (c > 0 and available)."""
+    y: np.ndarray
+    w: np.ndarray
+    usable: np.ndarray
+
+
+def _check_inputs(model, landmarks, confidence, landmark_set, available) -> _Checked:
     uv, _ = model.landmarks(landmark_set)
     L = uv.shape[0]
     if not isinstance(landmarks, torch.Tensor) or landmarks.ndim != 3 or landmarks.shape[1:] != (L, 2):
@@ -109,39 +133,42 @@ def _check_inputs(model, landmarks, confidence, landmark_set, available):
         raise ValueError(f"landmarks must be a float tensor, got {landmarks.dtype}")
     B = landmarks.shape[0]
     if confidence is None:
-        confidence = torch.ones(B, L, dtype=landmarks.dtype, device=landmarks.device)
-    if confidence.shape != (B, L):
+        c = np.ones((B, L))
+    elif tuple(confidence.shape) != (B, L):
         raise ValueError(f"confidence must be ({B}, {L}), got {tuple(confidence.shape)}")
-    if bool(torch.isnan(confidence).any()) or bool((confidence < 0).any()):
+    else:
+        c = confidence.detach().cpu().to(torch.float64).numpy()
+    if np.isnan(c).any() or (c < 0).any():
         raise ValueError("confidence must be >= 0 and not NaN")
-    usable = (confidence > 0) & available.to(landmarks.device)[None]
-    bad = usable & ~torch.isfinite(landmarks).all(-1)
-    if bool(bad.any()):
-        b, l = torch.nonzero(bad)[0].tolist()
+    y = landmarks.detach().cpu().to(torch.float64).numpy()
+    usable = (c > 0) & available.cpu().numpy()[None]
+    bad = usable & ~np.isfinite(y).all(-1)
+    if bad.any():
+        b, l = np.argwhere(bad)[0].tolist()
         raise ValueError(f"landmarks contain NaN or inf at batch item {b}, point {l} "
                          f"(give such points confidence 0)")
     n = usable.sum(1)
-    if bool((n < MIN_LANDMARKS).any()):
-        b = int(torch.nonzero(n < MIN_LANDMARKS)[0])
+    if (n < MIN_LANDMARKS).any():
+        b = int(np.argmax(n < MIN_LANDMARKS))
         raise ValueError(f"batch item {b} has {int(n[b])} usable landmarks (confidence > 0 and "
                          f"available in the model), need at least {MIN_LANDMARKS}")
-    _check_spread(landmarks, usable)
-    return uv, confidence, usable
+    _check_spread(y, usable)
+    return _Checked(y, c, usable)
 
 
-def _check_spread(landmarks, usable) -> None:
-    """ValueError when an item's usable landmarks span less than MIN_SPREAD_PX along either
-    principal axis (all at one point, or on one line): no pose or scale fits them (the fit
-    would end at log s -> -inf with a 0 px error)."""
-    m = usable.to(torch.float64)[..., None]
-    y = torch.where(usable[..., None], landmarks.detach().to(torch.float64), torch.zeros(()))
-    centre = (y * m).sum(1, keepdim=True) / m.sum(1, keepdim=True)
+def _check_spread(y: np.ndarray, usable: np.ndarray) -> None:
+    """ValueError when an item's usable landmarks ``y (B, L, 2)`` span less than MIN_SPREAD_PX
+    along either principal axis (all at one point, or on one line): no pose or scale fits them
+    (the fit would end at log s -> -inf with a 0 px error)."""
+    m = usable[..., None].astype(np.float64)
+    y = np.where(usable[..., None], y, 0.0)
+    centre = (y * m).sum(1, keepdims=True) / m.sum(1, keepdims=True)
     d = (y - centre) * m
-    cov = d.transpose(1, 2) @ d / m.sum(1)[..., None]  # (B, 2, 2)
-    spread = torch.linalg.eigvalsh(cov).clamp_min(0).sqrt()  # (B, 2) ascending, px
+    cov = d.transpose(0, 2, 1) @ d / m.sum(1)[..., None]  # (B, 2, 2)
+    spread = np.sqrt(np.linalg.eigvalsh(cov).clip(0))  # (B, 2) ascending, px
     bad = spread[:, 0] < MIN_SPREAD_PX
-    if bool(bad.any()):
-        b = int(torch.nonzero(bad)[0])
+    if bad.any():
+        b = int(np.argmax(bad))
         lo, hi = spread[b].tolist()
         what = "all at one point" if hi < MIN_SPREAD_PX else "on one line"
         raise ValueError(f"batch item {b}: the landmarks are degenerate ({what}: spread "
@@ -180,15 +207,17 @@ def model_landmarks(model, landmark_set: str, dtype=torch.float64, device="cpu",
 # the model's mean, basis, landmark or curve tensors change (their storage or version).
 
 class _Tables(NamedTuple):
-    X0: torch.Tensor  # (L, 3) mean at the landmarks, mm
-    Xb: torch.Tensor  # (D, L, 3) basis at the landmarks
-    curves: Optional[JawCurves]  # the set's jaw curves, on the CPU; None without the contour
+    X0: np.ndarray  # (L, 3) mean at the landmarks, mm
+    Xb: np.ndarray  # (D, L, 3) basis at the landmarks
+    point: Optional[np.ndarray]  # (K,) the jaw curves' landmarks; None without the contour
+    outward: Optional[np.ndarray]  # (K,) the curves' outward signs (select_positions_np)
+    n_nodes: Optional[tuple]  # (K, C) nodes per curve
     columns: Optional[np.ndarray]  # (3 (D + 1) + 1, 3 K C) curve_columns, the model's dtype (for select_positions_np)
-    nodes: Optional[torch.Tensor]  # (K C, D + 1, 3): the model at node curves.nodes[k, c] (row k C + c)
+    nodes: Optional[np.ndarray]  # (K C, D + 1, 3): the model at node curves.nodes[k, c] (row k C + c)
 
 
 def _tensor_key(*tensors):
-    return tuple((x.data_ptr(), x._version, x.dtype, str(x.device), tuple(x.shape)) for x in tensors)
+    return tuple((x.data_ptr(), x._version, x.dtype, x.device, x.shape) for x in tensors)
 
 
 def _tables(model, landmark_set: str, jaw_convention: str, curves) -> _Tables:
@@ -208,17 +237,18 @@ def _tables(model, landmark_set: str, jaw_convention: str, curves) -> _Tables:
     # never cache an inference tensor or one that records a graph (see stacked_basis)
     with torch.inference_mode(False), torch.no_grad():
         dt, dev = torch.float64, torch.device("cpu")
-        X0, Xb = model_landmarks(model, landmark_set, dt, dev, jaw_convention)
-        columns = nodes = cpu_curves = None
+        X0, Xb = (a.numpy() for a in model_landmarks(model, landmark_set, dt, dev, jaw_convention))
+        point = outward = n_nodes = columns = nodes = None
         if curves is not None:
-            cpu_curves = JawCurves(*(x.to(dev) for x in curves))
+            point, outward = curves.point.cpu().numpy(), curves.outward.cpu().numpy()
+            n_nodes = tuple(curves.nodes.shape)
             columns = curve_columns(model.stacked_basis().detach(), curves).cpu().numpy()
             H, W, D = model.height, model.width, model.n_basis
             k = curves.nodes.reshape(-1).to(model.mean.device)
             both = torch.cat([model.mean.detach().reshape(1, H * W, 3),
                               model.basis.detach().reshape(D, H * W, 3)], 0)[:, k]  # (D + 1, K C, 3)
-            nodes = both.to(dev, dt).transpose(0, 1).contiguous()
-        tables = _Tables(X0, Xb, cpu_curves, columns, nodes)
+            nodes = both.to(dev, dt).transpose(0, 1).contiguous().numpy()
+        tables = _Tables(X0, Xb, point, outward, n_nodes, columns, nodes)
     cache[name] = (key, tables)
     return tables
 
@@ -455,11 +485,11 @@ def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Ten
         curves = model.contour(landmark_set) if contour else None
         available = model.available(landmark_set, contour)
         jaw = "contour"
-    uv, confidence, usable = _check_inputs(model, landmarks, confidence, landmark_set, available)
+    checked = _check_inputs(model, landmarks, confidence, landmark_set, available)
     with intra_op_threads(1):
-        return _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight,
-                    prior_weight, n_iter, fit_shape, yaw_starts_deg, tol, curves,
-                    contour_rounds, available, jaw_convention=jaw)
+        return _fit(model, checked, landmark_set, landmark_weight, prior_weight, n_iter,
+                    fit_shape, yaw_starts_deg, tol, curves, contour_rounds, available, jaw,
+                    landmarks.dtype, landmarks.device)
 
 
 def _axis_angle(R: np.ndarray) -> np.ndarray:
@@ -494,33 +524,31 @@ def _theta(R: np.ndarray, x: np.ndarray, D: int) -> np.ndarray:
 
 
 class _Targets(NamedTuple):
-    """The landmarks in the solver's dtype: ``y (B, L, 2)`` (0 where not usable), ``w (B, L)``
-    confidence (0 where not usable), ``usable (B, L)`` and ``cols (L,)``: some image uses it."""
-    y: torch.Tensor
-    w: torch.Tensor
-    usable: torch.Tensor
-    cols: torch.Tensor
+    """The landmarks for the solver, float64 NumPy: ``y (B, L, 2)`` (0 where not usable),
+    ``w (B, L)`` confidence (0 where not usable), ``usable (B, L)`` and ``cols (L,)``: some
+    image uses it."""
+    y: np.ndarray
+    w: np.ndarray
+    usable: np.ndarray
+    cols: np.ndarray
 
 
-def _targets(landmarks, confidence, usable, dt, dev) -> _Targets:
-    usable_c = usable.to(dev)
-    zero = torch.zeros((), dtype=dt)
-    y = torch.where(usable_c[..., None], landmarks.detach().to(dev, dt), zero)
-    w = torch.where(usable_c, confidence.detach().to(dev, dt), zero)
-    return _Targets(y, w, usable_c, usable_c.any(0))
+def _targets(checked: _Checked) -> _Targets:
+    use = checked.usable
+    return _Targets(np.where(use[..., None], checked.y, 0.0), np.where(use, checked.w, 0.0),
+                    use, use.any(0))
 
 
-def _jaw_columns(curves, cols, dev):
-    """``(curves used (K',), their columns among the used landmarks (K',))``, or None when no
-    image uses a contour point (or there are no curves)."""
-    if curves is None:
+def _jaw_columns(point: Optional[np.ndarray], cols: np.ndarray):
+    """``(curves used (K',), their columns among the used landmarks (K',))`` NumPy, or None
+    when no image uses a contour point (or there are no curves: ``point`` None)."""
+    if point is None:
         return None
-    point = curves.point.to(dev)
     on = cols[point]
-    if not bool(on.any()):
+    if not on.any():
         return None
-    position = torch.cumsum(cols.long(), 0) - 1  # landmark -> column among the used
-    return torch.nonzero(on)[:, 0], position[point[on]]
+    position = np.cumsum(cols) - 1  # landmark -> column among the used
+    return np.nonzero(on)[0], position[point[on]]
 
 
 @functools.lru_cache(maxsize=64)
@@ -534,16 +562,14 @@ _DEPTH_FLIP = np.array([1.0, 1.0, -1.0])
 _DEPTH_FLIP = _DEPTH_FLIP[:, None] * _DEPTH_FLIP[None]  # F R F, F = diag(1, 1, -1), elementwise
 
 
-def _start_rotations(X0, tg: _Targets, curves, jaw, yaw_starts_deg):
-    """The starts, from the fixed points only: ``(Rs (B, S, 3, 3) NumPy, t (B, 2), log_s (B,))``:
+def _start_rotations(tb: _Tables, tg: _Targets, jaw, yaw_starts_deg):
+    """The starts, from the fixed points only: ``(Rs (B, S, 3, 3), t (B, 2), log_s (B,))``:
     the Procrustes pose, its depth-mirrored twin and the pose turned by each yaw start."""
-    dt = tg.y.dtype
-    zero = torch.zeros((), dtype=dt)
-    fixed = tg.usable.clone()
+    w = tg.w
     if jaw is not None:
-        fixed[:, curves.point.to(fixed.device)] = False
-    R, t, log_s = procrustes_pose(X0, tg.y, torch.where(fixed, tg.w, zero))
-    R = R.numpy()
+        w = w.copy()
+        w[:, tb.point] = 0.0
+    R, t, log_s = procrustes_pose_np(tb.X0, tg.y, w)
     Rs = [R, R * _DEPTH_FLIP] + [_yaw_rotation(float(deg)) @ R for deg in yaw_starts_deg]
     return np.stack(Rs, 1), t, log_s
 
@@ -551,14 +577,14 @@ def _start_rotations(X0, tg: _Targets, curves, jaw, yaw_starts_deg):
 class _Jaw(NamedTuple):
     """The contour points of a solve: the landmarks ``point (K',)`` of the curves used, the
     model at their nodes ``table (K' C, D + 1, 3)`` and the chosen ``positions (N, K')``."""
-    point: torch.Tensor
-    table: torch.Tensor
-    positions: torch.Tensor
+    point: np.ndarray
+    table: np.ndarray
+    positions: Optional[np.ndarray]
 
-    def rows(self, positions: torch.Tensor) -> torch.Tensor:
+    def rows(self, positions: np.ndarray) -> np.ndarray:
         """``(N, K', D + 1, 3)``: the model at the chosen nodes."""
         C = self.table.shape[0] // len(self.point)
-        return self.table[torch.arange(len(self.point)) * C + positions]
+        return self.table[np.arange(len(self.point)) * C + positions]
 
 
 def _solve_contour(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, contour_rounds, S):
@@ -567,7 +593,7 @@ def _solve_contour(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, conto
     ``contour_rounds`` re-selections of the jaw points on their curves, each followed by LM:
     ``(R, x, cost, _Jaw)`` over all starts (cost inf for the starts left out, their positions 0)."""
     inner = swS.copy()
-    inner[:, jaw[1].numpy()] = 0
+    inner[:, jaw[1]] = 0
     R, x, cost, _ = _levenberg_marquardt(Z, yS, inner, R, x, prior, n_iter, tol)
     by_image = np.where(np.isnan(cost), np.inf, cost).reshape(-1, S)  # NaN: the worst
     if math.isinf(CONTOUR_START_COST_RATIO):
@@ -580,8 +606,8 @@ def _solve_contour(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, conto
                                          n_iter, tol, contour_rounds)
     cost = np.full(len(x), np.inf)  # R and x are the LM's own arrays: updated in place
     R[keep], x[keep], cost[keep] = Rk, xk, ck
-    positions = solved.positions.new_zeros((len(x),) + tuple(solved.positions.shape[1:]))
-    positions[torch.from_numpy(keep)] = solved.positions
+    positions = np.zeros((len(x),) + solved.positions.shape[1:], dtype=solved.positions.dtype)
+    positions[keep] = solved.positions
     return R, x, cost, solved._replace(positions=positions)
 
 
@@ -589,66 +615,63 @@ def _contour_rounds(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, cont
     """Up to ``contour_rounds`` re-selections of the jaw points on their curves (stopping when
     no choice changes), each followed by LM on all the points: ``(R, x, cost, _Jaw)``."""
     used, jcols = jaw
-    jcols = jcols.numpy()
     D = x.shape[1] - 6
-    curves, columns, table = tb.curves, tb.columns, tb.nodes
-    K, C = curves.nodes.shape
+    point, outward, columns, table = tb.point, tb.outward, tb.columns, tb.nodes
+    K, C = tb.n_nodes
     Q = columns.shape[0]
     if len(used) < K:  # the curves the images use
-        curves = JawCurves(*(field[used] for field in curves))
-        columns = columns.reshape(Q, 3, K, C)[:, :, used.numpy()].reshape(Q, 3 * len(used) * C)
-        table = table.view(K, C, -1, 3)[used].reshape(len(used) * C, -1, 3)
+        point, outward = point[used], outward[used]
+        columns = columns.reshape(Q, 3, K, C)[:, :, used].reshape(Q, 3 * len(used) * C)
+        table = table.reshape(K, C, -1, 3)[used].reshape(len(used) * C, -1, 3)
     if 3 * (D + 1) + 1 < Q:  # fit_shape=False: alpha = 0
         columns = np.concatenate([columns[:3 * (D + 1)], columns[-1:]], 0)
-    solved = _Jaw(curves.point, table[:, :D + 1], None)
-    outward = curves.outward.numpy()
+    solved = _Jaw(point, table[:, :D + 1], None)
     Zn = np.broadcast_to(Z, (len(x),) + Z.shape).copy()
     positions = cost = None
     for _ in range(max(1, contour_rounds)):
-        chosen = torch.from_numpy(select_positions_np(_rows(R, x, D), outward, columns, len(used), C))  # (N, K')
-        if positions is not None and bool((chosen == positions).all()):
+        chosen = select_positions_np(_rows(R, x, D), outward, columns, len(used), C)  # (N, K')
+        if positions is not None and np.array_equal(chosen, positions):
             break
         positions = chosen
-        Zn[:, :, jcols] = solved.rows(positions).transpose(1, 2).numpy()
+        Zn[:, :, jcols] = solved.rows(positions).transpose(0, 2, 1, 3)
         R, x, cost, _ = _levenberg_marquardt(Zn, yS, swS, R, x, prior, n_iter, tol)
-    return R, x, cost, _Jaw(curves.point, table, positions)
+    return R, x, cost, _Jaw(point, table, positions)
 
 
 def _solve(tb: _Tables, tg: _Targets, Rs, t, log_s, landmark_weight, prior_weight, n_iter,
            fit_shape, tol, jaw, contour_rounds):
     """Every start of every image refined together, on the landmarks some image uses:
-    ``(R (B S, 3, 3), x (B S, 6 + D'), cost (B S,), _Jaw or None)`` (the first three NumPy);
-    D' = 0 when not ``fit_shape`` (alpha stays 0)."""
+    ``(R (B S, 3, 3), x (B S, 6 + D'), cost (B S,), _Jaw or None)``; D' = 0 when not
+    ``fit_shape`` (alpha stays 0)."""
     B, S = Rs.shape[:2]
     D = tb.Xb.shape[0] if fit_shape else 0
     cols = tg.cols
-    Z = torch.cat([tb.X0[None], tb.Xb[:D]], 0)[:, cols].numpy()  # (D + 1, Lu, 3)
-    x0 = torch.cat([torch.zeros(B, 3, dtype=log_s.dtype), log_s[:, None],
-                    torch.zeros(B, D, dtype=log_s.dtype), t], 1)
-    yS = tg.y[:, cols].repeat_interleave(S, 0).numpy()
-    swS = (landmark_weight * tg.w[:, cols]).sqrt().repeat_interleave(S, 0).numpy()
+    Z = np.concatenate([tb.X0[None], tb.Xb[:D]], 0)[:, cols]  # (D + 1, Lu, 3)
+    x0 = np.concatenate([np.zeros((B, 3)), log_s[:, None], np.zeros((B, D)), t], 1)
+    yS = np.repeat(tg.y[:, cols], S, 0)
+    swS = np.repeat(np.sqrt(landmark_weight * tg.w[:, cols]), S, 0)
     R = Rs.reshape(B * S, 3, 3)
-    x = x0.repeat_interleave(S, 0).numpy()
+    x = np.repeat(x0, S, 0)
     if jaw is None:
         R, x, cost, _ = _levenberg_marquardt(Z, yS, swS, R, x, float(prior_weight), n_iter, tol)
         return R, x, cost, None
     return _solve_contour(tb, Z, yS, swS, R, x, jaw, float(prior_weight), n_iter, tol, contour_rounds, S)
 
 
-def _result(model, tb: _Tables, tg: _Targets, R, x, jaw: Optional[_Jaw], landmark_weight,
-            prior_weight, landmark_set, available, jaw_convention, usable, out_dtype,
-            out_dev) -> FitResult:
+def _result(tb: _Tables, tg: _Targets, R, x, jaw: Optional[_Jaw], landmark_weight,
+            prior_weight, defined: np.ndarray, out_dtype, out_dev) -> FitResult:
     """theta, the fitted landmarks, their errors and the cost at the best starts' states
-    ``R (B, 3, 3)``, ``x (B, 6 + D')`` (``usable`` is returned as given, on the caller's device)."""
+    ``R (B, 3, 3)``, ``x (B, 6 + D')``; ``defined (L,)``: the points the model gives (NaN
+    elsewhere in ``landmarks``)."""
     B, L = tg.w.shape
     D = tb.Xb.shape[0]
     theta = _theta(R, x, D)
     alpha = theta[:, 6:]
-    y, w, use = tg.y.numpy(), tg.w.numpy(), tg.usable.numpy()
-    X = (tb.X0.numpy().reshape(L * 3) + alpha @ tb.Xb.numpy().reshape(D, L * 3)).reshape(B, L, 3)
+    y, w, use = tg.y, tg.w, tg.usable
+    X = (tb.X0.reshape(L * 3) + alpha @ tb.Xb.reshape(D, L * 3)).reshape(B, L, 3)
     if jaw is not None:
-        at = jaw.rows(jaw.positions).numpy()  # (B, K', D + 1, 3)
-        X[:, jaw.point.numpy()] = at[:, :, 0] + (alpha[:, None, None] @ at[:, :, 1:])[:, :, 0]
+        at = jaw.rows(jaw.positions)  # (B, K', D + 1, 3)
+        X[:, jaw.point] = at[:, :, 0] + (alpha[:, None, None] @ at[:, :, 1:])[:, :, 0]
     sRT = (R * (np.exp(x[:, 3])[:, None, None] * _FLIP_Y)).transpose(0, 2, 1)
     pred = (X @ sRT)[..., :2] + x[:, None, -2:]
     sq = ((pred - y) ** 2).sum(-1)  # (B, L)
@@ -659,32 +682,30 @@ def _result(model, tb: _Tables, tg: _Targets, R, x, jaw: Optional[_Jaw], landmar
     mean_err = err_u.sum(1) / n
     rmse = np.sqrt((err_u ** 2).sum(1) / n)
     per_point = np.where(use, err, np.nan)
-    defined = (available if jaw is not None or jaw_convention == "3d" else model.available(landmark_set, False))
-    pred = np.where(defined.cpu().numpy()[None, :, None], pred, np.nan)
+    pred = np.where(defined[None, :, None], pred, np.nan)
 
     def out(a):
         return torch.from_numpy(a).to(out_dev, out_dtype)
 
-    return FitResult(out(theta), out(mean_err), out(rmse), out(per_point), usable, out(cost),
-                     out(pred))
+    return FitResult(out(theta), out(mean_err), out(rmse), out(per_point),
+                     torch.from_numpy(use).to(out_dev), out(cost), out(pred))
 
 
-@torch.no_grad()
-def _fit(model, landmarks, confidence, usable, landmark_set, landmark_weight, prior_weight,
-         n_iter, fit_shape, yaw_starts_deg, tol, curves, contour_rounds, available,
-         jaw_convention="contour") -> FitResult:
-    dt, dev = torch.float64, torch.device("cpu")
-    B = landmarks.shape[0]
+def _fit(model, checked: _Checked, landmark_set, landmark_weight, prior_weight, n_iter,
+         fit_shape, yaw_starts_deg, tol, curves, contour_rounds, available, jaw_convention,
+         out_dtype, out_dev) -> FitResult:
+    B = checked.y.shape[0]
     tb = _tables(model, landmark_set, jaw_convention, curves)
-    tg = _targets(landmarks, confidence, usable, dt, dev)
-    jaw = _jaw_columns(curves, tg.cols, dev)
-    Rs, t, log_s = _start_rotations(tb.X0, tg, curves, jaw, yaw_starts_deg)
+    tg = _targets(checked)
+    jaw = _jaw_columns(tb.point, tg.cols)
+    Rs, t, log_s = _start_rotations(tb, tg, jaw, yaw_starts_deg)
     S = Rs.shape[1]
     R, x, cost, solved = _solve(tb, tg, Rs, t, log_s, landmark_weight, prior_weight, n_iter,
                                 fit_shape, tol, jaw, contour_rounds)
     pick = np.arange(B) * S + cost.reshape(B, S).argmin(1)
     if solved is not None:
-        solved = solved._replace(positions=solved.positions[torch.from_numpy(pick)])
-    return _result(model, tb, tg, R[pick], x[pick], solved, landmark_weight, prior_weight,
-                   landmark_set, available, jaw_convention, usable, landmarks.dtype,
-                   landmarks.device)
+        solved = solved._replace(positions=solved.positions[pick])
+    defined = (available if curves is not None or jaw_convention == "3d"
+               else model.available(landmark_set, False))
+    return _result(tb, tg, R[pick], x[pick], solved, landmark_weight, prior_weight,
+                   defined.cpu().numpy(), out_dtype, out_dev)

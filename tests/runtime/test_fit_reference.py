@@ -331,7 +331,8 @@ def reference_fit_landmarks(model, landmarks, confidence=None, landmark_set="ibu
         curves = model.contour(landmark_set) if contour else None
         available = model.available(landmark_set, contour)
         jaw = "contour"
-    uv, confidence, usable = _check_inputs(model, landmarks, confidence, landmark_set, available)
+    checked = _check_inputs(model, landmarks, confidence, landmark_set, available)
+    confidence, usable = torch.from_numpy(checked.w), torch.from_numpy(checked.usable)
     return _reference_fit(model, landmarks, confidence, usable, landmark_set, landmark_weight,
                           prior_weight, n_iter, fit_shape, yaw_starts_deg, tol, curves,
                           contour_rounds, available, jaw_convention=jaw)
