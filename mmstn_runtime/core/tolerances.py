@@ -28,3 +28,20 @@ MIN_SPREAD_PX = 0.5
 #: training faces the fits with and without this pruning were equal to 1.4e-15 in cost; a
 #: factor 1 (the best start only) lost the optimum on 6 of them)
 CONTOUR_START_COST_RATIO = 1.5
+
+#: fit_landmarks with the jaw contour: the first fit (the fixed points) and each round whose
+#: jaw choice then changes stop at this relative cost decrease (or the caller's tol, if
+#: larger); only once a problem's choice holds does its last round go on to the caller's tol.
+#: The choice is re-made after every round anyway, so converging further before it is wasted.
+#: On 600 300-W training faces, against converging every round to tol = 1e-6 (the rounds
+#: before 2026-12-22): 19 instead of 34 LM iterations a face; mean cost -0.15 %, mean error
+#: 3.857 against 3.859 px; 30 faces end at a higher cost (at most +3.1 %), 43 at a lower one
+#: (up to -16.5 %): the rounds reach another fixed point of the choice, no worse on average.
+CONTOUR_ROUND_TOL = 1e-3
+
+#: fit_landmarks with the jaw contour: of the starts that go on to the contour rounds, one
+#: whose state is within this of a start with a lower cost (max over the rotation matrix's
+#: entries, log s, alpha and t in px) is taken for the same fit and dropped (the node choice
+#: costs in proportion to the starts). On those 600 faces: 1.66 instead of 3.92 starts in the
+#: rounds; mean cost +0.007 % against keeping them (5 faces higher, at most +2.0 %; none lower).
+SAME_START_DISTANCE = 0.1

@@ -27,7 +27,8 @@ from mmstn_runtime._threads import intra_op_threads
 from mmstn_runtime.core.losses import PAPER_WEIGHTS
 from mmstn_runtime.core.grid import rows_from_rotation_np
 from mmstn_runtime.core.model import check_jaw
-from mmstn_runtime.core.tolerances import CONTOUR_START_COST_RATIO, MIN_LANDMARKS, MIN_SPREAD_PX
+from mmstn_runtime.core.tolerances import (CONTOUR_ROUND_TOL, CONTOUR_START_COST_RATIO, MIN_LANDMARKS,
+                                           MIN_SPREAD_PX, SAME_START_DISTANCE)
 
 __all__ = ["FitResult", "fit_landmarks", "procrustes_pose", "project_landmarks", "model_landmarks"]
 
@@ -258,71 +259,82 @@ def _tables(model, landmark_set: str, jaw_convention: str, curves) -> _Tables:
 # per op, where a torch op costs several microseconds of dispatch (issue 17).
 # Parameters in the step's order: rotation increment d (3), log s, alpha (D), t (2): P = 6 + D.
 # The state of N problems is R (N, 3, 3) and x (N, P) = (unused (3), log s, alpha, t).
-# The model at the solved landmarks is Z ``(D + 1, Lu, 3)`` (mean, then basis), shared by all
-# problems, or ``(N, D + 1, Lu, 3)``: one per problem (its own jaw nodes).
+# The model at the solved landmarks is Z ``(D + 1, 3, Lu)`` (mean, then basis; coordinates
+# before landmarks), shared by all problems, or ``(N, D + 1, 3, Lu)``: one per problem (its
+# own jaw nodes).
 
 _FLIP_Y = np.array([1.0, -1.0, 1.0])[:, None]  # diag(1, -1, 1) on R's rows
-# Ys = s diag(1, -1, 1) R X = (a, b, c) -> the rotation and log s columns of the two rows:
-# px: (0, c, b, a), py: (c, 0, -a, b) (left increment R <- exp([d]x) R: d(sRX)/dd = -s [RX]x)
-_ROT_COLUMNS = np.zeros((3, 8))
-_ROT_COLUMNS[2, 1] = _ROT_COLUMNS[1, 2] = _ROT_COLUMNS[0, 3] = 1.0
-_ROT_COLUMNS[2, 4] = _ROT_COLUMNS[1, 7] = 1.0
-_ROT_COLUMNS[0, 6] = -1.0
+# Ys = s diag(1, -1, 1) R X = (a, b, c) -> the rotation and log s rows of the two coordinates
+# (rows: parameter, then coordinate): px: (0, c, b, a), py: (c, 0, -a, b) (left increment
+# R <- exp([d]x) R: d(sRX)/dd = -s [RX]x)
+_ROT_ROWS = np.zeros((8, 3))
+_ROT_ROWS[2, 2] = _ROT_ROWS[4, 1] = _ROT_ROWS[6, 0] = 1.0
+_ROT_ROWS[1, 2] = _ROT_ROWS[7, 1] = 1.0
+_ROT_ROWS[5, 0] = -1.0
+
+
 class _Problem(NamedTuple):
-    """N landmark problems for LM: the model ``Z``, the weights ``sw (N, Lu)`` (square roots
-    of landmark weight x confidence), the weighted targets ``yw = sw y (N, Lu, 2)`` and the
-    buffer ``J (N, 2 Lu + D, P + 1)`` of [J r], each state writing its own columns into it
-    (the translation columns ``sw`` and the prior's rows ``sqrt(prior)`` on alpha are fixed)."""
-    Z: np.ndarray
+    """N landmark problems for LM, with the landmark weights ``sw (N, Lu)`` (square roots of
+    landmark weight x confidence) folded in, coordinates before landmarks: the model
+    ``Zw0 (N, 3, Lu)`` (mean) and ``Zwb (N, D, 3, Lu)`` (basis) times sw, the weighted
+    targets ``yw = sw y (N, 2, Lu)`` and the buffer ``Jt (N, P + 1, 2 Lu)`` of [J r]ᵀ over
+    the landmark rows (all px, then all py), each state writing its own rows into it (the
+    translation rows, ``sw``, are fixed). The prior ``prior |alpha|²`` is added to the normal
+    equations directly."""
+    Zw0: np.ndarray
+    Zwb: np.ndarray
     sw: np.ndarray
     yw: np.ndarray
-    J: np.ndarray
-    root_prior: float
+    Jt: np.ndarray
+    prior: float
 
     def subset(self, keep: np.ndarray) -> "_Problem":
-        return _Problem(self.Z[keep] if self.Z.ndim == 4 else self.Z, self.sw[keep],
-                        self.yw[keep], self.J[keep], self.root_prior)
+        return _Problem(self.Zw0[keep], self.Zwb[keep], self.sw[keep], self.yw[keep],
+                        self.Jt[keep], self.prior)
 
 
 def _problem(Z, y, sw, prior: float, P: int) -> _Problem:
+    """``Z (D + 1, 3, Lu)`` shared by all problems or ``(N, D + 1, 3, Lu)``, ``y (N, Lu, 2)``."""
     N, Lu = sw.shape
     D = P - 6
-    J = np.zeros((N, 2 * Lu + D, P + 1))
-    Jl = J[:, :2 * Lu].reshape(N, Lu, 2, P + 1)
-    Jl[:, :, 0, 4 + D] = Jl[:, :, 1, 5 + D] = sw  # d(px, py) / d(tx, ty), weighted
-    J[:, 2 * Lu + np.arange(D), 4 + np.arange(D)] = math.sqrt(prior)
-    return _Problem(Z, sw, sw[..., None] * y, J, math.sqrt(prior))
+    Zw = Z * sw[:, None, None, :]  # (N, D + 1, 3, Lu)
+    Jt = np.zeros((N, P + 1, 2 * Lu))
+    Jt[:, 4 + D, :Lu] = Jt[:, 5 + D, Lu:] = sw  # d(px, py) / d(tx, ty), weighted
+    return _Problem(np.ascontiguousarray(Zw[:, 0]), np.ascontiguousarray(Zw[:, 1:]), sw,
+                    (sw[..., None] * y).transpose(0, 2, 1).copy(), Jt, float(prior))
+
+
+@functools.lru_cache(maxsize=16)
+def _alpha_diagonal(D: int) -> np.ndarray:
+    """Flat indices of the alpha block's diagonal in a ``(P + 1, P + 1)`` matrix, P = 6 + D."""
+    return (4 + np.arange(D)) * (D + 8)
 
 
 def _evaluate(pb: _Problem, R, x):
     """Cost ``(N,)`` and ``M = [J r]ᵀ [J r]`` ``(N, P + 1, P + 1)`` at the state ``(R, x)``:
     J ``(N, 2 Lu + D, P)`` the weighted Jacobian (rows px, py of each landmark, then the
     prior's rows), r the weighted residuals; ``M[:, :P, :P] = JᵀJ`` (the prior included),
-    ``M[:, :P, P] = Jᵀr``, ``M[:, P, P] = |r|²`` = the cost."""
-    Z, sw, J = pb.Z, pb.sw, pb.J
-    N, Lu = sw.shape
-    P = x.shape[1]
-    D = P - 6
+    ``M[:, :P, P] = Jᵀr``, ``M[:, P, P] = |r|²`` = the cost (``M[:, P, :P]`` is left without
+    the prior's part: nothing reads it)."""
+    Zw0, Zwb, Jt = pb.Zw0, pb.Zwb, pb.Jt
+    N, D, _, Lu = Zwb.shape
+    P = D + 6
     alpha = x[:, 4:4 + D]
-    sRT = (R * (np.exp(x[:, 3])[:, None, None] * _FLIP_Y)).transpose(0, 2, 1)  # (N, 3, 3)
-    Jl = J[:, :2 * Lu].reshape(N, Lu, 2, P + 1)  # the landmark rows (a view)
-    if Z.ndim == 3:
-        X = Z[0].reshape(Lu * 3) + alpha @ Z[1:].reshape(D, Lu * 3)
-        # one product for all problems: (D Lu, 3) @ (3, 2 N)
-        W = sRT[:, :, :2].transpose(1, 0, 2).reshape(3, 2 * N)
-        SB = (Z[1:].reshape(D * Lu, 3) @ W).reshape(D, Lu, N, 2).transpose(2, 1, 3, 0)
-    else:
-        X = Z[:, 0].reshape(N, Lu * 3) + (alpha[:, None] @ Z[:, 1:].reshape(N, D, Lu * 3))[:, 0]
-        SB = (Z[:, 1:].reshape(N, D * Lu, 3) @ sRT[:, :, :2]).reshape(N, D, Lu, 2).transpose(0, 2, 3, 1)
-    np.multiply(SB, sw[:, :, None, None], out=Jl[..., 4:4 + D])
-    Ys = (X.reshape(N, Lu, 3) * sw[..., None]) @ sRT  # (N, Lu, 3) = sw s (Yx, -Yy, Yz)
-    Jl[..., :4] = (Ys @ _ROT_COLUMNS).reshape(N, Lu, 2, 4)
-    e = Jl[..., P]  # the weighted residual sw (p - y), px (a view)
-    np.multiply(x[:, None, 4 + D:], sw[..., None], out=e)
-    e += Ys[..., :2]
+    sR = R * (np.exp(x[:, 3])[:, None, None] * _FLIP_Y)  # (N, 3, 3) = s diag(1, -1, 1) R
+    Xw = Zw0 + (alpha[:, None] @ Zwb.reshape(N, D, 3 * Lu)).reshape(N, 3, Lu)
+    Ys = sR @ Xw  # (N, 3, Lu) = sw s (Yx, -Yy, Yz)
+    # each block of rows written straight into Jt (views of its rows)
+    np.matmul(sR[:, None, :2], Zwb, out=Jt[:, 4:4 + D].reshape(N, D, 2, Lu))  # alpha
+    np.matmul(_ROT_ROWS, Ys, out=Jt[:, :4].reshape(N, 8, Lu))  # rotation and log s
+    e = Jt[:, P].reshape(N, 2, Lu)  # the weighted residual sw (p - y), px
+    np.multiply(x[:, 4 + D:, None], pb.sw[:, None], out=e)
+    e += Ys[:, :2]
     e -= pb.yw
-    J[:, 2 * Lu:, P] = pb.root_prior * alpha
-    M = J.transpose(0, 2, 1) @ J
+    M = Jt @ Jt.transpose(0, 2, 1)
+    if pb.prior:
+        M.reshape(N, (P + 1) ** 2)[:, _alpha_diagonal(D)] += pb.prior  # M is contiguous: a view
+        M[:, 4:4 + D, P] += pb.prior * alpha
+        M[:, P, P] += pb.prior * (alpha * alpha).sum(1)
     return M[:, P, P], M
 
 
@@ -354,10 +366,11 @@ def _lu_solve(A, g):
         return out
 
 
-def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol: float):
+def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol):
     """Batched LM (Marquardt's diagonal damping); a problem stops once an accepted step lowers
-    its cost by a relative ``tol`` or less (or its damping or cost runs out of range), and its
-    state is frozen from then on. Returns ``(R, x, cost, iterations)`` (new arrays).
+    its cost by a relative ``tol`` (a float, or one per problem ``(N,)``) or less (or its
+    damping or cost runs out of range), and its state is frozen from then on. Returns
+    ``(R, x, cost, iterations)`` (new arrays).
 
     Fewer than 16 problems (one image: 4 starts) take their accept / stop decisions in Python
     floats, the same comparisons as the array form that a large batch uses (which also drops
@@ -365,12 +378,13 @@ def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol: float):
     N, P = x.shape
     pb = _problem(Z, y, sw, prior, P)
     R, x = R.copy(), x.copy()
+    tol = np.broadcast_to(np.asarray(tol, dtype=np.float64), (N,)).copy()
     cost, M = _evaluate(pb, R, x)
     floor = 1e-24 * np.maximum(cost, 1.0)
     lam = np.full(N, 1e-3)
     few = N < 16
     if few:
-        lam_l, floor_l, live = lam.tolist(), floor.tolist(), list(range(N))
+        lam_l, floor_l, tol_l, live = lam.tolist(), floor.tolist(), tol.tolist(), list(range(N))
     active = np.ones(N, dtype=bool)
     idx = np.arange(N)
     out_R, out_x, out_cost = R.copy(), x.copy(), cost.copy()
@@ -390,7 +404,7 @@ def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol: float):
             for n in live:
                 c, cn, l = old[n], new[n], lam_l[n]
                 better = cn < c
-                if not ((better and c - cn < tol * max(c, 1e-300)) or l > 1e10 or c <= floor_l[n]):
+                if not ((better and c - cn < tol_l[n] * max(c, 1e-300)) or l > 1e10 or c <= floor_l[n]):
                     still.append(n)
                 if better:
                     take.append(n)
@@ -420,8 +434,8 @@ def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol: float):
             if 2 * n_active <= len(active):  # drop the finished problems from the batch
                 keep, done = active, ~active
                 out_R[idx[done]], out_x[idx[done]], out_cost[idx[done]] = R[done], x[done], cost[done]
-                idx, R, x, cost, M, lam, floor, active = (
-                    a[keep] for a in (idx, R, x, cost, M, lam, floor, active))
+                idx, R, x, cost, M, lam, floor, tol, active = (
+                    a[keep] for a in (idx, R, x, cost, M, lam, floor, tol, active))
                 pb = pb.subset(keep)
     out_R[idx], out_x[idx], out_cost[idx] = R, x, cost
     return out_R, out_x, out_cost, it
@@ -451,10 +465,12 @@ def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Ten
 
     Jaw contour (``contour`` and curves in the model, core/contour.py): the first round fits
     the other points only; then the starts whose cost is within ``CONTOUR_START_COST_RATIO``
-    (1.5, core/tolerances.py) of their image's best go on: up to ``contour_rounds`` times, each
-    one's jaw points are chosen on their curves for its current theta (outermost visible node)
-    and LM continues with them fixed, until no choice changes. Cost, errors and ``landmarks`` use the last
-    choice. Without curves (or ``contour=False``) the jaw points are unavailable.
+    (1.5, core/tolerances.py) of their image's best go on, less those within
+    ``SAME_START_DISTANCE`` of a better one: up to ``contour_rounds`` times, each one's jaw
+    points are chosen on their curves for its current theta (outermost visible node) and LM
+    continues with them fixed, until no choice changes. These rounds (and the first) stop at
+    a relative decrease of ``CONTOUR_ROUND_TOL`` (1e-3), the one after the last change at
+    ``tol``. Cost, errors and ``landmarks`` use the last choice. Without curves (or ``contour=False``) the jaw points are unavailable.
     ``jaw="3d"``: the landmarks follow the 3D convention (AFLW2000-3D): the jaw points are
     fixed surface points (the frontal contour's nodes), fitted as any other point, hidden or not.
 
@@ -587,20 +603,38 @@ class _Jaw(NamedTuple):
         return self.table[np.arange(len(self.point)) * C + positions]
 
 
+def _distinct(R, x, by_image, eps):
+    """``(B, S)`` bool: per image, the starts in the order of their cost, each kept unless its
+    state is within ``eps`` of a start kept before it (max |dR| and |dx| over log s, alpha, t)."""
+    B, S = by_image.shape
+    Rs, xs = R.reshape(B, S, 9), x.reshape(B, S, -1)[:, :, 3:]
+    out = np.zeros((B, S), dtype=bool)
+    for b in range(B):
+        kept = []
+        for i in np.argsort(by_image[b], kind="stable"):
+            if all(max(np.abs(Rs[b, i] - Rs[b, j]).max(), np.abs(xs[b, i] - xs[b, j]).max()) > eps
+                   for j in kept):
+                kept.append(i)
+        out[b, kept] = True
+    return out
+
+
 def _solve_contour(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, contour_rounds, S):
-    """LM on the fixed points of all ``S`` starts of every image, then, for the starts within
-    ``CONTOUR_START_COST_RATIO`` of their image's best cost (always the best), up to
-    ``contour_rounds`` re-selections of the jaw points on their curves, each followed by LM:
-    ``(R, x, cost, _Jaw)`` over all starts (cost inf for the starts left out, their positions 0)."""
+    """LM on the fixed points of all ``S`` starts of every image (to ``CONTOUR_ROUND_TOL``),
+    then, for the starts within ``CONTOUR_START_COST_RATIO`` of their image's best cost
+    (always the best) and not within ``SAME_START_DISTANCE`` of a better one, the contour
+    rounds (:func:`_contour_rounds`): ``(R, x, cost, _Jaw)`` over all starts (cost inf for the
+    starts left out, their positions 0)."""
     inner = swS.copy()
     inner[:, jaw[1]] = 0
-    R, x, cost, _ = _levenberg_marquardt(Z, yS, inner, R, x, prior, n_iter, tol)
+    R, x, cost, _ = _levenberg_marquardt(Z, yS, inner, R, x, prior, n_iter, max(tol, CONTOUR_ROUND_TOL))
     by_image = np.where(np.isnan(cost), np.inf, cost).reshape(-1, S)  # NaN: the worst
     if math.isinf(CONTOUR_START_COST_RATIO):
         keep = np.ones(by_image.shape, dtype=bool)
     else:  # an image whose starts all failed (inf) keeps them all
         keep = by_image <= CONTOUR_START_COST_RATIO * by_image.min(1, keepdims=True)
     keep[np.arange(len(by_image)), by_image.argmin(1)] = True
+    keep &= _distinct(R, x, by_image, SAME_START_DISTANCE)
     keep = np.nonzero(keep.reshape(-1))[0]
     Rk, xk, ck, solved = _contour_rounds(tb, Z, yS[keep], swS[keep], R[keep], x[keep], jaw, prior,
                                          n_iter, tol, contour_rounds)
@@ -612,8 +646,11 @@ def _solve_contour(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, conto
 
 
 def _contour_rounds(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, contour_rounds):
-    """Up to ``contour_rounds`` re-selections of the jaw points on their curves (stopping when
-    no choice changes), each followed by LM on all the points: ``(R, x, cost, _Jaw)``."""
+    """Per problem: its jaw points chosen on their curves for its state, then LM on all the
+    points, to ``CONTOUR_ROUND_TOL`` while the choice changes (at most ``contour_rounds``
+    changes); once its choice holds (or its changes run out), LM on to ``tol``, and again
+    while that changes its choice. Each problem's rounds are its own (the other problems of
+    the batch do not change them): ``(R, x, cost, _Jaw)``."""
     used, jcols = jaw
     D = x.shape[1] - 6
     point, outward, columns, table = tb.point, tb.outward, tb.columns, tb.nodes
@@ -626,15 +663,31 @@ def _contour_rounds(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, cont
     if 3 * (D + 1) + 1 < Q:  # fit_shape=False: alpha = 0
         columns = np.concatenate([columns[:3 * (D + 1)], columns[-1:]], 0)
     solved = _Jaw(point, table[:, :D + 1], None)
-    Zn = np.broadcast_to(Z, (len(x),) + Z.shape).copy()
-    positions = cost = None
-    for _ in range(max(1, contour_rounds)):
-        chosen = select_positions_np(_rows(R, x, D), outward, columns, len(used), C)  # (N, K')
-        if positions is not None and np.array_equal(chosen, positions):
-            break
-        positions = chosen
-        Zn[:, :, jcols] = solved.rows(positions).transpose(0, 2, 1, 3)
-        R, x, cost, _ = _levenberg_marquardt(Zn, yS, swS, R, x, prior, n_iter, tol)
+    N = len(x)
+    Zn = np.broadcast_to(Z, (N,) + Z.shape).copy()
+    positions = np.full((N, len(used)), -1)  # none chosen yet: the first choice is a change
+    changes = np.zeros(N, dtype=np.int64)
+    last = np.full(N, np.nan)  # the tol of each problem's last LM round (NaN: none yet)
+    cost = np.full(N, np.nan)
+    loose = max(tol, CONTOUR_ROUND_TOL)
+    go = np.arange(N)  # the problems not finished
+    while len(go):
+        chosen = select_positions_np(_rows(R[go], x[go], D), outward, columns, len(used), C)  # (n, K')
+        hold = (chosen == positions[go]).all(1) | (changes[go] >= max(1, contour_rounds))
+        change = go[~hold]
+        if len(change):
+            changes[change] += 1
+            positions[change] = chosen[~hold]
+            Zc = Zn[change]
+            Zc[..., jcols] = solved.rows(positions[change]).transpose(0, 2, 3, 1)
+            Zn[change] = Zc
+        run = np.where(hold, tol, loose)
+        more = ~hold | (last[go] != tol)  # finished: the choice holds after a round to tol
+        go, run = go[more], run[more]
+        if len(go):
+            R[go], x[go], cost[go], _ = _levenberg_marquardt(Zn[go], yS[go], swS[go], R[go], x[go],
+                                                             prior, n_iter, run)
+            last[go] = run
     return R, x, cost, _Jaw(point, table, positions)
 
 
@@ -646,7 +699,7 @@ def _solve(tb: _Tables, tg: _Targets, Rs, t, log_s, landmark_weight, prior_weigh
     B, S = Rs.shape[:2]
     D = tb.Xb.shape[0] if fit_shape else 0
     cols = tg.cols
-    Z = np.concatenate([tb.X0[None], tb.Xb[:D]], 0)[:, cols]  # (D + 1, Lu, 3)
+    Z = np.concatenate([tb.X0[None], tb.Xb[:D]], 0)[:, cols].transpose(0, 2, 1).copy()  # (D + 1, 3, Lu)
     x0 = np.concatenate([np.zeros((B, 3)), log_s[:, None], np.zeros((B, D)), t], 1)
     yS = np.repeat(tg.y[:, cols], S, 0)
     swS = np.repeat(np.sqrt(landmark_weight * tg.w[:, cols]), S, 0)

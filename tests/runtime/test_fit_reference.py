@@ -17,6 +17,7 @@ from mmstn_runtime.core.geometry import axis_angle_to_matrix, landmarks_2d, matr
 from mmstn_runtime.core.losses import PAPER_WEIGHTS
 from mmstn_runtime.core.grid import theta_to_points
 from mmstn_runtime.core.model import GeometryImageModel, check_jaw
+from mmstn_runtime.core.tolerances import CONTOUR_ROUND_TOL, SAME_START_DISTANCE
 from mmstn_runtime.fitting.fit import (FitResult, _check_inputs, fit_landmarks, model_landmarks,
                                        procrustes_pose, project_landmarks)
 from tests.runtime.test_stn_reference import random_thetas
@@ -209,31 +210,59 @@ def _start_rotations(X0, tg: _Targets, curves, jaw, yaw_starts_deg):
 
 
 def _solve_contour(model, pb, X0u, Xbu, yS, swS, R, v, free, n_iter, tol, curves, jaw,
-                   contour_rounds, prior_weight):
-    """LM on the fixed points, then up to ``contour_rounds`` re-selections of the jaw points
-    on their curves, each followed by LM: ``(R, v, cost, nodes (N, K'), sel)``."""
+                   contour_rounds, prior_weight, S):
+    """LM on the fixed points, then, one problem at a time, up to ``contour_rounds``
+    re-selections of its jaw points on their curves, each followed by LM, to CONTOUR_ROUND_TOL
+    until the choice holds, then to ``tol`` (and on while that changes it):
+    ``(R, v, cost, nodes (N, K'), sel)``. Every start goes through the rounds (the fast path
+    drops the far and the duplicate ones); a duplicate's cost is inf."""
     dt, dev = R.dtype, R.device
     N, Lu = yS.shape[:2]
     D = Xbu.shape[0]
     inner = swS.clone()
     inner[:, jaw[1]] = 0
-    R, v, cost, _ = _levenberg_marquardt(pb, yS, inner, R, v, free, n_iter, tol)
+    loose = max(tol, CONTOUR_ROUND_TOL)  # converged to tol only once the choice holds
+    R, v, cost, _ = _levenberg_marquardt(pb, yS, inner, R, v, free, n_iter, loose)
+    duplicate = _duplicates(R, v, cost, S)
     stacked = model.stacked_basis()
     sel = type(curves)(*(field[jaw[0]] for field in curves))  # the curves the images use
-    X0n = X0u.expand(N, Lu, 3).clone()
-    Xbn = Xbu.expand(N, D, Lu, 3).clone()
-    nodes = None
-    for _ in range(max(1, contour_rounds)):
-        theta_n = _theta(R, v, D).to(stacked.device, stacked.dtype)
-        chosen = select_nodes(theta_n, stacked, sel).to(dev)  # (N, K')
-        if nodes is not None and bool((chosen == nodes).all()):
-            break
-        nodes = chosen
-        X0n[:, jaw[1]], Xbn[:, :, jaw[1]] = _node_arrays(model, nodes, dt, dev)
-        pbn = _Problem(X0n.reshape(N, Lu * 3), Xbn.reshape(N, D, Lu * 3),
-                       Xbn.reshape(N, D * Lu, 3), float(prior_weight))
-        R, v, cost, _ = _levenberg_marquardt(pbn, yS, swS, R, v, free, n_iter, tol)
-    return R, v, cost, nodes, sel
+    nodes = torch.zeros(N, len(sel.point), dtype=torch.long, device=dev)
+    for n in range(N):  # each problem's rounds on its own
+        X0n, Xbn = X0u[None].clone(), Xbu[None].clone()
+        Rn, vn, cn, chosen_n, changes, last = R[n:n + 1], v[n:n + 1], cost[n:n + 1], None, 0, None
+        while True:
+            chosen = select_nodes(_theta(Rn, vn, D).to(stacked.device, stacked.dtype), stacked, sel).to(dev)
+            if (chosen_n is not None and bool((chosen == chosen_n).all())) or changes >= max(1, contour_rounds):
+                if last == tol:
+                    break
+                run = tol
+            else:
+                changes += 1
+                chosen_n = chosen
+                X0n[:, jaw[1]], Xbn[:, :, jaw[1]] = _node_arrays(model, chosen_n, dt, dev)
+                run = loose
+            pbn = _Problem(X0n.reshape(1, Lu * 3), Xbn.reshape(1, D, Lu * 3),
+                           Xbn.reshape(1, D * Lu, 3), float(prior_weight))
+            Rn, vn, cn, _ = _levenberg_marquardt(pbn, yS[n:n + 1], swS[n:n + 1], Rn, vn, free, n_iter, run)
+            last = run
+        R[n], v[n], cost[n], nodes[n] = Rn[0], vn[0], cn[0], chosen_n[0]
+    return R, v, cost.masked_fill(duplicate, float("inf")), nodes, sel
+
+
+def _duplicates(R, v, cost, S):
+    """``(N,)`` bool: per image, in the order of the cost, a start within SAME_START_DISTANCE
+    (max |dR|, |dv|) of one with a lower cost that is not itself a duplicate."""
+    out = torch.zeros(len(cost), dtype=torch.bool)
+    for b in range(len(cost) // S):
+        kept = []
+        for i in torch.argsort(cost[b * S:(b + 1) * S].nan_to_num(float("inf")), stable=True).tolist():
+            n = b * S + i
+            if any(max(float((R[n] - R[m]).abs().max()), float((v[n] - v[m]).abs().max()))
+                   <= SAME_START_DISTANCE for m in kept):
+                out[n] = True
+            else:
+                kept.append(n)
+    return out
 
 
 def _solve(model, X0, Xb, tg: _Targets, Rs, t, log_s, landmark_weight, prior_weight, n_iter,
@@ -261,7 +290,7 @@ def _solve(model, X0, Xb, tg: _Targets, Rs, t, log_s, landmark_weight, prior_wei
         R, v, cost, _ = _levenberg_marquardt(pb, yS, swS, R, v, free, n_iter, tol)
         return R, v, cost, None, None
     return _solve_contour(model, pb, X0u, Xbu, yS, swS, R, v, free, n_iter, tol, curves, jaw,
-                          contour_rounds, prior_weight)
+                          contour_rounds, prior_weight, S)
 
 
 def _result(model, X0, Xb, tg: _Targets, theta, nodes, sel, landmark_weight, prior_weight,
@@ -464,11 +493,11 @@ def test_noise_free_equals_the_reference(sfm64, B):
 
 
 def test_the_contour_rounds_prune_the_starts_and_keep_the_result(sfm64, monkeypatch):
-    """The reference (every start through the contour rounds) agrees with the fast path
-    above (test_fast_path_equals_the_reference); this test shows the pruning it agrees with
-    is real: of 16 faces x 4 starts, fewer problems enter the contour rounds (measured 62 of
-    64 at seed 5: these random faces leave most starts near the best; on the four photos 7 of
-    16, on 300-W about half), and without the pruning (ratio inf) the result is the same."""
+    """The reference (every start through the contour rounds, the duplicates' costs inf)
+    agrees with the fast path above (test_fast_path_equals_the_reference); this test shows the
+    pruning it agrees with is real: of 16 faces x 4 starts, 16 enter the contour rounds at seed
+    5 (the far starts and the duplicates left out), 18 without the cost ratio (the same
+    result), all 64 without the duplicates' distance too (the same result to the convergence)."""
     import mmstn_runtime.fitting.fit as fit_module
 
     lm, conf = random_faces(sfm64, 16, seed=5)
@@ -481,8 +510,14 @@ def test_the_contour_rounds_prune_the_starts_and_keep_the_result(sfm64, monkeypa
 
     monkeypatch.setattr(fit_module, "_contour_rounds", counting)
     pruned = fit_landmarks(sfm64, lm, conf)
-    assert entered[-1] < 16 * 4, entered
     monkeypatch.setattr(fit_module, "CONTOUR_START_COST_RATIO", float("inf"))
+    far_kept = fit_landmarks(sfm64, lm, conf)
+    monkeypatch.setattr(fit_module, "SAME_START_DISTANCE", 0.0)
     full = fit_landmarks(sfm64, lm, conf)
-    assert entered[-1] == 16 * 4
-    assert_same(pruned, full)
+    assert entered[0] < entered[1] < entered[2] == 16 * 4, entered
+    assert_same(pruned, far_kept)
+    # the duplicates end where the start kept in their place does, to the convergence of
+    # tol = 1e-6 (measured: cost 3.3e-11 relative, theta 2.3e-6, landmarks 1.2e-6 px)
+    assert ((full.cost / pruned.cost - 1).abs() < 1e-9).all()
+    assert (full.theta - pruned.theta).abs().max() < 1e-5
+    assert (full.landmarks - pruned.landmarks).abs().nan_to_num().max() < 1e-5
