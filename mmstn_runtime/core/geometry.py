@@ -136,9 +136,21 @@ def rodrigues_coefficients_np(theta2: np.ndarray) -> np.ndarray:
     return np.array(out).reshape(-1, 2, 1, 1)
 
 
+def _rotation_py(x: float, y: float, z: float):
+    """``I + a [r]x + b [r]x²`` of one axis-angle ``r = (x, y, z)``, Python floats, row-major."""
+    (a, b), = rodrigues_coefficients_np(np.array([x * x + y * y + z * z])).reshape(1, 2).tolist()
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    return (1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y,
+            b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x,
+            b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy))
+
+
 def axis_angle_to_matrix_np(r: np.ndarray) -> np.ndarray:
     """:func:`axis_angle_to_matrix` in NumPy float64 (the same formula and series, no
-    gradient): ``r (N, 3)`` rad -> ``(N, 3, 3)``."""
+    gradient): ``r (N, 3)`` rad -> ``(N, 3, 3)``; a few rotations in Python floats (the fit's
+    Levenberg-Marquardt steps for one image: cheaper than a dozen array ops)."""
+    if len(r) <= 4:
+        return np.array([_rotation_py(x, y, z) for x, y, z in r.tolist()]).reshape(-1, 3, 3)
     K = (r @ _SKEW).reshape(-1, 3, 3)
     ab = rodrigues_coefficients_np((r * r).sum(-1))
     return _EYE3 + ab[:, 0] * K + ab[:, 1] * (K @ K)

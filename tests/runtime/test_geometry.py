@@ -5,7 +5,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from mmstn_runtime.core.geometry import (axis_angle_to_matrix, landmarks_2d, matrix_to_axis_angle,
+from mmstn_runtime.core.geometry import (axis_angle_to_matrix, axis_angle_to_matrix_np, landmarks_2d, matrix_to_axis_angle,
                                     morphable, project_orthographic, rotate, scale, skew,
                                     translate, vertex_normals)
 
@@ -29,6 +29,18 @@ def gallego_yezzi(r: torch.Tensor) -> torch.Tensor:
         v = torch.linalg.cross(r, (I - R) @ I[i])
         out.append((r[i] * skew(r) + skew(v)) @ R / (r @ r))
     return torch.stack(out)
+
+
+@pytest.mark.parametrize("n", [1, 3, 4, 5, 40])
+def test_numpy_rotation_equals_torch(n):
+    """axis_angle_to_matrix_np, the Python-float form (n <= 4, the fit's steps) and the array
+    form: the torch function's values to 1e-15 (measured 1.1e-16 at angles up to pi), across
+    the Taylor branch (angles from 1e-6 rad); the rows are not transposed (asymmetric r)."""
+    r = _r(n, seed=n)
+    r[0] *= 1e-6  # the series
+    got = axis_angle_to_matrix_np(r.numpy())
+    assert got.shape == (n, 3, 3)
+    assert np.abs(got - axis_angle_to_matrix(r).numpy()).max() < 1e-15
 
 
 class TestAxisAngleToMatrix:
