@@ -19,7 +19,7 @@ from typing import NamedTuple, Optional, Sequence
 
 import numpy as np
 import torch
-from scipy.linalg.lapack import dposv as _dposv
+from scipy.linalg.lapack import dgelsd as _dgelsd, dgelsd_lwork as _dgelsd_lwork, dposv as _dposv
 
 from mmstn_runtime.core.contour import curve_columns, select_positions_np
 from mmstn_runtime.core.geometry import axis_angle_to_matrix, axis_angle_to_matrix_np, landmark_weights
@@ -91,7 +91,7 @@ def procrustes_pose_np(X: np.ndarray, y: np.ndarray, w: np.ndarray):
     B, L, _ = y.shape
     M = np.concatenate([X, np.ones((L, 1))], 1)  # (L, 4)
     sw = np.sqrt(w)[..., None]
-    sol = np.stack([np.linalg.lstsq(sw[b] * M, sw[b] * y[b], rcond=None)[0] for b in range(B)])
+    sol = np.stack([_lstsq(sw[b] * M, sw[b] * y[b]) for b in range(B)])  # (B, 4, 2)
     A = sol[:, :3].transpose(0, 2, 1)  # (B, 2, 3)
     t = sol[:, 3]  # (B, 2)
     rows = np.stack([A[:, 0], -A[:, 1]], 1)  # (B, 2, 3) = s * R[:2]
@@ -102,7 +102,9 @@ def procrustes_pose_np(X: np.ndarray, y: np.ndarray, w: np.ndarray):
             R2 = U @ Vh
         except np.linalg.LinAlgError:  # NaN rows
             R2 = np.full((B, 2, 3), np.nan)
-    R = np.concatenate([R2, np.cross(R2[:, 0], R2[:, 1])[:, None]], 1)
+    (a1, a2, a3), (b1, b2, b3) = R2[:, 0].T, R2[:, 1].T
+    third = np.stack([a2 * b3 - a3 * b2, a3 * b1 - a1 * b3, a1 * b2 - a2 * b1], -1)  # row 0 x row 1
+    R = np.concatenate([R2, third[:, None]], 1)
     bad = ~np.isfinite(R).all((1, 2)) | ~(s > 0)
     if bad.any():
         R = np.where(bad[:, None, None], np.eye(3), R)
@@ -113,6 +115,20 @@ def procrustes_pose_np(X: np.ndarray, y: np.ndarray, w: np.ndarray):
         s = np.where(bad, np.sqrt(spread / xspread), s)
     with np.errstate(divide="ignore"):
         return R, t, np.log(s)
+
+
+def _lstsq(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The minimum-norm least-squares solution of ``a x = b`` by LAPACK's ``dgelsd``, as
+    ``np.linalg.lstsq(a, b, rcond=None)`` (its rcond, eps x max(m, n)) without its overhead."""
+    m, n = a.shape
+    k = max(m, n)
+    work, iwork, _ = _dgelsd_lwork(m, n, b.shape[1], -1)
+    rhs = np.zeros((k, b.shape[1]))
+    rhs[:m] = b
+    x, _, _, info = _dgelsd(a, rhs, int(work), int(iwork), np.finfo(np.float64).eps * k)
+    if info != 0:
+        return np.linalg.lstsq(a, b, rcond=None)[0]
+    return x[:n]
 
 
 class _Checked(NamedTuple):
@@ -166,7 +182,10 @@ def _check_spread(y: np.ndarray, usable: np.ndarray) -> None:
     centre = (y * m).sum(1, keepdims=True) / m.sum(1, keepdims=True)
     d = (y - centre) * m
     cov = d.transpose(0, 2, 1) @ d / m.sum(1)[..., None]  # (B, 2, 2)
-    spread = np.sqrt(np.linalg.eigvalsh(cov).clip(0))  # (B, 2) ascending, px
+    half_trace = 0.5 * (cov[:, 0, 0] + cov[:, 1, 1])
+    radius = np.sqrt((0.5 * (cov[:, 0, 0] - cov[:, 1, 1])) ** 2 + cov[:, 0, 1] ** 2)
+    eig = np.stack([half_trace - radius, half_trace + radius], -1)  # (B, 2) ascending
+    spread = np.sqrt(eig.clip(0))  # px
     bad = spread[:, 0] < MIN_SPREAD_PX
     if bad.any():
         b = int(np.argmax(bad))
@@ -510,7 +529,10 @@ def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Ten
 
 def _axis_angle(R: np.ndarray) -> np.ndarray:
     """:func:`~mmstn_runtime.core.geometry.matrix_to_axis_angle` in NumPy, the same formulas
-    (Shepperd's quaternion, then θ = 2 atan2(|v|, w)): ``(N, 3, 3)`` -> ``(N, 3)``."""
+    (Shepperd's quaternion, then θ = 2 atan2(|v|, w)): ``(N, 3, 3)`` -> ``(N, 3)``; a few
+    rotations in Python floats."""
+    if len(R) <= 4:
+        return np.array([_axis_angle_py(*row) for row in R.reshape(-1, 9).tolist()]).reshape(-1, 3)
     m = R
     m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
     tr = m00 + m11 + m22
@@ -530,6 +552,24 @@ def _axis_angle(R: np.ndarray) -> np.ndarray:
     small = vn < 1e-12
     factor = np.where(small, 2.0 / np.maximum(w, 0.5), angle / np.where(small, 1.0, vn))
     return v * factor[:, None]
+
+
+def _axis_angle_py(m00, m01, m02, m10, m11, m12, m20, m21, m22):
+    """:func:`_axis_angle` of one rotation (row-major entries), Python floats."""
+    tr = m00 + m11 + m22
+    d21, d02, d10 = m21 - m12, m02 - m20, m10 - m01
+    s01, s02, s12 = m01 + m10, m02 + m20, m12 + m21
+    diag = (tr, m00, m11, m22)
+    k = diag.index(max(diag))  # the first of the largest, as argmax
+    q = ((1 + tr, d21, d02, d10), (d21, 1 + m00 - m11 - m22, s01, s02),
+         (d02, s01, 1 - m00 + m11 - m22, s12), (d10, s02, s12, 1 - m00 - m11 + m22))[k]
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    w, x, y, z = (c / norm for c in q)
+    if w < 0:  # w >= 0: angle in [0, pi]
+        w, x, y, z = -w, -x, -y, -z
+    vn = math.sqrt(x * x + y * y + z * z)
+    factor = 2.0 / max(w, 0.5) if vn < 1e-12 else 2.0 * math.atan2(vn, w) / vn
+    return x * factor, y * factor, z * factor
 
 
 def _theta(R: np.ndarray, x: np.ndarray, D: int) -> np.ndarray:
