@@ -290,26 +290,27 @@ _ROT_ROWS = np.zeros((8, 3))
 _ROT_ROWS[2, 2] = _ROT_ROWS[4, 1] = _ROT_ROWS[6, 0] = 1.0
 _ROT_ROWS[1, 2] = _ROT_ROWS[7, 1] = 1.0
 _ROT_ROWS[5, 0] = -1.0
+_ROT_ROWS = _ROT_ROWS.reshape(4, 2, 3)  # (parameter, coordinate, a b c)
 
 
 class _Problem(NamedTuple):
     """N landmark problems for LM, with the landmark weights ``sw (N, Lu)`` (square roots of
     landmark weight x confidence) folded in, coordinates before landmarks: the model
     ``Zw0 (N, 3, Lu)`` (mean) and ``Zwb (N, D, 3, Lu)`` (basis) times sw, the weighted
-    targets ``yw = sw y (N, 2, Lu)`` and the buffer ``Jt (N, P + 1, 2 Lu)`` of [J r]ᵀ over
-    the landmark rows (all px, then all py), each state writing its own rows into it (the
-    translation rows, ``sw``, are fixed). The prior ``prior |alpha|²`` is added to the normal
-    equations directly."""
+    targets ``yw = sw y (N, 2, Lu)`` and the buffer ``Jt (N, P + 1, 2 Lu + D)`` of [J r]ᵀ:
+    columns the landmark rows (all px, then all py), then the prior's D rows; each state writes
+    its own entries into it (the translation rows, ``sw``, and the prior's ``sqrt(prior)`` on
+    alpha are fixed)."""
     Zw0: np.ndarray
     Zwb: np.ndarray
     sw: np.ndarray
     yw: np.ndarray
     Jt: np.ndarray
-    prior: float
+    root_prior: float
 
     def subset(self, keep: np.ndarray) -> "_Problem":
         return _Problem(self.Zw0[keep], self.Zwb[keep], self.sw[keep], self.yw[keep],
-                        self.Jt[keep], self.prior)
+                        self.Jt[keep], self.root_prior)
 
 
 def _problem(Z, y, sw, prior: float, P: int) -> _Problem:
@@ -317,24 +318,18 @@ def _problem(Z, y, sw, prior: float, P: int) -> _Problem:
     N, Lu = sw.shape
     D = P - 6
     Zw = Z * sw[:, None, None, :]  # (N, D + 1, 3, Lu)
-    Jt = np.zeros((N, P + 1, 2 * Lu))
-    Jt[:, 4 + D, :Lu] = Jt[:, 5 + D, Lu:] = sw  # d(px, py) / d(tx, ty), weighted
+    Jt = np.zeros((N, P + 1, 2 * Lu + D))
+    Jt[:, 4 + D, :Lu] = Jt[:, 5 + D, Lu:2 * Lu] = sw  # d(px, py) / d(tx, ty), weighted
+    Jt[:, 4 + np.arange(D), 2 * Lu + np.arange(D)] = math.sqrt(prior)
     return _Problem(np.ascontiguousarray(Zw[:, 0]), np.ascontiguousarray(Zw[:, 1:]), sw,
-                    (sw[..., None] * y).transpose(0, 2, 1).copy(), Jt, float(prior))
-
-
-@functools.lru_cache(maxsize=16)
-def _alpha_diagonal(D: int) -> np.ndarray:
-    """Flat indices of the alpha block's diagonal in a ``(P + 1, P + 1)`` matrix, P = 6 + D."""
-    return (4 + np.arange(D)) * (D + 8)
+                    (sw[..., None] * y).transpose(0, 2, 1).copy(), Jt, math.sqrt(prior))
 
 
 def _evaluate(pb: _Problem, R, x):
     """Cost ``(N,)`` and ``M = [J r]ᵀ [J r]`` ``(N, P + 1, P + 1)`` at the state ``(R, x)``:
     J ``(N, 2 Lu + D, P)`` the weighted Jacobian (rows px, py of each landmark, then the
     prior's rows), r the weighted residuals; ``M[:, :P, :P] = JᵀJ`` (the prior included),
-    ``M[:, :P, P] = Jᵀr``, ``M[:, P, P] = |r|²`` = the cost (``M[:, P, :P]`` is left without
-    the prior's part: nothing reads it)."""
+    ``M[:, :P, P] = Jᵀr``, ``M[:, P, P] = |r|²`` = the cost."""
     Zw0, Zwb, Jt = pb.Zw0, pb.Zwb, pb.Jt
     N, D, _, Lu = Zwb.shape
     P = D + 6
@@ -342,18 +337,16 @@ def _evaluate(pb: _Problem, R, x):
     sR = R * (np.exp(x[:, 3])[:, None, None] * _FLIP_Y)  # (N, 3, 3) = s diag(1, -1, 1) R
     Xw = Zw0 + (alpha[:, None] @ Zwb.reshape(N, D, 3 * Lu)).reshape(N, 3, Lu)
     Ys = sR @ Xw  # (N, 3, Lu) = sw s (Yx, -Yy, Yz)
-    # each block of rows written straight into Jt (views of its rows)
-    np.matmul(sR[:, None, :2], Zwb, out=Jt[:, 4:4 + D].reshape(N, D, 2, Lu))  # alpha
-    np.matmul(_ROT_ROWS, Ys, out=Jt[:, :4].reshape(N, 8, Lu))  # rotation and log s
-    e = Jt[:, P].reshape(N, 2, Lu)  # the weighted residual sw (p - y), px
+    rows = Jt[:, :, :2 * Lu].reshape(N, P + 1, 2, Lu)  # the landmark rows (a view)
+    # each block written straight into Jt
+    np.matmul(sR[:, None, :2], Zwb, out=rows[:, 4:4 + D])  # alpha
+    np.matmul(_ROT_ROWS, Ys[:, None], out=rows[:, :4])  # rotation and log s
+    e = rows[:, P]  # the weighted residual sw (p - y), px
     np.multiply(x[:, 4 + D:, None], pb.sw[:, None], out=e)
     e += Ys[:, :2]
     e -= pb.yw
+    Jt[:, P, 2 * Lu:] = pb.root_prior * alpha
     M = Jt @ Jt.transpose(0, 2, 1)
-    if pb.prior:
-        M.reshape(N, (P + 1) ** 2)[:, _alpha_diagonal(D)] += pb.prior  # M is contiguous: a view
-        M[:, 4:4 + D, P] += pb.prior * alpha
-        M[:, P, P] += pb.prior * (alpha * alpha).sum(1)
     return M[:, P, P], M
 
 
