@@ -50,10 +50,10 @@ def test_eval_without_checkpoint_uses_the_shipped_localiser(tmp_path, model_300w
     for p in preds:  # 68 of 68 points, the inner mouth corners 61 and 65 included
         pts = read_pts(p)
         assert pts.shape == (68, 2) and np.isfinite(pts).all(), p
-    # these 12 faces measure 4.96 % with the shipped file of 2026-12-22 (configs/300w-lp-wing-deep3.toml;
-    # 4.88 % on all 554; its fifth-cycle start 5.06 %, the file of 2026-12-21 5.21 %, the one
-    # before that 5.66 %, an untrained localiser about 22 %)
-    assert sub["outer_eye"]["mean"] < 0.0503, sub["outer_eye"]
+    # these 12 faces measure 4.92 % with the file shipped since 2026-12-22 06:15
+    # (configs/300w-lp-wing-deep4.toml; 4.84 % on all 554); the sixth cycle it started from
+    # 4.96 %, the fifth 5.06 %, the file of 2026-12-21 5.21 %, an untrained localiser about 22 %
+    assert sub["outer_eye"]["mean"] < 0.0495, sub["outer_eye"]
 
 
 def test_flip_average_of_the_shipped_localiser(tmp_path, model_300w):
@@ -65,9 +65,9 @@ def test_flip_average_of_the_shipped_localiser(tmp_path, model_300w):
     assert r.exit_code == 0, r.output
     sub = json.loads((tmp_path / "e" / "metrics.json").read_text())["landmarks_300w"]["subsets"]["68"]
     assert sub["n_points"] == 68
-    # measured 4.88 % on these 12 faces (the plain localiser: 4.96 %, so the bound fails without
-    # the averaging; the fifth cycle: 4.99 %); on all 554 4.80 % (4.88 %)
-    assert sub["outer_eye"]["mean"] < 0.0493, sub["outer_eye"]
+    # measured 4.80 % on these 12 faces (the plain localiser: 4.92 %, so the bound fails without
+    # the averaging; the sixth cycle averaged: 4.88 %); on all 554 4.75 % (4.84 %)
+    assert sub["outer_eye"]["mean"] < 0.0485, sub["outer_eye"]
     r = CliRunner().invoke(mmstn, ["eval", str(data), "--flip-average", "--predictions",
                                    str(tmp_path / "e" / "predictions")])
     assert r.exit_code == 2 and "--flip-average runs a localiser" in r.output
