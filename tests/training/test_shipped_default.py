@@ -50,7 +50,7 @@ def test_eval_without_checkpoint_uses_the_shipped_localiser(tmp_path, model_300w
     for p in preds:  # 68 of 68 points, the inner mouth corners 61 and 65 included
         pts = read_pts(p)
         assert pts.shape == (68, 2) and np.isfinite(pts).all(), p
-    # these 12 faces measure 4.92 % with the file shipped since 2026-12-22 06:15
+    # these 12 faces measure 4.92 % with the file shipped since 2026-12-22 06:14
     # (configs/300w-lp-wing-deep4.toml; 4.84 % on all 554); the sixth cycle it started from
     # 4.96 %, the fifth 5.06 %, the file of 2026-12-21 5.21 %, an untrained localiser about 22 %
     assert sub["outer_eye"]["mean"] < 0.0495, sub["outer_eye"]
