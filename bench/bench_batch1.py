@@ -9,6 +9,15 @@ visibility, a 128 x 128 crop):
 - ``localiser+stn``: both, as ``normalize`` runs them;
 - ``stn2d``: ``affine_grid`` + ``grid_sample`` to the same 112 x 112 output.
 
+With ``--photo PATH`` (a photo with one face), end to end as a user normalises one photo:
+- ``normalize_photo``: ``mmstn_runtime.normalize_photo(PATH)`` with the same localiser (read,
+  detect, crop, localiser, STN; the detector made once and reused);
+- ``detect``: its detection alone (``FaceDetector.detect_file``: dlib's HOG detector, the CNN
+  check of a face scoring below ``VERIFY_BELOW``, the 68-point predictor);
+- ``landmarks_given``: ``normalize_photo(PATH, landmarks=...)`` with the detected points
+  (read, crop, localiser, STN: no detection).
+These take one call per round (``--photo-repeat``), the rest as above.
+
 Each call is timed in ``--rounds`` rounds of ``--repeat`` calls (the order of the calls
 rotates every round); a round's figure is its best call; the table gives the median over the
 rounds and the ratios against ``stn2d`` and ``localiser`` taken per round (median). Writes
@@ -41,6 +50,8 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default=os.path.join(HERE, "..", "build", "model-10-6.h5"))
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--repeat", type=int, default=20)
+    ap.add_argument("--photo", default=None, help="also time normalize_photo on this photo end to end")
+    ap.add_argument("--photo-repeat", type=int, default=1, help="calls per round of the photo's timings")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -61,6 +72,22 @@ def main(argv=None) -> int:
         "stn2d": lambda: F.grid_sample(image, F.affine_grid(affine, (1, 3, Hm, Wm), align_corners=False),
                                        align_corners=False),
     }
+    repeat = {n: a.repeat for n in calls}
+    if a.photo:
+        from mmstn_runtime import load_localiser, normalize_photo
+        from mmstn_runtime.fitting.detect import FaceDetector
+
+        stn_p, loc_p = load_localiser(default_weights(), a.model)  # the same file, with its config
+        detector = FaceDetector()
+        found = detector.detect_file(a.photo)
+        if not found:
+            print(f"{a.photo}: no face found", file=sys.stderr)
+            return 2
+        points = found[0].landmarks
+        calls["normalize_photo"] = lambda: normalize_photo(a.photo, stn_p, loc_p, detector=detector)
+        calls["detect"] = lambda: detector.detect_file(a.photo)
+        calls["landmarks_given"] = lambda: normalize_photo(a.photo, stn_p, loc_p, landmarks=points)
+        repeat.update({n: a.photo_repeat for n in ("normalize_photo", "detect", "landmarks_given")})
     names = list(calls)
     times = {n: [] for n in names}
     with torch.no_grad():
@@ -68,11 +95,12 @@ def main(argv=None) -> int:
             best_of(fn, 3)
         for r in range(a.rounds):
             for n in names[r % len(names):] + names[:r % len(names)]:
-                times[n].append(best_of(calls[n], a.repeat))
+                times[n].append(best_of(calls[n], repeat[n]))
     med = {n: statistics.median(v) * 1e3 for n, v in times.items()}
     ratio = lambda n, base: statistics.median(x / y for x, y in zip(times[n], times[base]))  # noqa: E731
     lines = [f"# batch 1, 1 thread, no grad (commit {commit()}; the shipped localiser, grid "
-             f"{Hm} x {Wm}, {S} px crop; median of {a.rounds} rounds of best-of-{a.repeat})", "",
+             f"{Hm} x {Wm}, {S} px crop; median of {a.rounds} rounds of best-of-{a.repeat}"
+             + (f"; {os.path.basename(a.photo)} best-of-{a.photo_repeat}" if a.photo else "") + ")", "",
              "| call | ms | x 2D STN | x localiser |", "|---|---|---|---|"]
     for n in names:
         lines.append(f"| {n} | {med[n]:.3f} | {ratio(n, 'stn2d'):.2f} | {ratio(n, 'localiser'):.2f} |")

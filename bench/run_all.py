@@ -25,7 +25,8 @@ W300 = os.path.join(SHARED, "300w")
 BENCHES = {
     "assets": ("bench_assets.py", ["--quick"]),
     "stn": ("bench_stn.py", ["--model", "build/model.h5", "--batch", "32", "--rounds", "5", "--target", "100"]),
-    "batch1": ("bench_batch1.py", ["--rounds", "5", "--repeat", "10"]),
+    "batch1": ("bench_batch1.py", ["--rounds", "5", "--repeat", "10",
+                                   "--photo", os.path.join(SHARED, "faces", "einstein.jpg")]),
     "onnx": ("bench_onnx.py", ["--rounds", "5", "--repeat", "5"]),
     "contour_stn": ("bench_contour_stn.py", ["--model", "build/model.h5", "--rounds", "5"]),
     "fit": ("bench_fit.py", ["--model", "build/model.h5", "--repeat", "3", "--target", "0", "--rounds", "5",
