@@ -66,7 +66,7 @@ def project_landmarks(theta: torch.Tensor, X0: torch.Tensor, Xb: torch.Tensor) -
 
 def procrustes_pose(X: torch.Tensor, y: torch.Tensor, w: torch.Tensor):
     """Weighted orthographic similarity fit ``y ≈ s P R X + t`` (affine fit, then the nearest
-    scaled rotation); :func:`procrustes_pose_np` on tensors.
+    scaled rotation); :func:`procrustes_pose_np` on tensors (no gradient: a start, not a loss).
 
     Args:
         X: ``(L, 3)`` model points, mm.
@@ -96,31 +96,34 @@ def procrustes_pose_np(X: np.ndarray, y: np.ndarray, w: np.ndarray):
     t = sol[:, 3]  # (B, 2)
     rows = np.stack([A[:, 0], -A[:, 1]], 1)  # (B, 2, 3) = s * R[:2]
     s = np.sqrt((rows * rows).sum(-1)).mean(-1)  # (B,)
-    with np.errstate(invalid="ignore"):
-        try:
-            U, _, Vh = np.linalg.svd(rows, full_matrices=False)  # (B, 2, 2), (B, 2, 3)
-            R2 = U @ Vh
-        except np.linalg.LinAlgError:  # NaN rows
-            R2 = np.full((B, 2, 3), np.nan)
+    R2 = np.full((B, 2, 3), np.nan)
+    finite = np.isfinite(rows).all((1, 2))  # a non-finite item falls back alone (below)
+    if finite.any():
+        U, _, Vh = np.linalg.svd(rows[finite], full_matrices=False)  # (b, 2, 2), (b, 2, 3)
+        R2[finite] = U @ Vh
     (a1, a2, a3), (b1, b2, b3) = R2[:, 0].T, R2[:, 1].T
     third = np.stack([a2 * b3 - a3 * b2, a3 * b1 - a1 * b3, a1 * b2 - a2 * b1], -1)  # row 0 x row 1
     R = np.concatenate([R2, third[:, None]], 1)
     bad = ~np.isfinite(R).all((1, 2)) | ~(s > 0)
-    if bad.any():
-        R = np.where(bad[:, None, None], np.eye(3), R)
-        ws = w.sum(1)
-        centre = (w[..., None] * y).sum(1, keepdims=True) / ws[:, None, None]
-        spread = (w[..., None] * (y - centre) ** 2).sum((1, 2)) / ws
-        xspread = ((X - X.mean(0)) ** 2).sum(-1).mean()
-        s = np.where(bad, np.sqrt(spread / xspread), s)
+    if bad.any():  # (a non-finite weight gives NaN here, quietly)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            R = np.where(bad[:, None, None], np.eye(3), R)
+            ws = w.sum(1)
+            centre = (w[..., None] * y).sum(1, keepdims=True) / ws[:, None, None]
+            spread = (w[..., None] * (y - centre) ** 2).sum((1, 2)) / ws
+            xspread = ((X - X.mean(0)) ** 2).sum(-1).mean()
+            s = np.where(bad, np.sqrt(spread / xspread), s)
     with np.errstate(divide="ignore"):
         return R, t, np.log(s)
 
 
 def _lstsq(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The minimum-norm least-squares solution of ``a x = b`` by LAPACK's ``dgelsd``, as
-    ``np.linalg.lstsq(a, b, rcond=None)`` (its rcond, eps x max(m, n)) without its overhead."""
+    ``np.linalg.lstsq(a, b, rcond=None)`` (its rcond, eps x max(m, n)) without its overhead;
+    NaN where ``a`` or ``b`` is not finite (LAPACK would refuse it)."""
     m, n = a.shape
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return np.full((n, b.shape[1]), np.nan)
     k = max(m, n)
     work, iwork, _ = _dgelsd_lwork(m, n, b.shape[1], -1)
     rhs = np.zeros((k, b.shape[1]))
@@ -504,9 +507,12 @@ def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Ten
         :class:`FitResult`.
 
     Raises:
-        ValueError: NaN in a usable landmark, fewer than 4 usable landmarks, bad shapes.
+        ValueError: NaN in a usable landmark, fewer than 4 usable landmarks, bad shapes, a
+            ``tol`` that is not a finite number >= 0.
     """
     check_jaw(jaw)
+    if not (math.isfinite(tol) and tol >= 0):
+        raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
     if jaw == "3d" and contour:
         curves, available = None, model.landmarks(landmark_set, "3d")[1]
     else:
@@ -645,8 +651,9 @@ def _distinct(R, x, by_image, eps):
     for b in range(B):
         kept = []
         for i in np.argsort(by_image[b], kind="stable"):
-            if all(max(np.abs(Rs[b, i] - Rs[b, j]).max(), np.abs(xs[b, i] - xs[b, j]).max()) > eps
-                   for j in kept):
+            # not within eps of any kept start (a NaN distance is not within: kept)
+            if not any(np.abs(Rs[b, i] - Rs[b, j]).max() <= eps and np.abs(xs[b, i] - xs[b, j]).max() <= eps
+                       for j in kept):
                 kept.append(i)
         out[b, kept] = True
     return out
@@ -700,7 +707,7 @@ def _contour_rounds(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, cont
     Zn = np.broadcast_to(Z, (N,) + Z.shape).copy()
     positions = np.full((N, len(used)), -1)  # none chosen yet: the first choice is a change
     changes = np.zeros(N, dtype=np.int64)
-    last = np.full(N, np.nan)  # the tol of each problem's last LM round (NaN: none yet)
+    tight = np.zeros(N, dtype=bool)  # each problem's last LM round went to tol
     cost = np.full(N, np.nan)
     loose = max(tol, CONTOUR_ROUND_TOL)
     go = np.arange(N)  # the problems not finished
@@ -714,13 +721,12 @@ def _contour_rounds(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, cont
             Zc = Zn[change]
             Zc[..., jcols] = solved.rows(positions[change]).transpose(0, 2, 3, 1)
             Zn[change] = Zc
-        run = np.where(hold, tol, loose)
-        more = ~hold | (last[go] != tol)  # finished: the choice holds after a round to tol
-        go, run = go[more], run[more]
+        more = ~hold | ~tight[go]  # finished: the choice holds after a round to tol
+        go, hold = go[more], hold[more]
         if len(go):
             R[go], x[go], cost[go], _ = _levenberg_marquardt(Zn[go], yS[go], swS[go], R[go], x[go],
-                                                             prior, n_iter, run)
-            last[go] = run
+                                                             prior, n_iter, np.where(hold, tol, loose))
+            tight[go] = hold
     return R, x, cost, _Jaw(point, table, positions)
 
 

@@ -35,6 +35,14 @@ def test_fit_landmarks_refuses_degenerate_points(case, model64):
         fit_landmarks(model64, lms)
 
 
+@pytest.mark.parametrize("tol", [float("nan"), float("inf"), -1e-6])
+def test_fit_landmarks_refuses_a_bad_tol(tol, model64):
+    """A NaN tol never equals a decrease (the contour rounds could not end): refused at once."""
+    lms = torch.tensor(_face_points(model64), dtype=torch.float64)[None]
+    with pytest.raises(ValueError, match=r"^tol must be a finite number >= 0, got "):
+        fit_landmarks(model64, lms, tol=tol)
+
+
 def test_a_small_but_genuine_face_still_fits(model64):
     """The spread limit (0.5 px) is far below a real face: an 8 px face fits."""
     lms = torch.tensor(_face_points(model64, size=8.0), dtype=torch.float64)[None]

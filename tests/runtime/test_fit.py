@@ -243,3 +243,40 @@ class TestZeroComponents:
                                       "--landmarks", f"{FACES}/takeo.pts", "--out", str(tmp_path / "out")])
         assert r.exit_code == 0, r.output
         assert (tmp_path / "out" / "takeo.json").exists()
+
+
+@pytest.mark.parametrize("shape, rank", [((68, 4), 4), ((3, 4), 3), ((10, 4), 3), ((6, 4), 0)])
+def test_lstsq_equals_numpy(shape, rank):
+    """The Procrustes start's affine fit (LAPACK's dgelsd called directly) gives
+    np.linalg.lstsq(rcond=None)'s solution: full rank, underdetermined, rank deficient (two
+    equal columns), all zero (the minimum-norm solution 0). Measured: equal to the bit."""
+    from mmstn_runtime.fitting.fit import _lstsq
+
+    rng = np.random.default_rng(rank + shape[0])
+    a = rng.normal(size=shape)
+    if rank == 3 and shape[0] > shape[1]:
+        a[:, 3] = a[:, 2]
+    if rank == 0:
+        a[:] = 0.0
+    b = rng.normal(size=(shape[0], 2))
+    assert np.linalg.matrix_rank(a) == rank
+    assert np.array_equal(_lstsq(a, b), np.linalg.lstsq(a, b, rcond=None)[0])
+
+
+def test_procrustes_of_a_batch_keeps_the_finite_items():
+    """One item with an inf weight falls back to the frontal pose alone; the others keep their
+    rotations (the batched SVD would fail for all)."""
+    from mmstn_runtime.fitting.fit import procrustes_pose_np
+    from mmstn_runtime.core.geometry import axis_angle_to_matrix_np
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(20, 3)) * 50
+    Rt = axis_angle_to_matrix_np(np.array([[0.1, 0.4, -0.2], [0.0, -0.3, 0.1], [0.2, 0.2, 0.0]]))
+    y = 0.5 * np.einsum("bij,lj->bli", Rt[:, :2] * np.array([1.0, -1.0])[:, None], X) + 40.0
+    w = np.ones((3, 20))
+    alone, _, _ = procrustes_pose_np(X, y, w)
+    w[1, 4] = np.inf
+    R, _, _ = procrustes_pose_np(X, y, w)
+    assert np.abs(alone - Rt).max() < 1e-9  # exact points: the true rotations
+    assert np.array_equal(R[[0, 2]], alone[[0, 2]]) and np.array_equal(R[1], np.eye(3))
+

@@ -18,7 +18,7 @@ from mmstn_runtime.core.geometry import axis_angle_to_matrix, landmarks_2d, matr
 from mmstn_runtime.core.losses import PAPER_WEIGHTS
 from mmstn_runtime.core.grid import theta_to_points
 from mmstn_runtime.core.model import GeometryImageModel, check_jaw
-from mmstn_runtime.core.tolerances import CONTOUR_ROUND_TOL, SAME_START_DISTANCE
+from mmstn_runtime.core.tolerances import CONTOUR_ROUND_TOL, CONTOUR_START_COST_RATIO, SAME_START_DISTANCE
 from mmstn_runtime.fitting.fit import (FitResult, _check_inputs, fit_landmarks, model_landmarks,
                                        procrustes_pose, project_landmarks)
 from tests.runtime.test_stn_reference import random_thetas
@@ -216,7 +216,7 @@ def _solve_contour(model, pb, X0u, Xbu, yS, swS, R, v, free, n_iter, tol, curves
     re-selections of its jaw points on their curves, each followed by LM, to CONTOUR_ROUND_TOL
     until the choice holds, then to ``tol`` (and on while that changes it):
     ``(R, v, cost, nodes (N, K'), sel)``. Every start goes through the rounds (the fast path
-    drops the far and the duplicate ones); a duplicate's cost is inf."""
+    drops the far and the duplicate ones); the far ones' and the duplicates' costs are inf."""
     dt, dev = R.dtype, R.device
     N, Lu = yS.shape[:2]
     D = Xbu.shape[0]
@@ -224,30 +224,38 @@ def _solve_contour(model, pb, X0u, Xbu, yS, swS, R, v, free, n_iter, tol, curves
     inner[:, jaw[1]] = 0
     loose = max(tol, CONTOUR_ROUND_TOL)  # converged to tol only once the choice holds
     R, v, cost, _ = _levenberg_marquardt(pb, yS, inner, R, v, free, n_iter, loose)
-    duplicate = _duplicates(R, v, cost, S)
+    left_out = _far(cost, S) | _duplicates(R, v, cost, S)
     stacked = model.stacked_basis()
     sel = type(curves)(*(field[jaw[0]] for field in curves))  # the curves the images use
     nodes = torch.zeros(N, len(sel.point), dtype=torch.long, device=dev)
     for n in range(N):  # each problem's rounds on its own
         X0n, Xbn = X0u[None].clone(), Xbu[None].clone()
-        Rn, vn, cn, chosen_n, changes, last = R[n:n + 1], v[n:n + 1], cost[n:n + 1], None, 0, None
+        Rn, vn, cn, chosen_n, changes, tight = R[n:n + 1], v[n:n + 1], cost[n:n + 1], None, 0, False
         while True:
             chosen = select_nodes(_theta(Rn, vn, D).to(stacked.device, stacked.dtype), stacked, sel).to(dev)
             if (chosen_n is not None and bool((chosen == chosen_n).all())) or changes >= max(1, contour_rounds):
-                if last == tol:
+                if tight:  # the choice held after a round to tol
                     break
-                run = tol
+                run, to_tol = tol, True
             else:
                 changes += 1
                 chosen_n = chosen
                 X0n[:, jaw[1]], Xbn[:, :, jaw[1]] = _node_arrays(model, chosen_n, dt, dev)
-                run = loose
+                run, to_tol = loose, False
             pbn = _Problem(X0n.reshape(1, Lu * 3), Xbn.reshape(1, D, Lu * 3),
                            Xbn.reshape(1, D * Lu, 3), float(prior_weight))
             Rn, vn, cn, _ = _levenberg_marquardt(pbn, yS[n:n + 1], swS[n:n + 1], Rn, vn, free, n_iter, run)
-            last = run
+            tight = to_tol
         R[n], v[n], cost[n], nodes[n] = Rn[0], vn[0], cn[0], chosen_n[0]
-    return R, v, cost.masked_fill(duplicate, float("inf")), nodes, sel
+    return R, v, cost.masked_fill(left_out, float("inf")), nodes, sel
+
+
+def _far(cost, S):
+    """``(N,)`` bool: the starts whose cost after the first fit exceeds CONTOUR_START_COST_RATIO
+    times their image's best (NaN: the worst; an image whose starts all failed keeps them)."""
+    by_image = cost.nan_to_num(float("inf")).reshape(-1, S)
+    best = by_image.min(1, keepdim=True).values
+    return (by_image > CONTOUR_START_COST_RATIO * best).reshape(-1)
 
 
 def _duplicates(R, v, cost, S):
@@ -258,8 +266,8 @@ def _duplicates(R, v, cost, S):
         kept = []
         for i in torch.argsort(cost[b * S:(b + 1) * S].nan_to_num(float("inf")), stable=True).tolist():
             n = b * S + i
-            if any(max(float((R[n] - R[m]).abs().max()), float((v[n] - v[m]).abs().max()))
-                   <= SAME_START_DISTANCE for m in kept):
+            if any(float((R[n] - R[m]).abs().max()) <= SAME_START_DISTANCE
+                   and float((v[n] - v[m]).abs().max()) <= SAME_START_DISTANCE for m in kept):
                 out[n] = True
             else:
                 kept.append(n)
@@ -420,12 +428,14 @@ def test_fast_path_equals_the_reference(sfm64, B, contour, jaw):
         assert_same(fit_landmarks(sfm64, lm, conf, contour=contour, jaw=jaw), ref)
 
 
-@pytest.mark.parametrize("kwargs", [dict(n_iter=3), dict(fit_shape=False), dict(prior_weight=0.0),
-                                    dict(yaw_starts_deg=(), contour_rounds=1), dict(tol=1e-10)])
+@pytest.mark.parametrize("kwargs", [dict(n_iter=3), dict(n_iter=1), dict(fit_shape=False),
+                                    dict(prior_weight=0.0), dict(yaw_starts_deg=(), contour_rounds=1),
+                                    dict(tol=1e-10), dict(tol=1.0), dict(contour_rounds=0)])
 def test_options_equal_the_reference(sfm64, kwargs):
-    """The options that change the iterations: n_iter = 3 stops every problem mid-way (the same
-    iterates, not only the same optimum), fit_shape=False, no prior, one start pair and one
-    contour round, a tighter tol."""
+    """The options that change the iterations: n_iter = 3 and 1 stop every problem mid-way (the
+    same iterates, not only the same optimum), fit_shape=False, no prior, one start pair and one
+    contour round, a tighter tol and one so loose (1.0) that the first step ends each round;
+    with n_iter = 1 and tol = 1.0 the cost ratio leaves starts out that would otherwise win."""
     lm, conf = random_faces(sfm64, 3, seed=5)
     ref = reference_fit_landmarks(sfm64, lm, conf, **kwargs)
     assert_same(fit_landmarks(sfm64, lm, conf, **kwargs), ref)

@@ -5,9 +5,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from mmstn_runtime.core.geometry import (axis_angle_to_matrix, axis_angle_to_matrix_np, landmarks_2d, matrix_to_axis_angle,
-                                    morphable, project_orthographic, rotate, scale, skew,
-                                    translate, vertex_normals)
+from mmstn_runtime.core.geometry import (axis_angle_to_matrix, axis_angle_to_matrix_np, landmarks_2d,
+                                         matrix_to_axis_angle, morphable, project_orthographic,
+                                         rotate, scale, skew, translate, vertex_normals)
 
 from .conftest import cuda
 
