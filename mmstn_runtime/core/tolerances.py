@@ -43,6 +43,7 @@ CONTOUR_ROUND_TOL = 1e-3
 #: whose state is within this of a start with a lower cost (max over the rotation matrix's
 #: entries, log s, alpha and t in px) is taken for the same fit and dropped (the node choice
 #: costs in proportion to the starts). The units are mixed: t's 0.1 px is tighter than the
-#: rest (0.1 in R's entries is about 6 degrees), and more so for larger faces in pixels. On those 600 faces: 1.66 instead of 3.92 starts in the
-#: rounds; mean cost +0.007 % against keeping them (5 faces higher, at most +2.0 %; none lower).
+#: rest (0.1 in R's entries is about 6 degrees), and more so for larger faces in pixels. On
+#: those 600 faces: 1.66 instead of 3.92 starts in the rounds; mean cost +0.007 % against
+#: keeping them (5 faces higher, at most +2.0 %; none lower).
 SAME_START_DISTANCE = 0.1

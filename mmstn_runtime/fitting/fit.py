@@ -125,24 +125,33 @@ def _lstsq(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     if not (np.isfinite(a).all() and np.isfinite(b).all()):
         return np.full((n, b.shape[1]), np.nan)
     k = max(m, n)
-    work, iwork, _ = _dgelsd_lwork(m, n, b.shape[1], -1)
+    work, iwork = _gelsd_work(m, n, b.shape[1])
     rhs = np.zeros((k, b.shape[1]))
     rhs[:m] = b
-    x, _, _, info = _dgelsd(a, rhs, int(work), int(iwork), np.finfo(np.float64).eps * k)
+    x, _, _, info = _dgelsd(a, rhs, work, iwork, np.finfo(np.float64).eps * k)
     if info != 0:
         return np.linalg.lstsq(a, b, rcond=None)[0]
     return x[:n]
 
 
-class _Checked(NamedTuple):
-    """The caller's landmarks, checked, in float64 NumPy: ``y (B, L, 2)`` px (NaN allowed where
-    not usable), ``w (B, L)`` confidence, ``usable (B, L)`` bool (c > 0 and available)."""
+@functools.lru_cache(maxsize=64)
+def _gelsd_work(m: int, n: int, nrhs: int):
+    """dgelsd's workspace sizes for an ``(m, n)`` system with ``nrhs`` right-hand sides."""
+    work, iwork, _ = _dgelsd_lwork(m, n, nrhs, -1)
+    return int(work), int(iwork)
+
+
+class _Targets(NamedTuple):
+    """The caller's landmarks, checked, for the solver in float64 NumPy: ``y (B, L, 2)`` px and
+    ``w (B, L)`` confidence (both 0 where not usable), ``usable (B, L)`` bool (c > 0 and
+    available) and ``cols (L,)``: some image uses the point."""
     y: np.ndarray
     w: np.ndarray
     usable: np.ndarray
+    cols: np.ndarray
 
 
-def _check_inputs(model, landmarks, confidence, landmark_set, available) -> _Checked:
+def _check_inputs(model, landmarks, confidence, landmark_set, available) -> _Targets:
     uv, _ = model.landmarks(landmark_set)
     L = uv.shape[0]
     if not isinstance(landmarks, torch.Tensor) or landmarks.ndim != 3 or landmarks.shape[1:] != (L, 2):
@@ -172,16 +181,16 @@ def _check_inputs(model, landmarks, confidence, landmark_set, available) -> _Che
         b = int(np.argmax(n < MIN_LANDMARKS))
         raise ValueError(f"batch item {b} has {int(n[b])} usable landmarks (confidence > 0 and "
                          f"available in the model), need at least {MIN_LANDMARKS}")
+    y = np.where(usable[..., None], y, 0.0)
     _check_spread(y, usable)
-    return _Checked(y, c, usable)
+    return _Targets(y, np.where(usable, c, 0.0), usable, usable.any(0))
 
 
 def _check_spread(y: np.ndarray, usable: np.ndarray) -> None:
-    """ValueError when an item's usable landmarks ``y (B, L, 2)`` span less than MIN_SPREAD_PX
-    along either principal axis (all at one point, or on one line): no pose or scale fits them
-    (the fit would end at log s -> -inf with a 0 px error)."""
+    """ValueError when an item's usable landmarks ``y (B, L, 2)`` (0 where not usable) span
+    less than MIN_SPREAD_PX along either principal axis (all at one point, or on one line): no
+    pose or scale fits them (the fit would end at log s -> -inf with a 0 px error)."""
     m = usable[..., None].astype(np.float64)
-    y = np.where(usable[..., None], y, 0.0)
     centre = (y * m).sum(1, keepdims=True) / m.sum(1, keepdims=True)
     d = (y - centre) * m
     cov = d.transpose(0, 2, 1) @ d / m.sum(1)[..., None]  # (B, 2, 2)
@@ -211,16 +220,20 @@ def model_landmarks(model, landmark_set: str, dtype=torch.float64, device="cpu",
         ``(X0 (L, 3), Xb (D, L, 3))`` mm, in ``dtype`` on ``device``.
     """
     uv, _ = model.landmarks(landmark_set, jaw)
-    H, W = model.height, model.width
-    index, weight = landmark_weights(uv.detach().to(device, dtype), H, W)  # (L, 4)
-    k = index.reshape(-1).to(model.mean.device)
+    index, weight = landmark_weights(uv.detach().to(device, dtype), model.height, model.width)  # (L, 4)
     L = index.shape[0]
-    D = model.n_basis
-    both = torch.cat([model.mean.detach().reshape(1, H * W, 3),
-                      model.basis.detach().reshape(D, H * W, 3)], 0)[:, k]  # (D + 1, 4 L, 3)
-    both = both.to(device, dtype).reshape(D + 1, L, 4, 3)
+    both = _model_at(model, index.reshape(-1)).to(device, dtype).reshape(-1, L, 4, 3)  # (D + 1, L, 4, 3)
     out = (both * weight[None, :, :, None]).sum(2)  # (D + 1, L, 3)
     return out[0], out[1:]
+
+
+def _model_at(model, k: torch.Tensor) -> torch.Tensor:
+    """``(D + 1, n, 3)``: the mean, then each basis component, at grid vertices ``k (n,)``
+    (flat indices row W + col), detached, in the model's dtype and device."""
+    H, W, D = model.height, model.width, model.n_basis
+    k = k.to(model.mean.device)
+    return torch.cat([model.mean.detach().reshape(1, H * W, 3)[:, k],
+                      model.basis.detach().reshape(D, H * W, 3)[:, k]], 0)
 
 
 # ---------------------------------------------------------------- what a model gives the fit
@@ -233,7 +246,7 @@ class _Tables(NamedTuple):
     X0: np.ndarray  # (L, 3) mean at the landmarks, mm
     Xb: np.ndarray  # (D, L, 3) basis at the landmarks
     point: Optional[np.ndarray]  # (K,) the jaw curves' landmarks; None without the contour
-    outward: Optional[np.ndarray]  # (K,) the curves' outward signs (select_positions_np)
+    outward: Optional[np.ndarray]  # (K, 3) the curves' outward directions (select_positions_np)
     n_nodes: Optional[tuple]  # (K, C) nodes per curve
     columns: Optional[np.ndarray]  # (3 (D + 1) + 1, 3 K C) curve_columns, the model's dtype (for select_positions_np)
     nodes: Optional[np.ndarray]  # (K C, D + 1, 3): the model at node curves.nodes[k, c] (row k C + c)
@@ -266,11 +279,7 @@ def _tables(model, landmark_set: str, jaw_convention: str, curves) -> _Tables:
             point, outward = curves.point.cpu().numpy(), curves.outward.cpu().numpy()
             n_nodes = tuple(curves.nodes.shape)
             columns = curve_columns(model.stacked_basis().detach(), curves).cpu().numpy()
-            H, W, D = model.height, model.width, model.n_basis
-            k = curves.nodes.reshape(-1).to(model.mean.device)
-            both = torch.cat([model.mean.detach().reshape(1, H * W, 3),
-                              model.basis.detach().reshape(D, H * W, 3)], 0)[:, k]  # (D + 1, K C, 3)
-            nodes = both.to(dev, dt).transpose(0, 1).contiguous().numpy()
+            nodes = _model_at(model, curves.nodes.reshape(-1)).to(dev, dt).transpose(0, 1).contiguous().numpy()
         tables = _Tables(X0, Xb, point, outward, n_nodes, columns, nodes)
     cache[name] = (key, tables)
     return tables
@@ -519,9 +528,9 @@ def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Ten
         curves = model.contour(landmark_set) if contour else None
         available = model.available(landmark_set, contour)
         jaw = "contour"
-    checked = _check_inputs(model, landmarks, confidence, landmark_set, available)
+    targets = _check_inputs(model, landmarks, confidence, landmark_set, available)
     with intra_op_threads(1):
-        return _fit(model, checked, landmark_set, landmark_weight, prior_weight, n_iter,
+        return _fit(model, targets, landmark_set, landmark_weight, prior_weight, n_iter,
                     fit_shape, yaw_starts_deg, tol, curves, contour_rounds, available, jaw,
                     landmarks.dtype, landmarks.device)
 
@@ -576,22 +585,6 @@ def _theta(R: np.ndarray, x: np.ndarray, D: int) -> np.ndarray:
     alpha = np.zeros((len(x), D))
     alpha[:, :x.shape[1] - 6] = x[:, 4:-2]
     return np.concatenate([_axis_angle(R), x[:, -2:], x[:, 3:4], alpha], 1)
-
-
-class _Targets(NamedTuple):
-    """The landmarks for the solver, float64 NumPy: ``y (B, L, 2)`` (0 where not usable),
-    ``w (B, L)`` confidence (0 where not usable), ``usable (B, L)`` and ``cols (L,)``: some
-    image uses it."""
-    y: np.ndarray
-    w: np.ndarray
-    usable: np.ndarray
-    cols: np.ndarray
-
-
-def _targets(checked: _Checked) -> _Targets:
-    use = checked.usable
-    return _Targets(np.where(use[..., None], checked.y, 0.0), np.where(use, checked.w, 0.0),
-                    use, use.any(0))
 
 
 def _jaw_columns(point: Optional[np.ndarray], cols: np.ndarray):
@@ -783,12 +776,11 @@ def _result(tb: _Tables, tg: _Targets, R, x, jaw: Optional[_Jaw], landmark_weigh
                      torch.from_numpy(use).to(out_dev), out(cost), out(pred))
 
 
-def _fit(model, checked: _Checked, landmark_set, landmark_weight, prior_weight, n_iter,
+def _fit(model, tg: _Targets, landmark_set, landmark_weight, prior_weight, n_iter,
          fit_shape, yaw_starts_deg, tol, curves, contour_rounds, available, jaw_convention,
          out_dtype, out_dev) -> FitResult:
-    B = checked.y.shape[0]
+    B = tg.y.shape[0]
     tb = _tables(model, landmark_set, jaw_convention, curves)
-    tg = _targets(checked)
     jaw = _jaw_columns(tb.point, tg.cols)
     Rs, t, log_s = _start_rotations(tb, tg, jaw, yaw_starts_deg)
     S = Rs.shape[1]
