@@ -122,23 +122,24 @@ def rodrigues_coefficients_np(theta2: np.ndarray) -> np.ndarray:
             a = np.where(small, a, np.sin(theta) / theta)
             b = np.where(small, b, 0.5 * (np.sin(half) / half) ** 2)
         return np.stack([a, b], -1).reshape(-1, 2, 1, 1)
-    out = []
-    for x in theta2.tolist():
-        if x < SMALL_ANGLE_SQ:
-            out.append((1.0 - x / 6.0 + x * x / 120.0 - x * x * x / 5040.0,
-                        0.5 - x / 24.0 + x * x / 720.0 - x * x * x / 40320.0))
-        elif math.isfinite(x):
-            theta = math.sqrt(x)
-            half = 0.5 * theta
-            out.append((math.sin(theta) / theta, 0.5 * (math.sin(half) / half) ** 2))
-        else:
-            out.append((math.nan, math.nan))
-    return np.array(out).reshape(-1, 2, 1, 1)
+    return np.array([_rodrigues_coefficients_py(x) for x in theta2.tolist()]).reshape(-1, 2, 1, 1)
+
+
+def _rodrigues_coefficients_py(x: float):
+    """:func:`rodrigues_coefficients_np` of one θ² in Python floats: ``(a, b)``."""
+    if x < SMALL_ANGLE_SQ:
+        return (1.0 - x / 6.0 + x * x / 120.0 - x * x * x / 5040.0,
+                0.5 - x / 24.0 + x * x / 720.0 - x * x * x / 40320.0)
+    if math.isfinite(x):
+        theta = math.sqrt(x)
+        half = 0.5 * theta
+        return math.sin(theta) / theta, 0.5 * (math.sin(half) / half) ** 2
+    return math.nan, math.nan
 
 
 def _rotation_py(x: float, y: float, z: float):
     """``I + a [r]x + b [r]x²`` of one axis-angle ``r = (x, y, z)``, Python floats, row-major."""
-    (a, b), = rodrigues_coefficients_np(np.array([x * x + y * y + z * z])).reshape(1, 2).tolist()
+    a, b = _rodrigues_coefficients_py(x * x + y * y + z * z)
     xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
     return (1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y,
             b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x,
