@@ -28,6 +28,7 @@ __all__ = [
     "axis_angle_to_matrix_np",
     "rodrigues_coefficients_np",
     "matrix_to_axis_angle",
+    "matrix_to_axis_angle_np",
     "morphable",
     "rotate",
     "project_orthographic",
@@ -197,6 +198,51 @@ def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
     small = vn < 1e-12
     factor = torch.where(small, 2.0 / w.clamp_min(0.5), angle / torch.where(small, 1.0, vn))
     return v * factor[..., None]
+
+
+def matrix_to_axis_angle_np(R: np.ndarray) -> np.ndarray:
+    """:func:`matrix_to_axis_angle` in NumPy (no gradient), the same formulas
+    (Shepperd's quaternion, then θ = 2 atan2(|v|, w)): ``(N, 3, 3)`` -> ``(N, 3)``; a few
+    rotations in Python floats."""
+    if len(R) <= 4:
+        return np.array([_axis_angle_py(*row) for row in R.reshape(-1, 9).tolist()]).reshape(-1, 3)
+    m = R
+    m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
+    tr = m00 + m11 + m22
+    k = np.stack([tr, m00, m11, m22], -1).argmax(-1)
+    d21, d02, d10 = m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]
+    s01, s02, s12 = m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1]
+    qs = np.stack([np.stack([1 + tr, d21, d02, d10], -1),
+                   np.stack([d21, 1 + m00 - m11 - m22, s01, s02], -1),
+                   np.stack([d02, s01, 1 - m00 + m11 - m22, s12], -1),
+                   np.stack([d10, s02, s12, 1 - m00 - m11 + m22], -1)], -2)  # (N, 4, 4)
+    q = qs[np.arange(len(m)), k]
+    q = q / np.sqrt((q * q).sum(-1, keepdims=True))
+    q = np.where(q[:, :1] < 0, -q, q)  # w >= 0: angle in [0, pi]
+    w, v = q[:, 0], q[:, 1:]
+    vn = np.sqrt((v * v).sum(-1))
+    angle = 2.0 * np.arctan2(vn, w)
+    small = vn < 1e-12
+    factor = np.where(small, 2.0 / np.maximum(w, 0.5), angle / np.where(small, 1.0, vn))
+    return v * factor[:, None]
+
+
+def _axis_angle_py(m00, m01, m02, m10, m11, m12, m20, m21, m22):
+    """:func:`matrix_to_axis_angle_np` of one rotation (row-major entries), Python floats."""
+    tr = m00 + m11 + m22
+    d21, d02, d10 = m21 - m12, m02 - m20, m10 - m01
+    s01, s02, s12 = m01 + m10, m02 + m20, m12 + m21
+    diag = (tr, m00, m11, m22)
+    k = diag.index(max(diag))  # the first of the largest, as argmax
+    q = ((1 + tr, d21, d02, d10), (d21, 1 + m00 - m11 - m22, s01, s02),
+         (d02, s01, 1 - m00 + m11 - m22, s12), (d10, s02, s12, 1 - m00 - m11 + m22))[k]
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    w, x, y, z = (c / norm for c in q)
+    if w < 0:  # w >= 0: angle in [0, pi]
+        w, x, y, z = -w, -x, -y, -z
+    vn = math.sqrt(x * x + y * y + z * z)
+    factor = 2.0 / max(w, 0.5) if vn < 1e-12 else 2.0 * math.atan2(vn, w) / vn
+    return x * factor, y * factor, z * factor
 
 
 def morphable(mean: torch.Tensor, basis: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:

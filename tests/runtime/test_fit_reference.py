@@ -9,7 +9,6 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-import numpy as np
 import pytest
 import torch
 
@@ -471,26 +470,6 @@ def test_a_changed_basis_refreshes_the_tables(sfm_model_path):
     after = fit_landmarks(model, lm, conf)
     assert (after.theta[:, 6:] - before.theta[:, 6:]).abs().max() > 0.1
     assert_same(after, reference_fit_landmarks(model, lm, conf))
-
-
-def test_numpy_axis_angle_equals_matrix_to_axis_angle():
-    """theta's rotation comes from a NumPy port of matrix_to_axis_angle (arrays, or Python
-    floats for up to 4): equal on rotations of every size up to pi (each of Shepperd's four
-    branches) and at the identity."""
-    from mmstn_runtime.fitting.fit import _axis_angle
-
-    g = torch.Generator().manual_seed(0)
-    axis = torch.nn.functional.normalize(torch.randn(400, 3, generator=g, dtype=D64), dim=1)
-    angle = torch.cat([torch.rand(396, generator=g, dtype=D64) * math.pi,
-                       torch.tensor([0.0, 1e-9, math.pi - 1e-9, math.pi], dtype=D64)])
-    R = axis_angle_to_matrix(axis * angle[:, None])
-    ref = matrix_to_axis_angle(R)
-    arrays = torch.from_numpy(_axis_angle(R.numpy()))
-    floats = torch.from_numpy(np.concatenate([_axis_angle(R[i:i + 4].numpy()) for i in range(0, 400, 4)]))
-    for got in (arrays, floats):  # the array form and, 4 at a time, the Python-float one
-        ok = (got - ref).abs().max(1).values < 1e-12
-        # at exactly pi the sign of the axis is a tie: the rotation is what must agree
-        assert ok[:-1].all() and torch.allclose(axis_angle_to_matrix(got), R, atol=1e-12)
 
 
 @pytest.mark.parametrize("B", [1, 4])

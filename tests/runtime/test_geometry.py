@@ -6,8 +6,9 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from mmstn_runtime.core.geometry import (axis_angle_to_matrix, axis_angle_to_matrix_np, landmarks_2d,
-                                         matrix_to_axis_angle, morphable, project_orthographic,
-                                         rotate, scale, skew, translate, vertex_normals)
+                                         matrix_to_axis_angle, matrix_to_axis_angle_np, morphable,
+                                         project_orthographic, rotate, scale, skew, translate,
+                                         vertex_normals)
 
 from .conftest import cuda
 
@@ -41,6 +42,24 @@ def test_numpy_rotation_equals_torch(n):
     got = axis_angle_to_matrix_np(r.numpy())
     assert got.shape == (n, 3, 3)
     assert np.abs(got - axis_angle_to_matrix(r).numpy()).max() < 1e-15
+
+
+def test_numpy_axis_angle_equals_matrix_to_axis_angle():
+    """theta's rotation comes from a NumPy port of matrix_to_axis_angle (arrays, or Python
+    floats for up to 4): equal on rotations of every size up to pi (each of Shepperd's four
+    branches) and at the identity."""
+    g = torch.Generator().manual_seed(0)
+    axis = torch.nn.functional.normalize(torch.randn(400, 3, generator=g, dtype=D64), dim=1)
+    angle = torch.cat([torch.rand(396, generator=g, dtype=D64) * math.pi,
+                       torch.tensor([0.0, 1e-9, math.pi - 1e-9, math.pi], dtype=D64)])
+    R = axis_angle_to_matrix(axis * angle[:, None])
+    ref = matrix_to_axis_angle(R)
+    arrays = torch.from_numpy(matrix_to_axis_angle_np(R.numpy()))
+    floats = torch.from_numpy(np.concatenate([matrix_to_axis_angle_np(R[i:i + 4].numpy()) for i in range(0, 400, 4)]))
+    for got in (arrays, floats):  # the array form and, 4 at a time, the Python-float one
+        ok = (got - ref).abs().max(1).values < 1e-12
+        # at exactly pi the sign of the axis is a tie: the rotation is what must agree
+        assert ok[:-1].all() and torch.allclose(axis_angle_to_matrix(got), R, atol=1e-12)
 
 
 class TestAxisAngleToMatrix:
