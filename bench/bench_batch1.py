@@ -41,7 +41,7 @@ sys.path.insert(0, os.path.join(HERE, ".."))
 from mmstn_format.atomic import write_text  # noqa: E402
 from timing import best_of, commit  # noqa: E402  (bench/timing.py)
 from mmstn_runtime.core.stn import MorphableSTN  # noqa: E402
-from mmstn_runtime.learning.checkpoint import load_for_inference  # noqa: E402
+from mmstn_runtime import load_localiser  # noqa: E402
 from mmstn_runtime.learning.shipped import default_weights  # noqa: E402
 
 
@@ -55,7 +55,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
-    stn, localiser, cfg = load_for_inference(default_weights(), a.model)
+    stn, localiser = load_localiser(default_weights(), a.model)  # normalize_photo's loader: config attached
+    cfg = localiser.config
     stn3d = MorphableSTN(stn.model, landmark_set=stn.landmark_set, visibility=stn.visibility, jaw="3d")
     S = cfg["data"]["input_size"]
     Hm, Wm = stn.model.height, stn.model.width
@@ -74,19 +75,18 @@ def main(argv=None) -> int:
     }
     repeat = {n: a.repeat for n in calls}
     if a.photo:
-        from mmstn_runtime import load_localiser, normalize_photo
+        from mmstn_runtime import normalize_photo
         from mmstn_runtime.fitting.detect import FaceDetector
 
-        stn_p, loc_p = load_localiser(default_weights(), a.model)  # the same file, with its config
         detector = FaceDetector()
         found = detector.detect_file(a.photo)
         if not found:
             print(f"{a.photo}: no face found", file=sys.stderr)
             return 2
         points = found[0].landmarks
-        calls["normalize_photo"] = lambda: normalize_photo(a.photo, stn_p, loc_p, detector=detector)
+        calls["normalize_photo"] = lambda: normalize_photo(a.photo, stn, localiser, detector=detector)
         calls["detect"] = lambda: detector.detect_file(a.photo)
-        calls["landmarks_given"] = lambda: normalize_photo(a.photo, stn_p, loc_p, landmarks=points)
+        calls["landmarks_given"] = lambda: normalize_photo(a.photo, stn, localiser, landmarks=points)
         repeat.update({n: a.photo_repeat for n in ("normalize_photo", "detect", "landmarks_given")})
     names = list(calls)
     times = {n: [] for n in names}
