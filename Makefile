@@ -74,7 +74,7 @@ $(MODEL_AFLW): $(STAMP) $(ASSET_CODE) $(BFM) $(EXP)
 	@test -n "$(BFM)" -a -n "$(EXP)" || { echo "make model-aflw needs BFM=path/01_MorphableModel.mat EXP=path/Model_Expression.mat (docs/bfm.md)" >&2; exit 2; }
 	$(VENV)/bin/mmstn-assets build --source bfm2009 --bfm $(BFM) --expressions $(EXP) --uv paper --size 112 --n-identity 5 --n-expression 5 -o $@
 
-# Retrain the shipped localiser and export it to weights/ (about 8.1 h on 2 CPU cores, the sum of its runs here): the real
+# Retrain the shipped localiser and export it to weights/ (about 8.7 h on 2 CPU cores, the sum of its runs here: weights/README.md): the real
 # 300-W faces (configs/300w.toml), their profiled views (mmstn profile), then the fine-tuning on
 # both (configs/300w-lp-finetune.toml), its second cycle (configs/300w-lp-refine.toml), a third
 # with the wing loss (configs/300w-lp-wing.toml, from the second's best.pt), a fourth with a

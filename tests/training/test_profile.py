@@ -69,8 +69,19 @@ def test_zero_rotation_gives_back_the_input(sfm, arrays):
     diff = np.abs(view.image.astype(np.float64) - r.image.astype(np.float64)).mean(-1)
     face = view.visibility.any()  # the render covered something
     assert face
-    # achieved: mean 1.24 grey levels over the image, 95th percentile 5 (the texture is sampled
-    # on a 64 x 64 grid and rendered back: resampling); a 2-degree yaw error gives 4.5 and 13
+    # the face region: the pixels whose centres (integers, 0-based) lie in the box of the 68
+    # labels, where the rendered face replaces the photo (the background outside is only warped)
+    ok = np.isfinite(points).all(1)
+    lo, hi = np.ceil(points[ok].min(0)).astype(int), np.floor(points[ok].max(0)).astype(int)
+    region = diff[lo[1]:hi[1] + 1, lo[0]:hi[0] + 1]
+    assert region.size > 100 * 100, region.shape  # the box is 108 x 116 px of the 200 x 200
+    # within resampling: the texture is sampled on a 64 x 64 grid and rendered back. Achieved
+    # (grey levels, mean over RGB): mean 3.00, 95th percentile 7 on the face region. The rendered
+    # face alone shifted by 1 px in x (rasterise at P + (1, 0, 0)) gives 4.70 and 12.7 here, but
+    # 1.89 and 7 over the whole image, which the whole-image bounds below would pass
+    assert region.mean() < 3.5, region.mean()  # achieved 3.00
+    assert np.percentile(region, 95) < 9, np.percentile(region, 95)  # achieved 7
+    # the whole image (face and warped background): achieved mean 1.22, 95th percentile 5
     assert diff.mean() < 2.5, diff.mean()
     assert np.percentile(diff, 95) < 10, np.percentile(diff, 95)
     # the inner points carried by the surface come back to the annotations
