@@ -48,11 +48,13 @@ def normals_visibility(rotated: torch.Tensor, faces: torch.Tensor) -> torch.Tens
 
 
 def _cpu_chunk(points: torch.Tensor) -> int:
-    # on the CPU, batch chunks of about 0.5 MB per coordinate plane stay in cache (measured
-    # at 224 x 224, B = 32, one thread: 2 items per chunk 8.6-9.3 ms, all 32 at once 12.6-20.7)
+    # on the CPU, batch chunks of about 1 MB per coordinate plane (float32) stay in cache: the
+    # STN's sampling_mask at 224 x 224, B = 32, one thread, best of 11 (2026-12-22): 18.1 ms in
+    # chunks of 2 items, 14.1-14.9 in chunks of 4-8, 18.5 in chunks of 16; all 32 at once 12.6-20.7
+    # (earlier measure, normals_mask). Chunks of 5 at 224 x 224, 20 at 112 x 112.
     if points.device.type != "cpu":
         return points.shape[0]
-    return max(1, (1 << 17) // (points.shape[1] * points.shape[2]))
+    return max(1, (1 << 18) // (points.shape[1] * points.shape[2]))
 
 
 @torch.no_grad()
