@@ -29,15 +29,23 @@ MIN_SPREAD_PX = 0.5
 #: factor 1 (the best start only) lost the optimum on 6 of them)
 CONTOUR_START_COST_RATIO = 1.5
 
-#: fit_landmarks with the jaw contour: the first fit (the fixed points) and each round whose
-#: jaw choice then changes stop at this relative cost decrease (or the caller's tol, if
-#: larger); only once a problem's choice holds does its last round go on to the caller's tol.
+#: fit_landmarks with the jaw contour: each round whose jaw choice then changes stops at this
+#: relative cost decrease (or the caller's tol, if larger); only once a problem's choice holds does its last round go on to the caller's tol.
 #: The choice is re-made after every round anyway, so converging further before it is wasted.
 #: On 600 300-W training faces, against converging every round to tol = 1e-6 (the rounds
-#: before 2026-12-22): 19 instead of 34 LM iterations a face; mean cost -0.15 %, mean error
+#: before 2026-12-22; this tolerance then also ended the first fit): 19 instead of 34 LM iterations a face; mean cost -0.15 %, mean error
 #: 3.857 against 3.859 px; 30 faces end at a higher cost (at most +3.1 %), 43 at a lower one
 #: (up to -16.5 %): the rounds reach another fixed point of the choice, no worse on average.
 CONTOUR_ROUND_TOL = 1e-3
+
+#: fit_landmarks with the jaw contour: the first fit (all starts, on the fixed points only)
+#: stops at this relative cost decrease (or the caller's tol, if larger): it only has to
+#: rank the starts (CONTOUR_START_COST_RATIO, SAME_START_DISTANCE) and place them for the
+#: rounds, which converge the kept ones again. On 500 300-W training faces (every 4th), against
+#: CONTOUR_ROUND_TOL there (2026-12-22): 5.1 instead of 7.7 iterations of the 4 starts, 24.0
+#: instead of 25.3 cost evaluations a face; mean cost -0.02 %; 18 faces changed, none higher
+#: by more than 0.4 %, 4 lower by more than 1 % (up to -4.9 %). 3e-2 left one face +5.0 %.
+CONTOUR_FIRST_TOL = 1e-2
 
 #: fit_landmarks with the jaw contour: of the starts that go on to the contour rounds, one
 #: whose state is within this of a start with a lower cost (max over the rotation matrix's

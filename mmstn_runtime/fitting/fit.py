@@ -28,8 +28,8 @@ from mmstn_runtime._threads import intra_op_threads
 from mmstn_runtime.core.losses import PAPER_WEIGHTS
 from mmstn_runtime.core.grid import rows_from_rotation_np
 from mmstn_runtime.core.model import check_jaw
-from mmstn_runtime.core.tolerances import (CONTOUR_ROUND_TOL, CONTOUR_START_COST_RATIO, MIN_LANDMARKS,
-                                           MIN_SPREAD_PX, SAME_START_DISTANCE)
+from mmstn_runtime.core.tolerances import (CONTOUR_FIRST_TOL, CONTOUR_ROUND_TOL, CONTOUR_START_COST_RATIO,
+                                           MIN_LANDMARKS, MIN_SPREAD_PX, SAME_START_DISTANCE)
 
 __all__ = ["FitResult", "fit_landmarks", "procrustes_pose", "project_landmarks", "model_landmarks"]
 
@@ -489,13 +489,15 @@ def fit_landmarks(model, landmarks: torch.Tensor, confidence: Optional[torch.Ten
     returned in the landmarks' dtype and device.
 
     Jaw contour (``contour`` and curves in the model, core/contour.py): the first round fits
-    the other points only; then the starts whose cost is within ``CONTOUR_START_COST_RATIO``
-    (1.5, core/tolerances.py) of their image's best go on, less those within
-    ``SAME_START_DISTANCE`` of a better one: up to ``contour_rounds`` times, each one's jaw
-    points are chosen on their curves for its current theta (outermost visible node) and LM
-    continues with them fixed, until no choice changes. These rounds (and the first) stop at
-    a relative decrease of ``CONTOUR_ROUND_TOL`` (1e-3), the one after the last change at
-    ``tol``. Cost, errors and ``landmarks`` use the last choice. Without curves (or ``contour=False``) the jaw points are unavailable.
+    the other points only, to a relative decrease of ``CONTOUR_FIRST_TOL`` (1e-2,
+    core/tolerances.py); then the starts whose cost is within ``CONTOUR_START_COST_RATIO``
+    (1.5) of their image's best go on, less those within ``SAME_START_DISTANCE`` of a better
+    one: up to ``contour_rounds`` times, each one's jaw points are chosen on their curves for
+    its current theta (outermost visible node) and LM continues with them fixed, until no
+    choice changes. These rounds stop at a relative
+    decrease of ``CONTOUR_ROUND_TOL`` (1e-3), the one after the last change at ``tol``. Cost,
+    errors and ``landmarks`` use the last choice. Without curves (or ``contour=False``) the
+    jaw points are unavailable.
     ``jaw="3d"``: the landmarks follow the 3D convention (AFLW2000-3D): the jaw points are
     fixed surface points (the frontal contour's nodes), fitted as any other point, hidden or not.
 
@@ -609,14 +611,14 @@ def _distinct(R, x, by_image, eps):
 
 
 def _solve_contour(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, contour_rounds, S):
-    """LM on the fixed points of all ``S`` starts of every image (to ``CONTOUR_ROUND_TOL``),
+    """LM on the fixed points of all ``S`` starts of every image (to ``CONTOUR_FIRST_TOL``),
     then, for the starts within ``CONTOUR_START_COST_RATIO`` of their image's best cost
     (always the best) and not within ``SAME_START_DISTANCE`` of a better one, the contour
     rounds (:func:`_contour_rounds`): ``(R, x, cost, _Jaw)`` over all starts (cost inf for the
     starts left out, their positions 0)."""
     inner = swS.copy()
     inner[:, jaw[1]] = 0
-    R, x, cost, _ = _levenberg_marquardt(Z, yS, inner, R, x, prior, n_iter, max(tol, CONTOUR_ROUND_TOL))
+    R, x, cost, _ = _levenberg_marquardt(Z, yS, inner, R, x, prior, n_iter, max(tol, CONTOUR_FIRST_TOL))
     by_image = np.where(np.isnan(cost), np.inf, cost).reshape(-1, S)  # NaN: the worst
     if math.isinf(CONTOUR_START_COST_RATIO):
         keep = np.ones(by_image.shape, dtype=bool)

@@ -17,7 +17,8 @@ from mmstn_runtime.core.geometry import axis_angle_to_matrix, landmarks_2d, matr
 from mmstn_runtime.core.losses import PAPER_WEIGHTS
 from mmstn_runtime.core.grid import theta_to_points
 from mmstn_runtime.core.model import GeometryImageModel, check_jaw
-from mmstn_runtime.core.tolerances import CONTOUR_ROUND_TOL, CONTOUR_START_COST_RATIO, SAME_START_DISTANCE
+from mmstn_runtime.core.tolerances import (CONTOUR_FIRST_TOL, CONTOUR_ROUND_TOL, CONTOUR_START_COST_RATIO,
+                                           SAME_START_DISTANCE)
 from mmstn_runtime.fitting.fit import (FitResult, _check_inputs, fit_landmarks, model_landmarks,
                                        procrustes_pose, project_landmarks)
 from tests.runtime.test_stn_reference import random_thetas
@@ -211,7 +212,7 @@ def _start_rotations(X0, tg: _Targets, curves, jaw, yaw_starts_deg):
 
 def _solve_contour(model, pb, X0u, Xbu, yS, swS, R, v, free, n_iter, tol, curves, jaw,
                    contour_rounds, prior_weight, S):
-    """LM on the fixed points, then, one problem at a time, up to ``contour_rounds``
+    """LM on the fixed points (to CONTOUR_FIRST_TOL), then, one problem at a time, up to ``contour_rounds``
     re-selections of its jaw points on their curves, each followed by LM, to CONTOUR_ROUND_TOL
     until the choice holds, then to ``tol`` (and on while that changes it):
     ``(R, v, cost, nodes (N, K'), sel)``. Every start goes through the rounds (the fast path
@@ -222,7 +223,7 @@ def _solve_contour(model, pb, X0u, Xbu, yS, swS, R, v, free, n_iter, tol, curves
     inner = swS.clone()
     inner[:, jaw[1]] = 0
     loose = max(tol, CONTOUR_ROUND_TOL)  # converged to tol only once the choice holds
-    R, v, cost, _ = _levenberg_marquardt(pb, yS, inner, R, v, free, n_iter, loose)
+    R, v, cost, _ = _levenberg_marquardt(pb, yS, inner, R, v, free, n_iter, max(tol, CONTOUR_FIRST_TOL))
     left_out = _far(cost, S) | _duplicates(R, v, cost, S)
     stacked = model.stacked_basis()
     sel = type(curves)(*(field[jaw[0]] for field in curves))  # the curves the images use
@@ -510,7 +511,9 @@ def test_the_contour_rounds_prune_the_starts_and_keep_the_result(sfm64, monkeypa
     assert entered[0] < entered[1] < entered[2] == 16 * 4, entered
     assert_same(pruned, far_kept)
     # the duplicates end where the start kept in their place does, to the convergence of
-    # tol = 1e-6 (measured: cost 3.3e-11 relative, theta 2.3e-6, landmarks 1.2e-6 px)
+    # tol = 1e-6 (measured: cost 1.1e-10 relative, theta 2.7e-4 and landmarks 1.5e-4 px on one
+    # face of the 16, whose duplicates the first fit, to CONTOUR_FIRST_TOL, leaves further apart;
+    # 3.3e-11, 2.3e-6 and 1.2e-6 px with that fit to CONTOUR_ROUND_TOL)
     assert ((full.cost / pruned.cost - 1).abs() < 1e-9).all()
-    assert (full.theta - pruned.theta).abs().max() < 1e-5
-    assert (full.landmarks - pruned.landmarks).abs().nan_to_num().max() < 1e-5
+    assert (full.theta - pruned.theta).abs().max() < 1e-3
+    assert (full.landmarks - pruned.landmarks).abs().nan_to_num().max() < 1e-3
