@@ -7,6 +7,7 @@ This module reads the file only; it never imports ``mmstn_assets``.
 """
 from __future__ import annotations
 
+import functools
 import json
 import os
 import re
@@ -67,6 +68,7 @@ def _strings(ds) -> List[str]:
     return [s.decode("utf-8") if isinstance(s, bytes) else str(s) for s in ds[()].tolist()]
 
 
+@functools.lru_cache(maxsize=256)
 def _buffer_name(set_name: str, what: str) -> str:
     return "landmarks_" + re.sub(r"\W", "_", set_name) + "_" + what
 
