@@ -135,6 +135,129 @@ def _faces_of(path, decoded, crop, L, scheme, get_detector):
 HELD_PIXELS = 64_000_000
 
 
+class _SkippedPhoto(ValueError):
+    """A photo that is skipped (too small to sample, no face); the message names it."""
+
+
+def _detector_getter(detector):
+    """``() -> detector``, made when first called: ``detector`` itself, what it returns when
+    it is a factory, or a :class:`~mmstn_runtime.fitting.detect.FaceDetector` (None)."""
+    made = []
+
+    def get():
+        if not made:
+            from mmstn_runtime.fitting.detect import FaceDetector
+            is_factory = callable(detector) and not hasattr(detector, "detect")
+            made.append(FaceDetector() if detector is None else detector() if is_factory else detector)
+        return made[0]
+    return get
+
+
+def _decode(item):
+    """The decoded photo of a path or an :class:`InMemoryPhoto`.
+
+    Raises:
+        ImageReadError: unreadable; _SkippedPhoto: smaller than 2 x 2 px (the sampler needs 2 x 2)."""
+    from mmstn_runtime.io import WORK_PIXELS, read_image
+
+    path = item.name if isinstance(item, InMemoryPhoto) else item
+    decoded = item.decoded if isinstance(item, InMemoryPhoto) else read_image(path, "RGB", WORK_PIXELS)
+    w, h = decoded.image.size
+    if min(w, h) < 2:
+        raise _SkippedPhoto(f"{path}: the image is {w}x{h} px, too small to sample (at least 2x2)")
+    return decoded
+
+
+def _unique_stem(path: str, stems: dict) -> str:
+    """The file stem of ``path``; a second photo with the same stem gets ``STEM-1``, ..."""
+    base = os.path.splitext(os.path.basename(path))[0]
+    if base in stems:  # two photos with one stem: keep both
+        stems[base] += 1
+        return f"{base}-{stems[base]}"
+    stems[base] = 0
+    return base
+
+
+def _crop_face(path, decoded, landmarks, landmark_set: str, L: int, margin: float, S: int):
+    """``(box (left, top, side) decoded px, image (3, S, S) in [0, 1])``: the square crop of the
+    ``landmarks`` (``(L, 2)`` decoded px) box x ``margin``, or of the whole photo (None)."""
+    if landmarks is None:
+        rec = Record(path, landmark_set, np.full((L, 2), np.nan), np.zeros(L, np.float32))
+        box = crop_box(rec, decoded.image.size, "none", margin)
+    else:
+        rec = Record(path, landmark_set, landmarks, np.isfinite(landmarks).all(1).astype(np.float32))
+        box = crop_box(rec, decoded.image.size, "landmarks", margin)
+    pix = np.asarray(crop_image(decoded.image, box, S), dtype=np.uint8)
+    return box, torch.from_numpy(np.ascontiguousarray(pix.transpose(2, 0, 1))).float() / 255.0
+
+
+class _FaceBatches:
+    """The faces waiting for the localiser and the decoded photos they come from (each photo
+    decoded once); :meth:`flush` predicts theta on the crops in one batch, samples each face
+    from its photo and appends its result (written to ``out_dir`` when given)."""
+
+    def __init__(self, stn, localiser, S: int, batch_size: int, out_dir, texture_stn, overlays: bool):
+        self.stn, self.localiser, self.S, self.batch_size = stn, localiser, S, batch_size
+        self.out_dir, self.texture_stn, self.overlays = out_dir, texture_stn, overlays
+        self.device = next(localiser.parameters()).device
+        self.dtype = stn.model.mean.dtype
+        self.available = stn.landmark_available.cpu().numpy()
+        self.pending, self.held, self.results = [], {}, []
+
+    def add(self, face: dict, decoded) -> None:
+        """One face (``key``: its photo's input position, ``image``, ``box``, ...); a full batch,
+        or photos held up to HELD_PIXELS (as 8-bit RGB: 3 bytes a pixel), is flushed."""
+        self.held[face["key"]] = decoded  # by position: two in-memory photos may share a name
+        self.pending.append(face)
+        if len(self.pending) >= self.batch_size or sum(
+                d.image.size[0] * d.image.size[1] for d in self.held.values()) >= HELD_PIXELS:
+            self.flush()
+
+    def flush(self) -> None:
+        from mmstn_runtime.io import image_to_tensor
+
+        if not self.pending:
+            return
+        theta_crop = self.localiser(torch.stack([f["image"] for f in self.pending]).to(self.device))
+        key = None
+        for b, f in enumerate(self.pending):
+            if f["key"] != key:  # the faces of one photo are consecutive
+                key, decoded = f["key"], self.held[f["key"]]
+                img = image_to_tensor(decoded.image).to(self.device, self.dtype)
+            self.results.append(self._sample(f, theta_crop[b:b + 1], img, decoded.scale))
+        self.pending.clear()
+        self.held.clear()
+
+    def _sample(self, f: dict, theta_crop, img, k: float) -> dict:
+        """The result of one face: theta of the crop -> the decoded photo (reduced by ``k``)
+        -> full-resolution pixels; texture, mask and landmarks sampled from ``img``."""
+        stn, S, box = self.stn, self.S, f["box"]
+        th = theta_to_image(theta_crop.double(), box, S)  # decoded pixels
+        out = stn(img, th.to(self.dtype))
+        tex = out if self.texture_stn is None else self.texture_stn(
+            img, th.to(self.texture_stn.model.mean.dtype))
+        full = th.clone()  # decoded (reduced by k) -> full-resolution pixels
+        full[:, 3:5] = (th[:, 3:5] + 0.5) * k - 0.5
+        full[:, 5] = th[:, 5] + math.log(k)
+        lms = out.landmarks[0].cpu().numpy().astype(np.float64)
+        res = {"path": f["path"], "stem": f["stem"], "theta": full[0].cpu().numpy(),
+               "box": [(box[0]) * k, (box[1]) * k, box[2] * k],
+               "landmarks": (lms + 0.5) * k - 0.5, "available": self.available,
+               "texture": tex.texture[0].cpu(), "mask": tex.mask[0].cpu(),
+               "crop": tensor_to_pil(f["image"]),
+               "crop_landmarks": (lms + 0.5 - np.array(box[:2])) * S / box[2] - 0.5,
+               "detection": f["detection"]}
+        if self.out_dir is not None:
+            _write_result(self.out_dir, res, stn.landmark_set, stn.model.n_basis)
+            if self.overlays:
+                from mmstn_runtime.fitting.pictures import write_overlay
+                write_overlay(os.path.join(self.out_dir, f"{f['stem']}_overlay.png"), img[0],
+                              out.points[0], stn.model.valid, lms, self.available, f["given"],
+                              title=f["stem"], given_label="detected landmarks (the crop)"
+                              if f["detection"] is not None else "STEM.pts (the crop)")
+        return res
+
+
 @torch.no_grad()  # not inference_mode: the model caches tensors (stacked_basis) reused by training
 def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
                      batch_size: int = 16, crop: str = "auto", margin: Optional[float] = None,
@@ -169,131 +292,43 @@ def normalize_photos(stn, localiser, cfg, paths: Sequence[str], out_dir=None,
         ``[(path, message)]`` of photos unreadable or with no face (skipped, unless ``strict``:
         then ``ValueError``).
     """
-    from mmstn_runtime.io import ImageReadError, WORK_PIXELS, image_to_tensor, read_image
+    from mmstn_runtime.io import ImageReadError
 
     if crop not in NORMALIZE_CROPS:
         raise ValueError(f"crop must be one of {', '.join(NORMALIZE_CROPS)}, got {crop!r}")
     S = cfg["data"]["input_size"]
     margin = cfg["data"]["margin"] if margin is None else margin
     L = len(stn.model.landmarks(stn.landmark_set)[0])
-    made = {}
-
-    def get_detector():
-        if "d" not in made:
-            from mmstn_runtime.fitting.detect import FaceDetector
-            made["d"] = (detector() if callable(detector) and not hasattr(detector, "detect")
-                         else detector) if detector is not None else FaceDetector()
-        return made["d"]
-
-    device = next(localiser.parameters()).device
-    dtype = stn.model.mean.dtype
-    available = stn.landmark_available.cpu().numpy()
-    D = stn.model.n_basis
+    get_detector = _detector_getter(detector)
     localiser.eval()
     if out_dir is not None:
         os.makedirs(out_dir, exist_ok=True)
-    results, problems, pending, stems = [], [], [], {}
-    held = {}  # input position -> its decoded photo, for the pending faces (each photo decoded once)
-    photo_cache = {}
-
-    def photo(key):
-        if photo_cache.get("key") != key:
-            d = held[key]
-            photo_cache.update(key=key, tensor=image_to_tensor(d.image).to(device, dtype), scale=d.scale)
-        return photo_cache["tensor"], photo_cache["scale"]
-
-    def flush():
-        if not pending:
-            return
-        theta_crop = localiser(torch.stack([f["image"] for f in pending]).to(device))
-        for b, f in enumerate(pending):
-            img, k = photo(f["key"])
-            th = theta_to_image(theta_crop[b:b + 1].double(), f["box"], S)  # decoded pixels
-            out = stn(img, th.to(dtype))
-            tex = out if texture_stn is None else texture_stn(img, th.to(texture_stn.model.mean.dtype))
-            full = th.clone()  # decoded (reduced by k) -> full-resolution pixels
-            full[:, 3:5] = (th[:, 3:5] + 0.5) * k - 0.5
-            full[:, 5] = th[:, 5] + math.log(k)
-            lms = out.landmarks[0].cpu().numpy().astype(np.float64)
-            box = f["box"]
-            res = {"path": f["path"], "stem": f["stem"], "theta": full[0].cpu().numpy(),
-                   "box": [(box[0]) * k, (box[1]) * k, box[2] * k],
-                   "landmarks": (lms + 0.5) * k - 0.5, "available": available,
-                   "texture": tex.texture[0].cpu(), "mask": tex.mask[0].cpu(),
-                   "crop": tensor_to_pil(f["image"]),
-                   "crop_landmarks": (lms + 0.5 - np.array(box[:2])) * S / box[2] - 0.5,
-                   "detection": f["detection"]}
-            results.append(res)
-            if out_dir is not None:
-                _write_result(out_dir, res, stn.landmark_set, D)
-                if overlays:
-                    from mmstn_runtime.fitting.pictures import write_overlay
-                    write_overlay(os.path.join(out_dir, f"{f['stem']}_overlay.png"), img[0],
-                                  out.points[0], stn.model.valid, lms, available, f["given"],
-                                  title=f["stem"], given_label="detected landmarks (the crop)"
-                                  if f["detection"] is not None else "STEM.pts (the crop)")
-        pending.clear()
-        held.clear()
-        photo_cache.clear()
-
-    it = paths
+    batches = _FaceBatches(stn, localiser, S, batch_size, out_dir, texture_stn, overlays)
+    problems, stems = [], {}
     if progress:
         from tqdm import tqdm
-        it = tqdm(paths, desc="normalize", unit="image", disable=None)
-    for n_item, item in enumerate(it):
+        paths = tqdm(paths, desc="normalize", unit="image", disable=None)
+    for n_item, item in enumerate(paths):
         path = item.name if isinstance(item, InMemoryPhoto) else item
-        try:
-            decoded = item.decoded if isinstance(item, InMemoryPhoto) else read_image(path, "RGB", WORK_PIXELS)
-        except ImageReadError as e:
-            if strict:
-                raise
-            problems.append((path, str(e)))
-            continue
-        w, h = decoded.image.size
-        if min(w, h) < 2:  # the sampler needs 2 x 2 pixels
-            text = f"{path}: the image is {w}x{h} px, too small to sample (at least 2x2)"
-            if strict:
-                raise ValueError(text)
-            problems.append((path, text))
-            continue
-        try:
+        try:  # a bad STEM.pts skips its photo, as an unreadable image
+            decoded = _decode(item)
             faces = _faces_of(item, decoded, crop, L, stn.landmark_set, get_detector)
-        except BadLandmarks as e:  # a bad STEM.pts skips its photo, as an unreadable image
+            if not faces:
+                raise _SkippedPhoto(f"{path}: no face found")
+        except (ImageReadError, BadLandmarks, _SkippedPhoto) as e:
             if strict:
                 raise
             problems.append((path, str(e)))
             continue
-        if not faces:
-            if strict:
-                raise ValueError(f"{path}: no face found")
-            problems.append((path, f"{path}: no face found"))
-            continue
-        base = os.path.splitext(os.path.basename(path))[0]
-        if base in stems:  # two photos with one stem: keep both
-            stems[base] += 1
-            base = f"{base}-{stems[base]}"
-        else:
-            stems[base] = 0
+        base = _unique_stem(path, stems)
         for suffix, lms, detection in faces:
-            if lms is None:
-                rec = Record(path, stn.landmark_set, np.full((L, 2), np.nan), np.zeros(L, np.float32))
-                box = crop_box(rec, decoded.image.size, "none", margin)
-            else:
-                rec = Record(path, stn.landmark_set, lms, np.isfinite(lms).all(1).astype(np.float32))
-                box = crop_box(rec, decoded.image.size, "landmarks", margin)
-            pix = np.asarray(crop_image(decoded.image, box, S), dtype=np.uint8)
-            image = torch.from_numpy(np.ascontiguousarray(pix.transpose(2, 0, 1))).float() / 255.0
-            held[n_item] = decoded  # by position: two in-memory photos may share a name
-            pending.append({"key": n_item, "path": path, "stem": base + suffix, "image": image, "box": box,
-                            "detection": detection, "given": lms})
-            # a full batch, or photos held up to HELD_PIXELS (as 8-bit RGB: 3 bytes a pixel)
-            if len(pending) >= batch_size or sum(d.image.size[0] * d.image.size[1]
-                                                 for d in held.values()) >= HELD_PIXELS:
-                flush()
-    flush()
-    if out_dir is not None and sheet and results:
-        save_pil(contact_sheet(results), os.path.join(out_dir, "contact_sheet.png"))
-    return results, problems
+            box, image = _crop_face(path, decoded, lms, stn.landmark_set, L, margin, S)
+            batches.add({"key": n_item, "path": path, "stem": base + suffix, "image": image,
+                         "box": box, "detection": detection, "given": lms}, decoded)
+    batches.flush()
+    if out_dir is not None and sheet and batches.results:
+        save_pil(contact_sheet(batches.results), os.path.join(out_dir, "contact_sheet.png"))
+    return batches.results, problems
 
 
 def _write_result(out_dir, res, landmark_set, D):
