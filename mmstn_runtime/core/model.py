@@ -68,6 +68,127 @@ def _strings(ds) -> List[str]:
     return [s.decode("utf-8") if isinstance(s, bytes) else str(s) for s in ds[()].tolist()]
 
 
+def _open_model_file(path: str) -> h5py.File:
+    """The open HDF5 file of a schema-v1 model, checked before any dataset is read: a regular
+    file (a FIFO would block the reader), readable to the end in a child process (a damaged file
+    can make libhdf5 spin forever or crash, which must end in one line, not a hung command), no
+    external storage or links, the format, its major version, lengths in mm, and the datasets'
+    checksum when stored.
+
+    Raises:
+        ModelFormatError: the one-line message names the file."""
+    not_regular = not_a_regular_file(path)
+    if not_regular is not None:  # never opened
+        raise ModelFormatError(f"{path}: " + ("no such model file" if not_regular == "no such file"
+                                              else not_regular))
+    problem = probe_readable(path)
+    if problem is not None:
+        raise ModelFormatError(f"{path}: " + ("not an HDF5 file" if problem.startswith(
+            "not an HDF5 file") else problem))
+    try:
+        f = h5py.File(path, "r")
+    except OSError:
+        raise ModelFormatError(f"{path}: not an HDF5 file") from None
+    try:
+        unsafe = unsafe_object(f)
+        if unsafe:
+            raise ModelFormatError(f"{path}: {unsafe}")
+        fmt = _attr_str(f.attrs["format"]) if "format" in f.attrs else None
+        if fmt != FORMAT_NAME:
+            raise ModelFormatError(
+                f"{path}: format is {fmt!r}, expected {FORMAT_NAME!r}")
+        major = _major(f.attrs.get("format_version"))
+        if major != FORMAT_MAJOR:
+            raise ModelFormatError(
+                f"{path}: format_version {_attr_str(f.attrs.get('format_version'))} "
+                f"is not supported, expected {FORMAT_MAJOR}")
+        # every length is read as mm (the STN's scale, the value ranges, the fit's prior):
+        # a model in another unit would load and fit wrongly without a word
+        problem = units_problem(f.attrs)
+        if problem:
+            raise ModelFormatError(f"{path}: {problem}")
+        if CHECKSUM_ATTR in f.attrs and _attr_str(f.attrs[CHECKSUM_ATTR]) != datasets_sha256(f):
+            raise ModelFormatError(f"{path}: the datasets do not match the stored "
+                                   f"{CHECKSUM_ATTR} (the file is corrupt or was changed "
+                                   "after it was written)")
+    except BaseException:
+        f.close()
+        raise
+    return f
+
+
+def _dataset(f: h5py.File, path: str, key: str, ndim: int, last: Optional[int] = None) -> np.ndarray:
+    """Dataset ``key`` with ``ndim`` dimensions (the last of size ``last``), read whole."""
+    if key not in f or not isinstance(f[key], h5py.Dataset):
+        raise ModelFormatError(f"{path}: dataset {key!r} is missing")
+    a = f[key][()]
+    if a.ndim != ndim or (last is not None and a.shape[-1] != last):
+        raise ModelFormatError(
+            f"{path}: dataset {key!r} has shape {a.shape}, expected {ndim} dims"
+            + (f" ending in {last}" if last is not None else ""))
+    return a
+
+
+def _read_geometry(f: h5py.File, path: str):
+    """``(mean (H, W, 3) mm, basis (D, H, W, 3) mm, faces (F, 3), valid (H, W), basis_names or
+    None)`` of a model file, their shapes, dtypes and value ranges checked."""
+    mean = _dataset(f, path, "mean", 3, 3)
+    basis = _dataset(f, path, "basis", 4, 3)
+    faces = _dataset(f, path, "faces", 2, 3)
+    for key, values in (("mean", mean), ("basis", basis)):
+        if not np.issubdtype(values.dtype, np.number):
+            raise ModelFormatError(f"{path}: dataset {key!r} has dtype {values.dtype}, "
+                                   "expected numbers")
+        # finite, and |value| <= mmstn_format.ranges.MAX_ABS_MM (a finite 3e38 broke
+        # training at its first step)
+        problem = length_problem(f"dataset {key!r}", values)
+        if problem:
+            raise ModelFormatError(f"{path}: {problem}")
+    H, W = mean.shape[:2]
+    if basis.shape[1:] != mean.shape:
+        raise ModelFormatError(f"{path}: basis has shape {basis.shape}, expected "
+                               f"(D, {H}, {W}, 3)")
+    valid = _dataset(f, path, "valid", 2) if "valid" in f else np.ones((H, W), np.uint8)
+    if valid.shape != (H, W):
+        raise ModelFormatError(f"{path}: valid has shape {valid.shape}, expected {(H, W)}")
+    basis_names = _strings(f["basis_names"]) if "basis_names" in f else None
+    if basis_names is not None and len(basis_names) != basis.shape[0]:
+        raise ModelFormatError(f"{path}: basis_names has {len(basis_names)} entries, "
+                               f"expected {basis.shape[0]}")
+    return mean, basis, faces, valid, basis_names
+
+
+def _read_landmark_sets(f: h5py.File, path: str):
+    """``(landmarks, contours)`` of a model file's ``landmarks/`` groups: per set ``(uv (L, 2)
+    in [0, 1] or NaN, available (L,) bool, names or None)`` and its jaw curves when stored."""
+    landmarks, contours = {}, {}
+    if "landmarks" not in f:
+        return landmarks, contours
+    for set_name, g in f["landmarks"].items():
+        if "uv" not in g:
+            raise ModelFormatError(f"{path}: landmarks/{set_name}/uv is missing")
+        uv = np.asarray(g["uv"][()], dtype=np.float64)
+        if uv.ndim != 2 or uv.shape[1] != 2:
+            raise ModelFormatError(f"{path}: landmarks/{set_name}/uv has shape "
+                                   f"{uv.shape}, expected (L, 2)")
+        problem = unit_square_problem(f"landmarks/{set_name}/uv", uv)
+        if problem:  # NaN marks an undefined point (made unavailable by the model)
+            raise ModelFormatError(f"{path}: {problem}")
+        avail = (np.asarray(g["available"][()]) if "available" in g
+                 else np.ones(len(uv), np.uint8))
+        names = _strings(g["names"]) if "names" in g else None
+        if avail.shape != (len(uv),) or (names is not None and len(names) != len(uv)):
+            raise ModelFormatError(f"{path}: landmarks/{set_name} has inconsistent "
+                                   f"lengths (uv {len(uv)})")
+        landmarks[set_name] = (torch.from_numpy(uv), torch.from_numpy(avail != 0), names)
+        if "contour" in g:
+            try:
+                contours[set_name] = read_contour_group(g["contour"])
+            except ValueError as e:
+                raise ModelFormatError(f"{path}: landmarks/{set_name}/{e}") from None
+    return landmarks, contours
+
+
 @functools.lru_cache(maxsize=256)
 def _buffer_name(set_name: str, what: str) -> str:
     return "landmarks_" + re.sub(r"\W", "_", set_name) + "_" + what
@@ -156,101 +277,9 @@ class GeometryImageModel(nn.Module):
         """
         path = os.fspath(path)
         name = os.path.basename(path)
-        not_regular = not_a_regular_file(path)
-        if not_regular is not None:  # never opened: a FIFO would block the reader
-            raise ModelFormatError(f"{path}: " + ("no such model file" if not_regular == "no such file"
-                                                  else not_regular))
-        # read it all once in a child process first: a damaged file can make libhdf5 spin
-        # forever or crash, which must end in one line, not a hung command
-        problem = probe_readable(path)
-        if problem is not None:
-            raise ModelFormatError(f"{path}: " + ("not an HDF5 file" if problem.startswith(
-                "not an HDF5 file") else problem))
-        try:
-            f = h5py.File(path, "r")
-        except OSError:
-            raise ModelFormatError(f"{path}: not an HDF5 file") from None
-        with f:
-            unsafe = unsafe_object(f)
-            if unsafe:
-                raise ModelFormatError(f"{path}: {unsafe}")
-            fmt = _attr_str(f.attrs["format"]) if "format" in f.attrs else None
-            if fmt != FORMAT_NAME:
-                raise ModelFormatError(
-                    f"{path}: format is {fmt!r}, expected {FORMAT_NAME!r}")
-            major = _major(f.attrs.get("format_version"))
-            if major != FORMAT_MAJOR:
-                raise ModelFormatError(
-                    f"{path}: format_version {_attr_str(f.attrs.get('format_version'))} "
-                    f"is not supported, expected {FORMAT_MAJOR}")
-            # every length is read as mm (the STN's scale, the value ranges, the fit's prior):
-            # a model in another unit would load and fit wrongly without a word
-            problem = units_problem(f.attrs)
-            if problem:
-                raise ModelFormatError(f"{path}: {problem}")
-
-            def need(key, ndim, last=None):
-                if key not in f or not isinstance(f[key], h5py.Dataset):
-                    raise ModelFormatError(f"{path}: dataset {key!r} is missing")
-                a = f[key][()]
-                if a.ndim != ndim or (last is not None and a.shape[-1] != last):
-                    raise ModelFormatError(
-                        f"{path}: dataset {key!r} has shape {a.shape}, expected {ndim} dims"
-                        + (f" ending in {last}" if last is not None else ""))
-                return a
-
-            if CHECKSUM_ATTR in f.attrs and _attr_str(f.attrs[CHECKSUM_ATTR]) != datasets_sha256(f):
-                raise ModelFormatError(f"{path}: the datasets do not match the stored "
-                                       f"{CHECKSUM_ATTR} (the file is corrupt or was changed "
-                                       "after it was written)")
-            mean = need("mean", 3, 3)
-            basis = need("basis", 4, 3)
-            faces = need("faces", 2, 3)
-            for key, values in (("mean", mean), ("basis", basis)):
-                if not np.issubdtype(values.dtype, np.number):
-                    raise ModelFormatError(f"{path}: dataset {key!r} has dtype {values.dtype}, "
-                                           "expected numbers")
-                # finite, and |value| <= mmstn_format.ranges.MAX_ABS_MM (a finite 3e38 broke
-                # training at its first step)
-                problem = length_problem(f"dataset {key!r}", values)
-                if problem:
-                    raise ModelFormatError(f"{path}: {problem}")
-            H, W = mean.shape[:2]
-            if basis.shape[1:] != mean.shape:
-                raise ModelFormatError(f"{path}: basis has shape {basis.shape}, expected "
-                                       f"(D, {H}, {W}, 3)")
-            valid = need("valid", 2) if "valid" in f else np.ones((H, W), np.uint8)
-            if valid.shape != (H, W):
-                raise ModelFormatError(f"{path}: valid has shape {valid.shape}, expected {(H, W)}")
-            basis_names = _strings(f["basis_names"]) if "basis_names" in f else None
-            if basis_names is not None and len(basis_names) != basis.shape[0]:
-                raise ModelFormatError(f"{path}: basis_names has {len(basis_names)} entries, "
-                                       f"expected {basis.shape[0]}")
-            landmarks, contours = {}, {}
-            if "landmarks" in f:
-                for set_name, g in f["landmarks"].items():
-                    if "uv" not in g:
-                        raise ModelFormatError(f"{path}: landmarks/{set_name}/uv is missing")
-                    uv = np.asarray(g["uv"][()], dtype=np.float64)
-                    if uv.ndim != 2 or uv.shape[1] != 2:
-                        raise ModelFormatError(f"{path}: landmarks/{set_name}/uv has shape "
-                                               f"{uv.shape}, expected (L, 2)")
-                    problem = unit_square_problem(f"landmarks/{set_name}/uv", uv)
-                    if problem:  # NaN marks an undefined point (made unavailable below)
-                        raise ModelFormatError(f"{path}: {problem}")
-                    avail = (np.asarray(g["available"][()]) if "available" in g
-                             else np.ones(len(uv), np.uint8))
-                    names = _strings(g["names"]) if "names" in g else None
-                    if avail.shape != (len(uv),) or (names is not None and len(names) != len(uv)):
-                        raise ModelFormatError(f"{path}: landmarks/{set_name} has inconsistent "
-                                               f"lengths (uv {len(uv)})")
-                    landmarks[set_name] = (torch.from_numpy(uv), torch.from_numpy(avail != 0),
-                                           names)
-                    if "contour" in g:
-                        try:
-                            contours[set_name] = read_contour_group(g["contour"])
-                        except ValueError as e:
-                            raise ModelFormatError(f"{path}: landmarks/{set_name}/{e}") from None
+        with _open_model_file(path) as f:
+            mean, basis, faces, valid, basis_names = _read_geometry(f, path)
+            landmarks, contours = _read_landmark_sets(f, path)
             attrs = {k: (_attr_str(v) if isinstance(v, (bytes, str)) else
                          (v.item() if isinstance(v, np.generic) else v))
                      for k, v in f.attrs.items()}
