@@ -75,6 +75,19 @@ def test_inspect_refuses_links_out_of_the_file(how, tmp_path):
         GeometryImageModel.from_file(model)
 
 
+@pytest.mark.parametrize("how", ["external link", "soft link", "virtual dataset"])
+def test_the_runtime_refuses_links_without_the_probe(how, tmp_path, monkeypatch):
+    """Where there is no fork (Windows) the child-process probe does not run: the reader's own
+    check still refuses links out of the file before any dataset is read."""
+    from mmstn_runtime.core import model as model_module
+
+    model, secret = _model(tmp_path), _secret_file(tmp_path)
+    _point_basis_names_elsewhere(model, secret, how)
+    monkeypatch.setattr(model_module, "probe_readable", lambda path: None)
+    with pytest.raises(ModelFormatError, match=f"{re.escape(str(model))}: basis_names is a"):
+        GeometryImageModel.from_file(model)
+
+
 def test_external_storage_is_refused(tmp_path):
     """A dataset whose raw data lives in another file (here: any local file) is not read."""
     model = _model(tmp_path)
