@@ -59,10 +59,17 @@ def _records(path, cfg):
     return recs
 
 
+def split_seed(cfg) -> int:
+    """The seed of the validation split: ``data.split_seed``, or ``run.seed`` when it is -1."""
+    seed = cfg["data"].get("split_seed", -1)
+    return cfg["run"]["seed"] if seed < 0 else seed
+
+
 def make_datasets(cfg, data, val=None, n_params: int = 16):
     """(train, val) FaceDatasets: ``data/train`` + ``data/val`` when both exist, else ``data``
     split by ``data.val_fraction`` of its photos (:func:`split_by_image`, seeded by
-    ``run.seed``; all faces of a photo on one side), or ``val`` when given.
+    ``data.split_seed``, or ``run.seed`` when it is -1; all faces of a photo on one side), or
+    ``val`` when given.
 
     ``data`` may be a list of datasets (e.g. 300-W and its profiled faces, ``mmstn profile``):
     their records are joined (the first's photos first, so the split of the first is the one it
@@ -79,7 +86,7 @@ def make_datasets(cfg, data, val=None, n_params: int = 16):
     if val is not None:
         val_recs = _records(val, cfg)
     else:  # by photo: faces of one photo stay on one side
-        train_recs, val_recs = split_by_image(train_recs, dc["val_fraction"], cfg["run"]["seed"])
+        train_recs, val_recs = split_by_image(train_recs, dc["val_fraction"], split_seed(cfg))
         val_recs = [r for r in val_recs if "source" not in r.extra]
     # data.real_repeat: each real photo's face k times per epoch, a profiled face once (so
     # that the few real faces are not drowned by their many profiled views)

@@ -23,7 +23,10 @@ DEFAULT_CONFIG: Dict[str, dict] = {
               "visibility": "normals", "jaw": "contour"},
     "data": {"kind": "auto", "input_size": 224, "crop": "auto", "margin": 1.3,
              "val_fraction": 0.1, "cache": False, "num_workers": 0, "strict": False,
-             "image_root": "", "real_repeat": 1},
+             "image_root": "", "real_repeat": 1,
+             # the seed of the photos held out by val_fraction (-1: run.seed), so that runs of
+             # several seeds can share one validation split (and be compared or averaged on it)
+             "split_seed": -1},
     "augment": {"enabled": False, "scale": 0.1, "rotate_deg": 15.0, "translate": 0.05,
                 "brightness": 0.3, "contrast": 0.3, "saturation": 0.3, "grayscale": 0.05,
                 "occlusion": 0.3, "occlusion_size": 0.4},
@@ -84,7 +87,7 @@ _CHOICES = {
 #: smallest allowed value of numeric keys (inclusive), and keys that must be strictly positive
 _MINIMUM = {
     ("model", "grid_size"): 0, ("data", "input_size"): 16, ("data", "num_workers"): 0,
-    ("data", "val_fraction"): 0.0, ("data", "real_repeat"): 1, ("localiser", "init_std"): 0.0,
+    ("data", "val_fraction"): 0.0, ("data", "real_repeat"): 1, ("data", "split_seed"): -1, ("localiser", "init_std"): 0.0,
     ("localiser", "dropout"): 0.0,
     ("loss", "landmark"): 0.0, ("loss", "prior"): 0.0, ("loss", "siamese"): 0.0,
     ("loss", "symmetry"): 0.0, ("optim", "momentum"): 0.0, ("optim", "weight_decay"): 0.0,

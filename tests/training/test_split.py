@@ -93,6 +93,26 @@ def test_make_datasets_splits_an_ibug_folder_by_photo(tmp_path, tiny_config):
     assert sides == {True, False}  # the group lands on either side, depending on the seed
 
 
+def test_split_seed_keeps_one_validation_split_across_run_seeds(tmp_path, tiny_config):
+    """``data.split_seed``: runs of different ``run.seed`` hold out the same photos; -1 (the
+    default) follows run.seed."""
+    pts = np.stack([np.linspace(5, 35, 68), np.linspace(5, 25, 68)], 1)
+    for i in range(10):
+        write_image(tmp_path / f"img{i}.png", seed=i)
+        write_pts(tmp_path / f"img{i}.pts", pts)
+    cfg = load_config(tiny_config)
+    cfg["data"]["kind"] = "ibug"
+    cfg["data"]["val_fraction"] = 0.3
+
+    def held_out(run_seed, split_seed):
+        cfg["run"]["seed"], cfg["data"]["split_seed"] = run_seed, split_seed
+        return sorted(r.path for r in make_datasets(cfg, str(tmp_path))[1].records)
+
+    fixed = {tuple(held_out(s, 2)) for s in range(6)}
+    assert len(fixed) == 1 and fixed == {tuple(held_out(2, -1))}
+    assert len({tuple(held_out(s, -1)) for s in range(6)}) > 1  # the default follows run.seed
+
+
 @requires(SHARED_300W.is_dir(), "../shared/data/300w is not present")
 def test_300w_trainset_split_keeps_afw_photos_together():
     recs = read_ibug_folder(SHARED_300W / "trainset" / "afw")
