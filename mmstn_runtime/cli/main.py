@@ -348,7 +348,8 @@ def _write_fits(out_dir, faces, model_path, model, landmark_set, visibility, res
 
 def _register_training_commands() -> None:
     """synth, train, eval, normalize, average (mmstn_runtime.cli.train), profile (.profile),
-    export (.export)."""
+    export (.export), average-weights (.average_weights)."""
+    from mmstn_runtime.cli.average_weights import average_weights_cmd
     from mmstn_runtime.cli.export import export_cmd
     from mmstn_runtime.cli.profile import profile_cmd
     from mmstn_runtime.cli.train import register
@@ -356,6 +357,7 @@ def _register_training_commands() -> None:
     register(main)
     main.add_command(profile_cmd)
     main.add_command(export_cmd)
+    main.add_command(average_weights_cmd)
 
 
 _register_training_commands()
