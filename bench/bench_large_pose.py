@@ -78,7 +78,7 @@ def _infer_ms(checkpoint, flip=False):
 
 def _val_nme(checkpoint, train_data, flip=False):
     """NME (outer eyes, the points the model defines) on the 300-W validation split of
-    ``train_data`` as training drew it (data.val_fraction of the photos, run.seed): the
+    ``train_data`` as training drew it (data.val_fraction of the photos, data.split_seed or run.seed): the
     criterion that chooses checkpoints and the shipped localiser."""
     import functools
 
