@@ -66,18 +66,27 @@ def test_one_face_per_photo_is_the_former_per_record_split():
     assert [r.path for r in train] == [recs[i].path for i in sorted(perm[6:])]
 
 
-def test_make_datasets_splits_an_ibug_folder_by_photo(tmp_path, tiny_config):
-    """Official layout: group.jpg with 3 faces (group_1..3.pts) and 9 single-face photos."""
-    pts = np.stack([np.linspace(5, 35, 68), np.linspace(5, 25, 68)], 1)
-    write_image(tmp_path / "group.jpg")
-    for k in (1, 2, 3):
-        write_pts(tmp_path / f"group_{k}.pts", pts + k)
-    for i in range(9):
-        write_image(tmp_path / f"img{i}.png", seed=i)
-        write_pts(tmp_path / f"img{i}.pts", pts)
+_PTS = np.stack([np.linspace(5, 35, 68), np.linspace(5, 25, 68)], 1)
+
+
+def _ibug_folder(folder, tiny_config, n_single: int):
+    """``n_single`` one-face photos ``img{i}.png`` + ``.pts`` in ``folder``; the tiny config
+    reading it as iBUG with 30 % of the photos held out."""
+    for i in range(n_single):
+        write_image(folder / f"img{i}.png", seed=i)
+        write_pts(folder / f"img{i}.pts", _PTS)
     cfg = load_config(tiny_config)
     cfg["data"]["kind"] = "ibug"
     cfg["data"]["val_fraction"] = 0.3
+    return cfg
+
+
+def test_make_datasets_splits_an_ibug_folder_by_photo(tmp_path, tiny_config):
+    """Official layout: group.jpg with 3 faces (group_1..3.pts) and 9 single-face photos."""
+    write_image(tmp_path / "group.jpg")
+    for k in (1, 2, 3):
+        write_pts(tmp_path / f"group_{k}.pts", _PTS + k)
+    cfg = _ibug_folder(tmp_path, tiny_config, 9)
     sides = set()
     for seed in range(8):
         cfg["run"]["seed"] = seed
@@ -96,13 +105,7 @@ def test_make_datasets_splits_an_ibug_folder_by_photo(tmp_path, tiny_config):
 def test_split_seed_keeps_one_validation_split_across_run_seeds(tmp_path, tiny_config):
     """``data.split_seed``: runs of different ``run.seed`` hold out the same photos; -1 (the
     default) follows run.seed."""
-    pts = np.stack([np.linspace(5, 35, 68), np.linspace(5, 25, 68)], 1)
-    for i in range(10):
-        write_image(tmp_path / f"img{i}.png", seed=i)
-        write_pts(tmp_path / f"img{i}.pts", pts)
-    cfg = load_config(tiny_config)
-    cfg["data"]["kind"] = "ibug"
-    cfg["data"]["val_fraction"] = 0.3
+    cfg = _ibug_folder(tmp_path, tiny_config, 10)
 
     def held_out(run_seed, split_seed):
         cfg["run"]["seed"], cfg["data"]["split_seed"] = run_seed, split_seed
