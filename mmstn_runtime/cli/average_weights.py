@@ -5,6 +5,8 @@ import os
 
 import click
 
+from mmstn_runtime.cli.common import _one_line_os_errors
+
 __all__ = ["average_weights_cmd"]
 
 
@@ -13,6 +15,7 @@ __all__ = ["average_weights_cmd"]
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False),
               help="The averaged checkpoint (refused when it exists, unless --overwrite).")
 @click.option("--overwrite", is_flag=True, help="Replace OUT.")
+@_one_line_os_errors
 def average_weights_cmd(checkpoints, out, overwrite):
     """Average the localiser weights of CHECKPOINTS (runs of one architecture, model and input,
     e.g. the same fine-tuning with several seeds and one validation split, data.split_seed)

@@ -2,8 +2,11 @@
 fine-tuned from one starting point with different seeds, averaged parameter by parameter.
 
 The checkpoints must hold the same architecture (the same tensor names, shapes and dtypes) for
-the same model and input (``model.path``, ``landmark_set``, ``grid_size``, ``data.input_size``,
-the ``[localiser]`` section but ``init_from`` and ``weights``). Floating tensors (parameters and
+the same model and input (``model.path``, ``landmark_set``, ``grid_size``, ``visibility``,
+``data.input_size``, the ``[localiser]`` section but ``init_from`` and ``weights``), and have held
+out the same validation photos (``data.val_fraction`` and the split's seed, ``data.split_seed``
+or ``run.seed``): a mean scored on the first run's split would otherwise be scored on photos the
+others trained on. Each file once. Floating tensors (parameters and
 BatchNorm running statistics) are averaged in float64 and stored in their dtype; integer ones
 (``num_batches_tracked``) take their maximum. The result is a training checkpoint without
 optimiser state (``localiser``, ``config`` of the first, ``n_params``, ``input_size``,
@@ -32,12 +35,20 @@ def _localiser_section(cfg: dict) -> dict:
 
 
 def _check_same_run_kind(first, ck, path_first, path) -> None:
+    from mmstn_runtime.learning.builders import split_seed
+
     a, b = first["config"], ck["config"]
     for section, key in _SAME:
         va, vb = a.get(section, {}).get(key), b.get(section, {}).get(key)
         if va != vb:
             raise CheckpointError(f"{path}: {section}.{key} is {vb!r}, but {va!r} in {path_first}: "
                                   "only localisers of one model and input can be averaged")
+    split_a = (a.get("data", {}).get("val_fraction"), split_seed(a))
+    split_b = (b.get("data", {}).get("val_fraction"), split_seed(b))
+    if split_a != split_b:
+        raise CheckpointError(f"{path}: held out another validation split (val_fraction, seed "
+                              f"{split_b}, but {split_a} in {path_first}; runs of several seeds "
+                              "share one with data.split_seed)")
     if _localiser_section(a) != _localiser_section(b):
         raise CheckpointError(f"{path}: its [localiser] differs from {path_first}'s: only one "
                               "architecture can be averaged")
@@ -62,6 +73,12 @@ def average_checkpoints(paths: Sequence[str]) -> dict:
     paths = [os.fspath(p) for p in paths]
     if len(paths) < 2:
         raise CheckpointError("averaging needs at least two checkpoints")
+    seen = set()
+    for p in paths:
+        real = os.path.realpath(p)
+        if real in seen:
+            raise CheckpointError(f"{p}: given twice (it would count double in the mean)")
+        seen.add(real)
     cks = []
     for p in paths:
         ck = read_checkpoint(p)
@@ -81,7 +98,8 @@ def average_checkpoints(paths: Sequence[str]) -> dict:
             state[name] = torch.stack(ts).amax(0)
     first = cks[0]
     return {"localiser": state, "config": first["config"], "n_params": first.get("n_params"),
-            "input_size": first.get("input_size", first["config"]["data"]["input_size"]),
+            "input_size": first["input_size"] if "input_size" in first
+            else first["config"].get("data", {}).get("input_size"),
             "averaged_from": paths}
 
 
