@@ -74,13 +74,13 @@ $(MODEL_AFLW): $(STAMP) $(ASSET_CODE) $(BFM) $(EXP)
 	@test -n "$(BFM)" -a -n "$(EXP)" || { echo "make model-aflw needs BFM=path/01_MorphableModel.mat EXP=path/Model_Expression.mat (docs/bfm.md)" >&2; exit 2; }
 	$(VENV)/bin/mmstn-assets build --source bfm2009 --bfm $(BFM) --expressions $(EXP) --uv paper --size 112 --n-identity 5 --n-expression 5 -o $@
 
-# Retrain the shipped localiser and export it to weights/ (about 9.8 h on 2 CPU cores, the sum of its runs here: weights/README.md): the real
+# Retrain the shipped localiser and export it to weights/ (about 10.4 h on 2 CPU cores, the sum of its runs here: weights/README.md): the real
 # 300-W faces (configs/300w.toml), their profiled views (mmstn profile), then the fine-tuning on
 # both (configs/300w-lp-finetune.toml), its second cycle (configs/300w-lp-refine.toml), a third
 # with the wing loss (configs/300w-lp-wing.toml, from the second's best.pt), a fourth with a
 # residual block per stage (configs/300w-lp-wing-deep.toml), three more of that recipe
-# (configs/300w-lp-wing-deep2.toml to -deep4.toml) and an eighth on a second profiling too
-# (configs/300w-lp-wing-deep5.toml; docs/training.md, "Large poses").
+# (configs/300w-lp-wing-deep2.toml to -deep4.toml), an eighth on a second profiling too
+# (configs/300w-lp-wing-deep5.toml) and a ninth, shorter (-deep6.toml; docs/training.md, "Large poses").
 weights: $(MODEL_300W)
 	$(VENV)/bin/mmstn train configs/300w.toml --data $(MIRROR)/300w/trainset --out runs/300w --overwrite
 	$(VENV)/bin/mmstn profile $(MODEL_300W) $(MIRROR)/300w/trainset -o data/300w-lp --workers 2 --overwrite
@@ -93,7 +93,8 @@ weights: $(MODEL_300W)
 	$(VENV)/bin/mmstn train configs/300w-lp-wing-deep4.toml --data $(MIRROR)/300w/trainset --data data/300w-lp --out runs/300w-lp-wing-deep4 --overwrite
 	$(VENV)/bin/mmstn profile $(MODEL_300W) $(MIRROR)/300w/trainset -o data/300w-lp-s1 --seed 1 --workers 2 --overwrite
 	$(VENV)/bin/mmstn train configs/300w-lp-wing-deep5.toml --data $(MIRROR)/300w/trainset --data data/300w-lp --data data/300w-lp-s1 --out runs/300w-lp-wing-deep5 --overwrite
-	$(PY) -m mmstn_runtime.learning.shipped runs/300w-lp-wing-deep5/best.pt weights/mmstn-300w-sfm.pt
+	$(VENV)/bin/mmstn train configs/300w-lp-wing-deep6.toml --data $(MIRROR)/300w/trainset --data data/300w-lp --data data/300w-lp-s1 --out runs/300w-lp-wing-deep6 --overwrite
+	$(PY) -m mmstn_runtime.learning.shipped runs/300w-lp-wing-deep6/best.pt weights/mmstn-300w-sfm.pt
 
 # A wheel that carries the shipped localiser and its model as package data (their terms:
 # mmstn_runtime/resources/README.md), into dist/.

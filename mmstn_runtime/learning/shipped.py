@@ -139,7 +139,7 @@ def export_weights(checkpoint, out, trained_on: str, model_build: str = "") -> s
 TRAINED_ON = ("300-W training set (LFPW, HELEN, AFW; 2,012 faces, 10 % held out by photo for "
               "validation) and two profilings of it (mmstn profile, seeds 0 and 1: 8,048 views each; "
               "configs/300w.toml, then the fine-tuning cycles of `make weights` to "
-              "configs/300w-lp-wing-deep5.toml): research use only, not for commercial use (300-W terms)")
+              "configs/300w-lp-wing-deep6.toml): research use only, not for commercial use (300-W terms)")
 MODEL_BUILD = "make model-300w"
 
 

@@ -50,9 +50,9 @@ def test_eval_without_checkpoint_uses_the_shipped_localiser(tmp_path, model_300w
     for p in preds:  # 68 of 68 points, the inner mouth corners 61 and 65 included
         pts = read_pts(p)
         assert pts.shape == (68, 2) and np.isfinite(pts).all(), p
-    # these 12 faces measure 4.89 % with the file shipped since 2026-12-23 19:10
-    # (configs/300w-lp-wing-deep5.toml; 4.76 % on all 554); the seventh cycle it started from
-    # 4.92 % (so the bound fails with it), the sixth 4.96 %, the fifth 5.06 %, the file of
+    # these 12 faces measure 4.90 % with the file shipped since 2026-12-23 20:10
+    # (configs/300w-lp-wing-deep6.toml; 4.76 % on all 554); the eighth cycle it started from
+    # 4.89 %, the seventh 4.92 % (so the bound fails with it), the sixth 4.96 %, the fifth 5.06 %, the file of
     # 2026-12-21 5.21 %, an untrained localiser about 22 %
     assert sub["outer_eye"]["mean"] < 0.0491, sub["outer_eye"]
 
@@ -66,8 +66,8 @@ def test_flip_average_of_the_shipped_localiser(tmp_path, model_300w):
     assert r.exit_code == 0, r.output
     sub = json.loads((tmp_path / "e" / "metrics.json").read_text())["landmarks_300w"]["subsets"]["68"]
     assert sub["n_points"] == 68
-    # measured 4.77 % on these 12 faces (the plain localiser: 4.89 %, so the bound fails without
-    # the averaging; the seventh cycle averaged: 4.80 %); on all 554 4.70 % (4.76 %)
+    # measured 4.77 % on these 12 faces (the plain localiser: 4.90 %, so the bound fails without
+    # the averaging; the eighth cycle averaged: 4.77 %, the seventh 4.80 %); on all 554 4.69 % (4.76 %)
     assert sub["outer_eye"]["mean"] < 0.0481, sub["outer_eye"]
     r = CliRunner().invoke(mmstn, ["eval", str(data), "--flip-average", "--predictions",
                                    str(tmp_path / "e" / "predictions")])
