@@ -1,7 +1,7 @@
 """The mean of several localisers' weights ("model soup", Wortsman et al., ICML 2022): runs
 fine-tuned from one starting point with different seeds, averaged parameter by parameter.
 
-The checkpoints must hold the same architecture (the same tensor names, shapes and dtypes) for
+The checkpoints must hold the same architecture (the same tensor names and shapes) for
 the same model and input (``model.path``, ``landmark_set``, ``grid_size``, ``visibility``,
 ``data.input_size``, the ``[localiser]`` section but ``init_from`` and ``weights``), and have held
 out the same validation photos (``data.val_fraction`` and the split's seed, ``data.split_seed``
@@ -20,7 +20,9 @@ from typing import Sequence
 
 import torch
 
-from mmstn_runtime.learning.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
+from mmstn_runtime.learning.builders import split_seed
+from mmstn_runtime.learning.checkpoint import (CheckpointError, check_localiser_state, read_checkpoint,
+                                               save_checkpoint)
 
 __all__ = ["average_checkpoints", "write_average"]
 
@@ -31,20 +33,18 @@ _LOCALISER_FREE = ("init_from", "weights")
 
 
 def _localiser_section(cfg: dict) -> dict:
-    return {k: v for k, v in cfg.get("localiser", {}).items() if k not in _LOCALISER_FREE}
+    return {k: v for k, v in cfg["localiser"].items() if k not in _LOCALISER_FREE}
 
 
 def _check_same_run_kind(first, ck, path_first, path) -> None:
-    from mmstn_runtime.learning.builders import split_seed
-
     a, b = first["config"], ck["config"]
     for section, key in _SAME:
-        va, vb = a.get(section, {}).get(key), b.get(section, {}).get(key)
+        va, vb = a[section].get(key), b[section].get(key)
         if va != vb:
             raise CheckpointError(f"{path}: {section}.{key} is {vb!r}, but {va!r} in {path_first}: "
                                   "only localisers of one model and input can be averaged")
-    split_a = (a.get("data", {}).get("val_fraction"), split_seed(a))
-    split_b = (b.get("data", {}).get("val_fraction"), split_seed(b))
+    split_a = (a["data"].get("val_fraction"), split_seed(a))
+    split_b = (b["data"].get("val_fraction"), split_seed(b))
     if split_a != split_b:
         raise CheckpointError(f"{path}: held out another validation split (val_fraction, seed "
                               f"{split_b}, but {split_a} in {path_first}; runs of several seeds "
@@ -52,16 +52,7 @@ def _check_same_run_kind(first, ck, path_first, path) -> None:
     if _localiser_section(a) != _localiser_section(b):
         raise CheckpointError(f"{path}: its [localiser] differs from {path_first}'s: only one "
                               "architecture can be averaged")
-    sa, sb = first["localiser"], ck["localiser"]
-    if set(sa) != set(sb):
-        name = sorted(set(sa) ^ set(sb))[0]
-        raise CheckpointError(f"{path}: tensor {name!r} is in one localiser and not the other")
-    for name in sa:
-        ta, tb = sa[name], sb[name]
-        if not isinstance(tb, torch.Tensor) or ta.shape != tb.shape or ta.dtype != tb.dtype:
-            raise CheckpointError(f"{path}: tensor {name!r} is {getattr(tb, 'dtype', type(tb).__name__)} "
-                                  f"{tuple(getattr(tb, 'shape', ()))}, but {ta.dtype} "
-                                  f"{tuple(ta.shape)} in {path_first}")
+    check_localiser_state(first["localiser"], ck["localiser"], path)
 
 
 def average_checkpoints(paths: Sequence[str]) -> dict:
@@ -84,10 +75,10 @@ def average_checkpoints(paths: Sequence[str]) -> dict:
         ck = read_checkpoint(p)
         if not isinstance(ck.get("localiser"), dict) or not isinstance(ck.get("config"), dict):
             raise CheckpointError(f"{p}: not an mmstn checkpoint (no localiser weights and config)")
+        if not all(isinstance(t, torch.Tensor) for t in ck["localiser"].values()):
+            raise CheckpointError(f"{p}: its localiser holds something other than tensors")
         if cks:
             _check_same_run_kind(cks[0], ck, paths[0], p)
-        elif not all(isinstance(t, torch.Tensor) for t in ck["localiser"].values()):
-            raise CheckpointError(f"{p}: its localiser holds something other than tensors")
         cks.append(ck)
     state = {}
     for name, t0 in cks[0]["localiser"].items():
@@ -98,8 +89,7 @@ def average_checkpoints(paths: Sequence[str]) -> dict:
             state[name] = torch.stack(ts).amax(0)
     first = cks[0]
     return {"localiser": state, "config": first["config"], "n_params": first.get("n_params"),
-            "input_size": first["input_size"] if "input_size" in first
-            else first["config"].get("data", {}).get("input_size"),
+            "input_size": first["config"]["data"]["input_size"],
             "averaged_from": paths}
 
 

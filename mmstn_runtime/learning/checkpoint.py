@@ -214,7 +214,15 @@ def load_localiser_state(localiser, state: dict, checkpoint, grow: bool = False)
 
     own = localiser.state_dict()
     added = {k for k in own if k.startswith(GROWN_PREFIX) and k not in state} if grow else set()
-    own = {k: v for k, v in own.items() if k not in added}
+    check_localiser_state({k: v for k, v in own.items() if k not in added}, state, checkpoint)
+    localiser.load_state_dict(state, strict=not added)
+    return len(added)
+
+
+def check_localiser_state(own: dict, state: dict, checkpoint) -> None:
+    """A one-line CheckpointError naming the first tensor of ``state`` (the localiser weights of
+    ``checkpoint``) whose shape differs from ``own``'s (a state dict), else the first that one of
+    them lacks."""
     for key, value in state.items():
         if key in own and hasattr(value, "shape") and tuple(value.shape) != tuple(own[key].shape):
             raise CheckpointError(
@@ -227,5 +235,3 @@ def load_localiser_state(localiser, state: dict, checkpoint, grow: bool = False)
             f"{checkpoint}: the localiser does not match ("
             + (f"missing {missing[0]}" + (f" and {len(missing) - 1} more" if len(missing) > 1 else "")
                if missing else f"unexpected {unexpected[0]}") + ")")
-    localiser.load_state_dict(state, strict=not added)
-    return len(added)

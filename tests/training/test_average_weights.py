@@ -81,7 +81,7 @@ def test_the_cli_writes_a_checkpoint_eval_reads(tmp_path, tiny_config):
                                     "validation split", "tensor layout"])
 def test_other_kinds_of_run_are_refused_with_one_line(change, tmp_path, tiny_config):
     cfg = load_config(tiny_config)
-    a, _ = _run(tmp_path, cfg, "a.pt", 1)
+    a, sa = _run(tmp_path, cfg, "a.pt", 1)
     other = copy.deepcopy(cfg)
     if change == "model":
         other["model"]["landmark_set"] = "aflw21"
@@ -95,7 +95,7 @@ def test_other_kinds_of_run_are_refused_with_one_line(change, tmp_path, tiny_con
         other["run"]["seed"] = cfg["run"]["seed"] + 1
     drop = None
     if change == "tensor layout":  # the same config, one tensor less
-        drop = next(k for k in _run(tmp_path, cfg, "probe.pt", 0)[1] if k.endswith("running_mean"))
+        drop = next(k for k in sa if k.endswith("running_mean"))
     b, _ = _run(tmp_path, other, "b.pt", 2, drop=drop)
     with pytest.raises(CheckpointError) as e:
         average_checkpoints([a, b])
