@@ -397,19 +397,19 @@ def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol):
     damping or cost runs out of range), and its state is frozen from then on. Returns
     ``(R, x, cost, iterations)`` (new arrays).
 
-    Fewer than 16 problems (one image: 4 starts) take their accept / stop decisions in Python
-    floats, the same comparisons as the array form that a large batch uses (which also drops
-    the finished problems once half are done)."""
+    Fewer than 16 problems (one image: 4 starts) go one at a time through the compiled loop of
+    :mod:`~mmstn_runtime.fitting.lm_compiled` (the same iterations); a large batch takes the
+    array form below, which drops the finished problems once half are done."""
     N, P = x.shape
     pb = _problem(Z, y, sw, prior, P)
-    R, x = R.copy(), x.copy()
     tol = np.broadcast_to(np.asarray(tol, dtype=np.float64), (N,)).copy()
+    if N < 16:  # imported here: numba's import costs about 0.5 s, which only fits need
+        from mmstn_runtime.fitting.lm_compiled import levenberg_marquardt_few
+        return levenberg_marquardt_few(*pb, R, x, n_iter, tol)
+    R, x = R.copy(), x.copy()
     cost, M = _evaluate(pb, R, x)
     floor = 1e-24 * np.maximum(cost, 1.0)
     lam = np.full(N, 1e-3)
-    few = N < 16
-    if few:
-        lam_l, floor_l, tol_l, live = lam.tolist(), floor.tolist(), tol.tolist(), list(range(N))
     active = np.ones(N, dtype=bool)
     idx = np.arange(N)
     out_R, out_x, out_cost = R.copy(), x.copy(), cost.copy()
@@ -424,25 +424,6 @@ def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol):
         R_new = axis_angle_to_matrix_np(-sol[:, :3]) @ R
         x_new = x - sol
         c_new, M_new = _evaluate(pb, R_new, x_new)
-        if few:
-            old, new, take, still = cost.tolist(), c_new.tolist(), [], []
-            for n in live:
-                c, cn, l = old[n], new[n], lam_l[n]
-                better = cn < c
-                if not ((better and c - cn < tol_l[n] * max(c, 1e-300)) or l > 1e10 or c <= floor_l[n]):
-                    still.append(n)
-                if better:
-                    take.append(n)
-                lam_l[n] = min(max(l * (0.2 if better else 10.0), 1e-12), 1e12)
-            if len(take) == N:
-                R, x, cost, M = R_new, x_new, c_new, M_new
-            elif take:
-                R[take], x[take], cost[take], M[take] = R_new[take], x_new[take], c_new[take], M_new[take]
-            live = still
-            if not live:
-                break
-            lam = np.array(lam_l)
-            continue
         better = (c_new < cost) & active
         small = cost - c_new < tol * np.maximum(cost, 1e-300)  # relative decrease below tol
         fin = ((better & small) | (lam > 1e10) | (cost <= floor)) & active
