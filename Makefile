@@ -41,7 +41,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e '.[test,detect,onnx]'
-	$(PY) -c "from mmstn_runtime.fitting.lm_compiled import warm_up; warm_up()"  # numba's compile, cached
+	$(PY) -c "import mmstn_runtime.fitting.lm_compiled as f, mmstn_runtime.core.mask_compiled as m; f.warm_up(); m.warm_up()"  # numba compiles once (cached)
 	touch $@
 
 # Stage 1: source -> merged, hole-closed, centred model with its symmetric embedding.

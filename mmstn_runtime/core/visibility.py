@@ -11,9 +11,10 @@ import math
 from typing import Optional
 
 import torch
+import torch.autograd.forward_ad as _forward_ad
 
-from mmstn_runtime.core.geometry import (axis_angle_to_matrix, matrix_to_axis_angle, morphable, rotate,
-                       vertex_normal_z, vertex_normals)
+from mmstn_runtime.core.geometry import (axis_angle_to_matrix, grid_layout, matrix_to_axis_angle, morphable,
+                                         rotate, vertex_normal_z, vertex_normals)
 from mmstn_runtime._threads import intra_op_threads
 from mmstn_runtime.core.tolerances import ZBUFFER_BARY_SLACK, ZBUFFER_CELL_EDGES, ZBUFFER_SLOPE_CAP, ZBUFFER_TOLERANCE_CELLS
 
@@ -113,6 +114,14 @@ def sampling_mask(planes: torch.Tensor, faces: Optional[torch.Tensor] = None,
         raise ValueError(f"planes must be (B, 2, H, W), got {tuple(planes.shape)}")
     B, _, H, W = planes.shape
     out = planes.new_empty(B, 1, H, W)
+    layout = None if faces is None else grid_layout(faces, H, W)
+    if _compiled_mask_applies(planes, faces, layout, seen):
+        from mmstn_runtime.core.mask_compiled import sampling_mask_compiled  # numba: imported when used
+        as_u8 = (lambda t: None if t is None else t.contiguous().view(torch.uint8).numpy())
+        sampling_mask_compiled(planes.detach().numpy(), None if layout is None else as_u8(layout.main),
+                               None if valid is None else as_u8(valid > 0),
+                               None if seen is None else as_u8(seen[:, 0] != 0), hide, out.numpy()[:, 0])
+        return out
     step = _cpu_chunk(planes.permute(0, 2, 3, 1))
     with intra_op_threads(1, planes.device):  # small ops: see _threads
         keep = None if valid is None else valid > 0
@@ -130,6 +139,22 @@ def sampling_mask(planes: torch.Tensor, faces: Optional[torch.Tensor] = None,
                 keep_p = o[:, None]  # 5-10x faster than masked_fill_ with a scattered mask
                 p.mul_(keep_p).add_(1.0 - keep_p, alpha=hide)
     return out
+
+
+def _compiled_mask_applies(planes, faces, layout, seen) -> bool:
+    """Whether :func:`sampling_mask` runs the compiled pass (core/mask_compiled.py): contiguous
+    float32 / float64 CPU planes, the regular grid layout where there is a back-face test,
+    eager torch (not a trace, script, compile, torch.func transform or forward-mode AD, which
+    need torch ops). Else the torch form below (any device)."""
+    if planes.device.type != "cpu" or planes.dtype not in (torch.float32, torch.float64):
+        return False
+    if not planes.is_contiguous() or (faces is not None and layout is None):
+        return False
+    if seen is not None and (seen.device.type != "cpu" or seen.shape != (planes.shape[0], 1) + planes.shape[2:]):
+        return False
+    if torch._C._are_functorch_transforms_active() or _forward_ad.unpack_dual(planes).tangent is not None:
+        return False
+    return not (torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling())
 
 
 def _grid_edge_length(v: torch.Tensor, faces: torch.Tensor) -> float:

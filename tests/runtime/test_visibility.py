@@ -121,3 +121,52 @@ def test_disagreement(model32):
     # the fixture face mislabels 2.3 % (SFM model: 2.9 %, docs/runtime.md); frontal-ish poses none
     assert 0.005 < d["mislabelled"] < 0.05 and len(d["mislabelled_per_pose"]) == 8
     assert min(d["mislabelled_per_pose"]) == 0.0 and max(d["mislabelled_per_pose"]) > 0.02
+
+
+class TestCompiledSamplingMask:
+    """sampling_mask's compiled pass (core/mask_compiled.py, eager CPU) against its torch form
+    and a per-face reference, on every grid layout, with valid, seen and hide."""
+
+    @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+    def test_against_torch_form_and_reference(self, dtype, monkeypatch):
+        from mmstn_runtime.core import visibility as V
+        from .test_geometry import TestFastNormals, cell_faces, scatter_normals
+        g = torch.Generator().manual_seed(7)
+        B, H, W = 3, 9, 13
+        seen = torch.rand(B, 1, H, W, generator=g) < 0.9
+        valid = (torch.rand(H, W, generator=g) < 0.85).to(dtype)
+        y, x = torch.meshgrid(torch.linspace(-1.2, 1.2, H, dtype=torch.float64),
+                              torch.linspace(-1.1, 1.1, W, dtype=torch.float64), indexing="ij")
+        n_checked = 0
+        for name, main in TestFastNormals().layouts(H, W, g).items():
+            faces = cell_faces(main)
+            planes = torch.stack([x, y])[None] + 0.08 * torch.randn(B, 2, H, W, generator=g, dtype=torch.float64)
+            planes[1, :, 2:5] = planes[1, :, 2:5].flip(-1)  # a fold: back faces in the middle
+            planes = planes.to(dtype)
+            # reference: inside, valid, seen and the per-face normal's z < 0 (the image frame)
+            pts = torch.cat([planes.permute(0, 2, 3, 1), torch.zeros(B, H, W, 1, dtype=dtype)], -1).double()
+            nz = scatter_normals(pts, faces)[..., 2]
+            ref = ((planes.double().abs().amax(1) <= 1) & (nz < 0) & (valid > 0) & seen[:, 0])[:, None]
+            p_fast, p_torch = planes.clone(), planes.clone()
+            fast = V.sampling_mask(p_fast, faces, valid, seen, hide=-4.0)
+            with monkeypatch.context() as mp:
+                mp.setattr(V, "_compiled_mask_applies", lambda *a: False)
+                slow = V.sampling_mask(p_torch, faces, valid, seen, hide=-4.0)
+            assert fast.dtype == dtype and fast.shape == (B, 1, H, W)
+            assert torch.equal(fast, slow), name
+            assert torch.equal(fast.bool(), ref), name
+            assert torch.equal(p_fast, p_torch), name  # hidden samples moved, the rest kept
+            assert 0.2 < float(fast.mean()) < 0.8, name  # both values present
+            n_checked += 1
+        assert n_checked == 4
+
+    def test_without_faces_and_hide(self):
+        from mmstn_runtime.core import visibility as V
+        g = torch.Generator().manual_seed(8)
+        planes = 1.3 * (2 * torch.rand(2, 2, 5, 6, generator=g) - 1)
+        before = planes.clone()
+        mask = V.sampling_mask(planes, None, None, None, None)
+        assert torch.equal(mask[:, 0], (before.abs().amax(1) <= 1).float())
+        assert torch.equal(planes, before)  # no hide: unchanged
+        assert V._compiled_mask_applies(planes, None, None, None)
+        assert not V._compiled_mask_applies(planes.transpose(2, 3), None, None, None)  # strided: torch form
