@@ -16,12 +16,12 @@ planes' dtype. Compiled on first use, cached on disk (numba's ``cache=True``).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from mmstn_runtime._jit import compiled
 
 __all__ = ["sampling_mask_compiled"]
 
 
-@njit(cache=True, nogil=True)
+@compiled()
 def _normal_z(x, y, main, nz, a00, a01, a10, a11):
     """``nz (H, W)``: the area-weighted normal's z of every vertex of one item (image frame
     sign as the planes give it). Row of cells by row of cells: each cell's two triangle cross
@@ -58,7 +58,7 @@ def _normal_z(x, y, main, nz, a00, a01, a10, a11):
             nz[r + 1, c + 1] += a11[c]
 
 
-@njit(cache=True, nogil=True)
+@compiled()
 def _mask(planes, main, use_faces, valid, use_valid, seen, use_seen, hide, use_hide, out):
     B, _, H, W = planes.shape
     nz = np.empty((H, W), dtype=planes.dtype)
@@ -78,7 +78,7 @@ def _mask(planes, main, use_faces, valid, use_valid, seen, use_seen, hide, use_h
                 if use_seen:
                     ok &= seen[b, r, c] != 0
                 out[b, r, c] = ok
-                if use_hide:  # p m + hide (1 - m), as the torch form
+                if use_hide:  # as the torch form's p m + hide (1 - m), but non-finite p hidden too
                     x[r, c] = x[r, c] if ok else hide
                     y[r, c] = y[r, c] if ok else hide
 

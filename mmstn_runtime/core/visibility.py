@@ -7,7 +7,9 @@ for the backward pass).
 """
 from __future__ import annotations
 
+import functools
 import math
+import warnings
 from typing import Optional
 
 import torch
@@ -115,12 +117,13 @@ def sampling_mask(planes: torch.Tensor, faces: Optional[torch.Tensor] = None,
     B, _, H, W = planes.shape
     out = planes.new_empty(B, 1, H, W)
     layout = None if faces is None else grid_layout(faces, H, W)
-    if _compiled_mask_applies(planes, faces, layout, seen):
-        from mmstn_runtime.core.mask_compiled import sampling_mask_compiled  # numba: imported when used
+    if _compiled_mask_applies(planes, faces, layout, seen, valid):
         as_u8 = (lambda t: None if t is None else t.contiguous().view(torch.uint8).numpy())
-        sampling_mask_compiled(planes.detach().numpy(), None if layout is None else as_u8(layout.main),
-                               None if valid is None else as_u8(valid > 0),
-                               None if seen is None else as_u8(seen[:, 0] != 0), hide, out.numpy()[:, 0])
+        _compiled_mask()(planes.detach().numpy(), None if layout is None else as_u8(layout.main),
+                         None if valid is None else as_u8(valid > 0),
+                         None if seen is None else as_u8(seen[:, 0] != 0), hide, out.numpy()[:, 0])
+        if hide is not None:  # written through NumPy: tell autograd, as an in-place op would
+            torch.autograd.graph.increment_version(planes)
         return out
     step = _cpu_chunk(planes.permute(0, 2, 3, 1))
     with intra_op_threads(1, planes.device):  # small ops: see _threads
@@ -141,20 +144,39 @@ def sampling_mask(planes: torch.Tensor, faces: Optional[torch.Tensor] = None,
     return out
 
 
-def _compiled_mask_applies(planes, faces, layout, seen) -> bool:
+@functools.lru_cache(maxsize=1)
+def _compiled_mask():
+    """``mask_compiled.sampling_mask_compiled``, or None where numba does not import (a broken
+    installation: the torch form then, with a warning once). Imported on first use: numba's
+    import costs about 0.25-0.5 s."""
+    try:
+        from mmstn_runtime.core.mask_compiled import sampling_mask_compiled
+    except ImportError as e:
+        warnings.warn(f"numba does not import ({e}): the STN's mask takes its slower torch form")
+        return None
+    return sampling_mask_compiled
+
+
+def _compiled_mask_applies(planes, faces, layout, seen, valid=None) -> bool:
     """Whether :func:`sampling_mask` runs the compiled pass (core/mask_compiled.py): contiguous
     float32 / float64 CPU planes, the regular grid layout where there is a back-face test,
-    eager torch (not a trace, script, compile, torch.func transform or forward-mode AD, which
-    need torch ops). Else the torch form below (any device)."""
+    ``seen (B, 1, H, W)`` and ``valid (H, W)`` on the CPU where given (the torch form
+    broadcasts or refuses other shapes), eager torch (not a trace, script, compile, torch.func
+    transform or forward-mode AD, which need torch ops). Else the torch form below (any
+    device)."""
     if planes.device.type != "cpu" or planes.dtype not in (torch.float32, torch.float64):
         return False
     if not planes.is_contiguous() or (faces is not None and layout is None):
         return False
     if seen is not None and (seen.device.type != "cpu" or seen.shape != (planes.shape[0], 1) + planes.shape[2:]):
         return False
+    if valid is not None and (valid.device.type != "cpu" or valid.shape != planes.shape[2:]):
+        return False
     if torch._C._are_functorch_transforms_active() or _forward_ad.unpack_dual(planes).tangent is not None:
         return False
-    return not (torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling())
+    if torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling():
+        return False
+    return _compiled_mask() is not None
 
 
 def _grid_edge_length(v: torch.Tensor, faces: torch.Tensor) -> float:

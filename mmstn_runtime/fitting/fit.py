@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 from typing import NamedTuple, Optional, Sequence
 
 import numpy as np
@@ -391,6 +392,19 @@ def _lu_solve(A, g):
         return out
 
 
+@functools.lru_cache(maxsize=1)
+def _compiled_lm():
+    """``lm_compiled.levenberg_marquardt_few``, or None where numba does not import (a broken
+    installation: the array form then, with a warning once). Imported on first use: numba's
+    import costs about 0.25-0.5 s, which only fits need."""
+    try:
+        from mmstn_runtime.fitting.lm_compiled import levenberg_marquardt_few
+    except ImportError as e:
+        warnings.warn(f"numba does not import ({e}): fit_landmarks takes its slower NumPy form")
+        return None
+    return levenberg_marquardt_few
+
+
 def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol):
     """Batched LM (Marquardt's diagonal damping); a problem stops once an accepted step lowers
     its cost by a relative ``tol`` (a float, or one per problem ``(N,)``) or less (or its
@@ -398,14 +412,15 @@ def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol):
     ``(R, x, cost, iterations)`` (new arrays).
 
     Fewer than 16 problems (one image: 4 starts) go one at a time through the compiled loop of
-    :mod:`~mmstn_runtime.fitting.lm_compiled` (the same iterations); a large batch takes the
-    array form below, which drops the finished problems once half are done."""
+    :mod:`~mmstn_runtime.fitting.lm_compiled` (the same iterations); a large batch (or any,
+    where numba does not import) takes the array form below, which drops the finished
+    problems once half are done."""
     N, P = x.shape
     pb = _problem(Z, y, sw, prior, P)
     tol = np.broadcast_to(np.asarray(tol, dtype=np.float64), (N,)).copy()
-    if N < 16:  # imported here: numba's import costs about 0.5 s, which only fits need
-        from mmstn_runtime.fitting.lm_compiled import levenberg_marquardt_few
-        return levenberg_marquardt_few(*pb, R, x, n_iter, tol)
+    few = _compiled_lm() if N < 16 else None
+    if few is not None:
+        return few(*pb, R, x, n_iter, tol)
     R, x = R.copy(), x.copy()
     cost, M = _evaluate(pb, R, x)
     floor = 1e-24 * np.maximum(cost, 1.0)

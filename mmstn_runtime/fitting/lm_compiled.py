@@ -17,14 +17,14 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from mmstn_runtime._jit import compiled
 
-from mmstn_runtime.core.tolerances import SMALL_ANGLE_SQ
+from mmstn_runtime.core.tolerances import SMALL_ANGLE_SQ  # passed in: numba freezes globals into its cache
 
 __all__ = ["levenberg_marquardt_few"]
 
 
-@njit(cache=True, nogil=True)
+@compiled()
 def _evaluate(Zw0, Zwb, sw, yw, Jt, root_prior, R, x, M, Xw, Ys):
     """Cost and ``M = [J r]ᵀ [J r]`` ``(P + 1, P + 1)`` (written into ``M``) of one problem at
     ``(R, x)``, as ``fit._evaluate``; ``Jt`` is that problem's buffer (its state's entries
@@ -63,7 +63,7 @@ def _evaluate(Zw0, Zwb, sw, yw, Jt, root_prior, R, x, M, Xw, Ys):
     return M[P, P]
 
 
-@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+@compiled(fastmath={"reassoc", "contract"})
 def _gram(Jt, M):
     """``M = Jt Jtᵀ`` (symmetric); the sums reassociated so that they vectorise (numba's
     ``np.dot`` calls BLAS through pointers that numba cannot cache)."""
@@ -77,7 +77,7 @@ def _gram(Jt, M):
             M[j, i] = v
 
 
-@njit(cache=True, nogil=True)
+@compiled()
 def _cholesky_solve(A, g, out):
     """``A⁻¹ g`` by Cholesky into ``out``; False (``out`` undefined) where a pivot is not > 0
     (not positive definite in floating point, or NaN), as LAPACK's dposv reports it."""
@@ -109,7 +109,7 @@ def _cholesky_solve(A, g, out):
     return True
 
 
-@njit(cache=True, nogil=True)
+@compiled()
 def _lu_solve(A, g, out):
     """``A⁻¹ g`` by LU with partial pivoting into ``out``; NaN where a pivot is exactly 0 (the
     array form maps numpy's LinAlgError to NaN)."""
@@ -141,11 +141,11 @@ def _lu_solve(A, g, out):
         out[i] = v / U[i, i]
 
 
-@njit(cache=True, nogil=True)
-def _step_rotation(d0, d1, d2, R, out):
+@compiled()
+def _step_rotation(d0, d1, d2, R, out, small_angle_sq):
     """``out = exp([d]x) R`` (``core.geometry.axis_angle_to_matrix_np``'s formula and series)."""
     t2 = d0 * d0 + d1 * d1 + d2 * d2
-    if t2 < SMALL_ANGLE_SQ:
+    if t2 < small_angle_sq:
         a = 1.0 - t2 / 6.0 + t2 * t2 / 120.0 - t2 * t2 * t2 / 5040.0
         b = 0.5 - t2 / 24.0 + t2 * t2 / 720.0 - t2 * t2 * t2 / 40320.0
     elif math.isfinite(t2):
@@ -165,8 +165,8 @@ def _step_rotation(d0, d1, d2, R, out):
             out[i, j] = E[i, 0] * R[0, j] + E[i, 1] * R[1, j] + E[i, 2] * R[2, j]
 
 
-@njit(cache=True, nogil=True)
-def _one_problem(Zw0, Zwb, sw, yw, Jt, root_prior, R, x, n_iter, tol):
+@compiled()
+def _one_problem(Zw0, Zwb, sw, yw, Jt, root_prior, R, x, n_iter, tol, small_angle_sq):
     """LM on one problem, in place on ``R (3, 3)`` and ``x (P,)``: ``(cost, iterations)``."""
     D, _, Lu = Zwb.shape
     P = D + 6
@@ -179,13 +179,10 @@ def _one_problem(Zw0, Zwb, sw, yw, Jt, root_prior, R, x, n_iter, tol):
     lam = 1e-3
     it = 0
     for it in range(1, n_iter + 1):
-        dmax = M[0, 0]
+        dmax = M[0, 0]  # the largest diagonal entry, NaN if any is (as np.maximum.reduce)
         for i in range(1, P):
-            dmax = max(dmax, M[i, i])  # NaN-propagating as np.maximum.reduce
-            if math.isnan(M[i, i]):
-                dmax = math.nan
-        if math.isnan(M[0, 0]):
-            dmax = math.nan
+            if M[i, i] > dmax or math.isnan(M[i, i]):
+                dmax = M[i, i]
         for i in range(P):
             for j in range(P):
                 A[i, j] = M[i, j]
@@ -199,7 +196,7 @@ def _one_problem(Zw0, Zwb, sw, yw, Jt, root_prior, R, x, n_iter, tol):
                 sol[i] = 0.0
             elif math.isinf(v):
                 sol[i] = 1.7976931348623157e308 if v > 0 else -1.7976931348623157e308
-        _step_rotation(-sol[0], -sol[1], -sol[2], R, R_new)
+        _step_rotation(-sol[0], -sol[1], -sol[2], R, R_new, small_angle_sq)
         for i in range(P):
             x_new[i] = x[i] - sol[i]
         c_new = _evaluate(Zw0, Zwb, sw, yw, Jt, root_prior, R_new, x_new, M_new, Xw, Ys)
@@ -219,11 +216,11 @@ def _one_problem(Zw0, Zwb, sw, yw, Jt, root_prior, R, x, n_iter, tol):
     return cost, it
 
 
-@njit(cache=True, nogil=True)
-def _problems(Zw0, Zwb, sw, yw, Jt, root_prior, R, x, n_iter, tol, cost, iters):
+@compiled()
+def _problems(Zw0, Zwb, sw, yw, Jt, root_prior, R, x, n_iter, tol, cost, iters, small_angle_sq):
     for n in range(x.shape[0]):
         cost[n], iters[n] = _one_problem(Zw0[n], Zwb[n], sw[n], yw[n], Jt[n], root_prior,
-                                         R[n], x[n], n_iter, tol[n])
+                                         R[n], x[n], n_iter, tol[n], small_angle_sq)
 
 
 def levenberg_marquardt_few(Zw0, Zwb, sw, yw, Jt, root_prior: float, R, x, n_iter: int, tol):
@@ -232,7 +229,7 @@ def levenberg_marquardt_few(Zw0, Zwb, sw, yw, Jt, root_prior: float, R, x, n_ite
     R, x = np.array(R, dtype=np.float64, order="C"), np.array(x, dtype=np.float64, order="C")
     cost, iters = np.empty(len(x)), np.zeros(len(x), dtype=np.int64)
     _problems(Zw0, Zwb, sw, yw, Jt, float(root_prior), R, x, int(n_iter),
-              np.ascontiguousarray(tol, dtype=np.float64), cost, iters)
+              np.ascontiguousarray(tol, dtype=np.float64), cost, iters, float(SMALL_ANGLE_SQ))
     return R, x, cost, int(iters.max()) if len(iters) else 0
 
 

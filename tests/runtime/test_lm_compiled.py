@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from mmstn_runtime.core.geometry import axis_angle_to_matrix_np
+from mmstn_runtime.core.tolerances import SMALL_ANGLE_SQ
 from mmstn_runtime.fitting import fit as F
 from mmstn_runtime.fitting import lm_compiled as K
 
@@ -58,9 +59,24 @@ def test_compiled_leaves_inputs_and_takes_no_steps_at_zero_iterations():
     R, x, cost, it = F._levenberg_marquardt(Z, y, sw, R0, x0, 0.1, 0, tol)
     assert it == 0
     assert np.array_equal(R, R_in) and np.array_equal(x, x_in)
-    assert np.array_equal(R0, R_in) and np.array_equal(x0, x_in)  # inputs untouched
     expect = F._evaluate(F._problem(Z, y, sw, 0.1, x0.shape[1]), R0, x0)[0]
     np.testing.assert_allclose(cost, expect, rtol=1e-13)
+    R, x, cost, it = F._levenberg_marquardt(Z, y, sw, R0, x0, 0.1, 100, tol)
+    assert it > 0 and not np.array_equal(x, x_in)
+    assert np.array_equal(R0, R_in) and np.array_equal(x0, x_in)  # the caller's arrays untouched
+
+
+def test_without_numba_the_array_form_takes_few_problems(monkeypatch):
+    """Where numba does not import, fewer than 16 problems take the array form: the same fit."""
+    Z, y, sw, R0, x0, tol = _problems(N=4)
+    compiled = F._levenberg_marquardt(Z, y, sw, R0, x0, 0.1, 100, tol)
+    calls = []
+    monkeypatch.setattr(F, "_compiled_lm", lambda: calls.append(1))  # returns None
+    array_form = F._levenberg_marquardt(Z, y, sw, R0, x0, 0.1, 100, tol)
+    assert calls
+    np.testing.assert_allclose(array_form[1], compiled[1], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(array_form[2], compiled[2], rtol=1e-12)
+    assert array_form[3] == compiled[3]
 
 
 def test_solvers():
@@ -85,6 +101,27 @@ def test_step_rotation_matches_geometry():
     rng = np.random.default_rng(4)
     R = axis_angle_to_matrix_np(rng.normal(size=(1, 3)))[0]
     out = np.empty((3, 3))
-    for d in (np.array([0.3, -0.7, 1.1]), np.array([1e-3, 2e-3, -1e-3])):  # series and closed form
-        K._step_rotation(d[0], d[1], d[2], R, out)
+    for d in (np.array([0.3, -0.7, 1.1]), np.array([1e-2, 2e-2, -1e-2])):  # closed form, series
+        assert (d @ d < SMALL_ANGLE_SQ) == (abs(d[0]) < 0.1)
+        K._step_rotation(d[0], d[1], d[2], R, out, SMALL_ANGLE_SQ)
         np.testing.assert_allclose(out, axis_angle_to_matrix_np(d[None])[0] @ R, rtol=0, atol=1e-15)
+
+
+def test_uncached_where_numba_cannot_cache(monkeypatch):
+    """No writable cache location: numba refuses cache=True; the kernels compile uncached."""
+    from mmstn_runtime import _jit
+    real, asked = _jit.njit, []
+
+    def njit(**options):
+        asked.append(options["cache"])
+        if options["cache"]:
+            raise RuntimeError("cannot cache function 'f': no locator available for file 'f.py'")
+        return real(**options)
+
+    monkeypatch.setattr(_jit, "njit", njit)
+
+    @_jit.compiled()
+    def f(a):
+        return a + 1
+
+    assert f(1) == 2 and asked == [True, False]

@@ -148,6 +148,7 @@ class TestCompiledSamplingMask:
             nz = scatter_normals(pts, faces)[..., 2]
             ref = ((planes.double().abs().amax(1) <= 1) & (nz < 0) & (valid > 0) & seen[:, 0])[:, None]
             p_fast, p_torch = planes.clone(), planes.clone()
+            assert V._compiled_mask_applies(p_fast, faces, V.grid_layout(faces, H, W), seen, valid), name
             fast = V.sampling_mask(p_fast, faces, valid, seen, hide=-4.0)
             with monkeypatch.context() as mp:
                 mp.setattr(V, "_compiled_mask_applies", lambda *a: False)
@@ -170,3 +171,20 @@ class TestCompiledSamplingMask:
         assert torch.equal(planes, before)  # no hide: unchanged
         assert V._compiled_mask_applies(planes, None, None, None)
         assert not V._compiled_mask_applies(planes.transpose(2, 3), None, None, None)  # strided: torch form
+
+    def test_gate_and_autograd(self):
+        from mmstn_runtime.core import visibility as V
+        g = torch.Generator().manual_seed(9)
+        planes = 1.3 * (2 * torch.rand(2, 2, 5, 6, generator=g) - 1)
+        # a valid of another shape: the torch form (which refuses this one, as before)
+        assert not V._compiled_mask_applies(planes, None, None, None, torch.ones(5, 4))
+        with pytest.raises(RuntimeError):
+            V.sampling_mask(planes.clone(), None, torch.ones(5, 4), None, -4.0)
+        # planes saved for backward and then hidden in place: autograd refuses, as for the torch form
+        leaf = planes.clone().requires_grad_()
+        p = leaf * 1.0
+        y = (p ** 2).sum()  # saves p
+        assert V._compiled_mask_applies(p, None, None, None)
+        V.sampling_mask(p, None, None, None, hide=-4.0)
+        with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+            y.backward()
