@@ -41,7 +41,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e '.[test,detect,onnx]'
-	$(PY) -c "import mmstn_runtime.fitting.lm_compiled as f, mmstn_runtime.core.mask_compiled as m; f.warm_up(); m.warm_up()"  # numba compiles once (cached)
+	$(PY) -c "from mmstn_runtime import _jit; _jit.warm_up()"  # numba compiles the kernels once (cached)
 	touch $@
 
 # Stage 1: source -> merged, hole-closed, centred model with its symmetric embedding.

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from numba import njit
 
-__all__ = ["compiled"]
+__all__ = ["compiled", "warm_up"]
 
 
 def compiled(**options):
@@ -20,3 +20,12 @@ def compiled(**options):
         except RuntimeError:  # "cannot cache function ...: no locator available"
             return njit(cache=False, nogil=True, **options)(function)
     return decorate
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel now: the fit's LM loop and node choice,
+    the STN's mask (``make venv`` runs this; else the first fit and STN call wait for it)."""
+    from mmstn_runtime.core import contour_compiled, mask_compiled
+    from mmstn_runtime.fitting import lm_compiled
+    for module in (lm_compiled, contour_compiled, mask_compiled):
+        module.warm_up()

@@ -392,17 +392,24 @@ def _lu_solve(A, g):
         return out
 
 
+class _Kernels(NamedTuple):
+    """The fit's compiled kernels (numba): the LM loop for a few problems, the node choice."""
+    lm: object  # lm_compiled.levenberg_marquardt_few
+    select: object  # contour_compiled.select_positions_compiled
+
+
 @functools.lru_cache(maxsize=1)
-def _compiled_lm():
-    """``lm_compiled.levenberg_marquardt_few``, or None where numba does not import (a broken
-    installation: the array form then, with a warning once). Imported on first use: numba's
-    import costs about 0.25-0.5 s, which only fits need."""
+def _compiled_kernels() -> Optional[_Kernels]:
+    """The compiled kernels, or None where numba does not import (a broken installation: the
+    NumPy forms then, with a warning once). Imported on first use: numba's import costs about
+    0.25-0.5 s, which only fits need."""
     try:
+        from mmstn_runtime.core.contour_compiled import select_positions_compiled
         from mmstn_runtime.fitting.lm_compiled import levenberg_marquardt_few
     except ImportError as e:
         warnings.warn(f"numba does not import ({e}): fit_landmarks takes its slower NumPy form")
         return None
-    return levenberg_marquardt_few
+    return _Kernels(levenberg_marquardt_few, select_positions_compiled)
 
 
 def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol):
@@ -418,9 +425,9 @@ def _levenberg_marquardt(Z, y, sw, R, x, prior: float, n_iter: int, tol):
     N, P = x.shape
     pb = _problem(Z, y, sw, prior, P)
     tol = np.broadcast_to(np.asarray(tol, dtype=np.float64), (N,)).copy()
-    few = _compiled_lm() if N < 16 else None
-    if few is not None:
-        return few(*pb, R, x, n_iter, tol)
+    kernels = _compiled_kernels() if N < 16 else None
+    if kernels is not None:
+        return kernels.lm(*pb, R, x, n_iter, tol)
     R, x = R.copy(), x.copy()
     cost, M = _evaluate(pb, R, x)
     floor = 1e-24 * np.maximum(cost, 1.0)
@@ -650,6 +657,8 @@ def _contour_rounds(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, cont
     if 3 * (D + 1) + 1 < Q:  # fit_shape=False: alpha = 0
         columns = np.concatenate([columns[:3 * (D + 1)], columns[-1:]], 0)
     solved = _Jaw(point, table[:, :D + 1], None)
+    kernels = _compiled_kernels()  # the node choice compiled (the same rule), else NumPy's
+    select = select_positions_np if kernels is None else kernels.select
     N = len(x)
     Zn = np.broadcast_to(Z, (N,) + Z.shape).copy()
     positions = np.full((N, len(used)), -1)  # none chosen yet: the first choice is a change
@@ -659,7 +668,7 @@ def _contour_rounds(tb: _Tables, Z, yS, swS, R, x, jaw, prior, n_iter, tol, cont
     loose = max(tol, CONTOUR_ROUND_TOL)
     go = np.arange(N)  # the problems not finished
     while len(go):
-        chosen = select_positions_np(_rows(R[go], x[go], D), outward, columns, len(used), C)  # (n, K')
+        chosen = select(_rows(R[go], x[go], D), outward, columns, len(used), C)  # (n, K')
         hold = (chosen == positions[go]).all(1) | (changes[go] >= max(1, contour_rounds))
         change = go[~hold]
         if len(change):

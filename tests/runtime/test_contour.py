@@ -320,3 +320,38 @@ class TestSynthLabels:
         with pytest.raises(SystemExit, match="available differs"):
             merge_synth.merge(str(tmp_path / "ac"), [str(tmp_path / "a"), str(tmp_path / "c")])
         assert not (tmp_path / "ac").exists()
+
+
+class TestCompiledChoice:
+    """contour_compiled.select_positions_compiled (the fit's node choice) against
+    contour.select_positions_np: the same rule, on random rows and columns (float64)."""
+
+    def test_same_choice_with_ties_and_hidden_curves(self):
+        from mmstn_runtime.core.contour import select_positions_np
+        from mmstn_runtime.core.contour_compiled import select_positions_compiled
+        rng = np.random.default_rng(11)
+        N, K, C, Q = 12, 5, 17, 13
+        columns = rng.normal(size=(Q, 3, K, C))
+        rows = rng.normal(size=(N, 2, Q))
+        outward = rng.normal(size=(K, 3))
+        direction = rows[:, :, :3] @ outward.T  # (N, 2, K)
+        # curve 1: nodes 4 and 9 equal and the best scored (row Q - 2 projects on the direction)
+        rows[:, :, Q - 2] = direction[:, :, 1]
+        columns[:, :, 1, 9] = columns[:, :, 1, 4]
+        columns[Q - 2, 0, 1, [4, 9]] = 1e3
+        # curve 3: nothing visible (zero cross products); node 0 the best scored
+        rows[:, :, Q - 1] = direction[:, :, 3]
+        columns[:, 2, 3] = 0.0
+        columns[Q - 1, 0, 3, 0] = 1e3
+        columns = columns.reshape(Q, 3 * K * C)
+        expect = select_positions_np(rows, outward, columns, K, C)
+        got = select_positions_compiled(rows, outward, columns, K, C)
+        assert got.shape == (N, K) and got.dtype == np.int64
+        assert np.array_equal(got, expect), (got, expect)
+        # the inputs reach every branch
+        p = np.einsum("nrq,qm->nrm", rows, columns).reshape(N, 2, 3, K, C)
+        score = (p[:, :, 0] * direction[..., None]).sum(1)  # (N, K, C)
+        assert (got != score.argmax(-1)).any()  # the best score hidden somewhere
+        assert (got[:, 3] == 0).all()  # no visible node: the best scored
+        assert (got[:, 1] == 4).any() and not (got[:, 1] == 9).any()  # equal and visible: the first
+        assert len(np.unique(got)) > 3

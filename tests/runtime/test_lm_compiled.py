@@ -71,7 +71,7 @@ def test_without_numba_the_array_form_takes_few_problems(monkeypatch):
     Z, y, sw, R0, x0, tol = _problems(N=4)
     compiled = F._levenberg_marquardt(Z, y, sw, R0, x0, 0.1, 100, tol)
     calls = []
-    monkeypatch.setattr(F, "_compiled_lm", lambda: calls.append(1))  # returns None
+    monkeypatch.setattr(F, "_compiled_kernels", lambda: calls.append(1))  # returns None
     array_form = F._levenberg_marquardt(Z, y, sw, R0, x0, 0.1, 100, tol)
     assert calls
     np.testing.assert_allclose(array_form[1], compiled[1], rtol=0, atol=1e-10)
