@@ -18,7 +18,7 @@ import os
 import random
 import shutil
 import time
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import numpy as np
 import torch
@@ -439,15 +439,19 @@ def _write_pictures(out_dir: str, stn, localiser, val_loader, skipped: int) -> N
         log.warning("%d unreadable image(s) were skipped", skipped)
 
 
-def _train(cfg: dict, data, out_dir, max_steps: Optional[int], resume: bool, val,
-           progress: Optional[bool], overwrite: bool) -> dict:
-    rank, world, device = _start_process(cfg)
-    seed = cfg["run"]["seed"]
-    out_dir = os.fspath(out_dir)
-    if rank == 0:
-        os.makedirs(out_dir, exist_ok=True)
-    ckpt_path = os.path.join(out_dir, "checkpoint.pt")
+class _Parts(NamedTuple):
+    """What a run trains (:func:`_build`): the model, the data sets, the localiser (bare, and
+    as trained: wrapped for DDP when there are several processes), the STN, the optimizer."""
+    model: object
+    train_ds: object
+    val_ds: object
+    localiser: torch.nn.Module
+    train_loc: torch.nn.Module
+    stn: MorphableSTN
+    optimizer: torch.optim.Optimizer
 
+
+def _build(cfg: dict, data, val, out_dir: str, resume: bool, device, world: int, rank: int) -> _Parts:
     model = load_model(cfg, device)
     train_ds, val_ds = make_datasets(cfg, data, val, model.n_params)
     if train_ds.scheme is not None and len(model.landmarks(cfg["model"]["landmark_set"])[0]) \
@@ -469,56 +473,45 @@ def _train(cfg: dict, data, out_dir, max_steps: Optional[int], resume: bool, val
     warning = balance_warning(cfg["loss"])
     if warning and rank == 0:
         log.warning("%s", warning)
-    B = cfg["optim"]["batch_size"]
-    if B % world:
-        raise ConfigError(f"optim.batch_size {B} must be divisible by the {world} processes")
-    local_B = B // world
-    sampler = ResumableSampler(train_ds, world, rank, shuffle=True, seed=seed, drop_last=True)
-    steps_per_epoch = len(sampler.base) // local_B
-    if steps_per_epoch < 1:
-        raise DatasetError(f"{_label(data)}: {len(train_ds)} training images are fewer than one batch "
-                           f"of {B}")
-    horizon = _horizon(cfg, steps_per_epoch, max_steps)
-    state = {"step": 0, "epoch": 0, "batch_in_epoch": 0, "world": world, "device": device,
-             "max_steps": horizon, "sums": np.zeros(5), "n_sum": 0, "images": 0.0,
-             "seconds": 0.0, "skipped": 0, "last_val": {}, "wall0": 0.0, "best_val": math.inf}
+    return _Parts(model, train_ds, val_ds, localiser, train_loc, stn, optimizer)
+
+
+def _start(cfg: dict, parts: _Parts, state: dict, out_dir: str, ckpt_path: str, resume: bool,
+           max_steps: Optional[int], rank: int, overwrite: bool):
+    """A new run's scheduler, or the checkpoint's state restored (``--resume``; ``state`` in
+    place); then config.json. Returns ``(scheduler, the schedule's horizon)``."""
+    horizon = state["max_steps"]
     if resume and not os.path.isfile(ckpt_path):
         raise ValueError(f"{ckpt_path}: --resume given but there is no checkpoint to continue from")
     sched_horizon = horizon
     if resume:
         ck = read_checkpoint(ckpt_path)
-        if ck.get("world_size", 1) != world:
+        if ck.get("world_size", 1) != state["world"]:
             log.warning("checkpoint was written with %s process(es), resuming with %d: the "
-                        "data order after the resume point differs", ck.get("world_size"), world)
-        scheduler, sched_horizon = _restore(ck, ckpt_path, localiser, optimizer, cfg, state,
+                        "data order after the resume point differs", ck.get("world_size"), state["world"])
+        scheduler, sched_horizon = _restore(ck, ckpt_path, parts.localiser, parts.optimizer, cfg, state,
                                             max_steps, rank)
         if rank == 0:
             truncate_metrics(os.path.join(out_dir, "metrics.csv"), state["step"])
             log.info("resumed from %s at step %d (epoch %d, batch %d)", ckpt_path,
                      state["step"], state["epoch"], state["batch_in_epoch"])
     else:
-        scheduler = make_scheduler(cfg, optimizer, horizon)
+        scheduler = make_scheduler(cfg, parts.optimizer, horizon)
         if rank == 0 and overwrite:
             _remove_previous_outputs(out_dir)
     if rank == 0:
         write_text(os.path.join(out_dir, "config.json"), json.dumps(cfg, indent=1) + "\n")
+    return scheduler, sched_horizon
 
-    loader, val_loader = _loaders(cfg, train_ds, val_ds, sampler, local_B, seed)
-    hooks = _RunHooks(cfg, out_dir, rank, world, model, stn, localiser, optimizer, scheduler,
-                      sched_horizon, val_loader, local_B, steps_per_epoch, state, progress)
-    t_start = hooks.t_start
-    # run.max_minutes: a wall-clock budget for this invocation (0 = none); the run then ends
-    # as at its last step (validation, checkpoint), with the schedule where it is
-    budget = cfg["run"]["max_minutes"]
-    state["deadline"] = t_start + 60.0 * budget if budget > 0 else math.inf
-    if not resume and cfg["log"]["val_at_start"] and val_loader is not None:
-        hooks.write_row(hooks.validate())  # the untrained localiser, for reference
-    # --resume of a run already at its last step: its last row and checkpoint stand as written
-    finished_before = resume and state["step"] >= state["max_steps"]
+
+def _epochs(cfg: dict, parts: _Parts, scheduler, loader, sampler, hooks, state: dict,
+            local_B: int, steps_per_epoch: int) -> None:
+    """Train epoch by epoch (``state`` in place) until the last step, a validation and
+    checkpoint every ``log.val_every_epochs`` epochs; a run stopped early (its budget) ends."""
     while state["step"] < state["max_steps"]:
         sampler.set_epoch(state["epoch"], state["batch_in_epoch"] * local_B)
-        finished = train_one_epoch(stn, train_loc, optimizer, scheduler, loader, cfg, state,
-                                   {"after_step": hooks.after_step})
+        finished = train_one_epoch(parts.stn, parts.train_loc, parts.optimizer, scheduler, loader, cfg,
+                                   state, {"after_step": hooks.after_step})
         if finished and state["batch_in_epoch"] >= steps_per_epoch:
             state["epoch"] += 1
             state["batch_in_epoch"] = 0
@@ -529,6 +522,45 @@ def _train(cfg: dict, data, out_dir, max_steps: Optional[int], resume: bool, val
                 hooks.checkpoint()
         elif not finished:
             break
+
+
+def _train(cfg: dict, data, out_dir, max_steps: Optional[int], resume: bool, val,
+           progress: Optional[bool], overwrite: bool) -> dict:
+    rank, world, device = _start_process(cfg)
+    seed = cfg["run"]["seed"]
+    out_dir = os.fspath(out_dir)
+    if rank == 0:
+        os.makedirs(out_dir, exist_ok=True)
+    ckpt_path = os.path.join(out_dir, "checkpoint.pt")
+    parts = _build(cfg, data, val, out_dir, resume, device, world, rank)
+    B = cfg["optim"]["batch_size"]
+    if B % world:
+        raise ConfigError(f"optim.batch_size {B} must be divisible by the {world} processes")
+    local_B = B // world
+    sampler = ResumableSampler(parts.train_ds, world, rank, shuffle=True, seed=seed, drop_last=True)
+    steps_per_epoch = len(sampler.base) // local_B
+    if steps_per_epoch < 1:
+        raise DatasetError(f"{_label(data)}: {len(parts.train_ds)} training images are fewer than one batch "
+                           f"of {B}")
+    horizon = _horizon(cfg, steps_per_epoch, max_steps)
+    state = {"step": 0, "epoch": 0, "batch_in_epoch": 0, "world": world, "device": device,
+             "max_steps": horizon, "sums": np.zeros(5), "n_sum": 0, "images": 0.0,
+             "seconds": 0.0, "skipped": 0, "last_val": {}, "wall0": 0.0, "best_val": math.inf}
+    scheduler, sched_horizon = _start(cfg, parts, state, out_dir, ckpt_path, resume, max_steps, rank,
+                                      overwrite)
+    loader, val_loader = _loaders(cfg, parts.train_ds, parts.val_ds, sampler, local_B, seed)
+    hooks = _RunHooks(cfg, out_dir, rank, world, parts.model, parts.stn, parts.localiser, parts.optimizer,
+                      scheduler, sched_horizon, val_loader, local_B, steps_per_epoch, state, progress)
+    t_start = hooks.t_start
+    # run.max_minutes: a wall-clock budget for this invocation (0 = none); the run then ends
+    # as at its last step (validation, checkpoint), with the schedule where it is
+    budget = cfg["run"]["max_minutes"]
+    state["deadline"] = t_start + 60.0 * budget if budget > 0 else math.inf
+    if not resume and cfg["log"]["val_at_start"] and val_loader is not None:
+        hooks.write_row(hooks.validate())  # the untrained localiser, for reference
+    # --resume of a run already at its last step: its last row and checkpoint stand as written
+    finished_before = resume and state["step"] >= state["max_steps"]
+    _epochs(cfg, parts, scheduler, loader, sampler, hooks, state, local_B, steps_per_epoch)
     if finished_before:
         figs = dict(state["last_val"])
         if rank == 0:
@@ -540,7 +572,7 @@ def _train(cfg: dict, data, out_dir, max_steps: Optional[int], resume: bool, val
     wall = time.perf_counter() - t_start
     hooks.close()
     if rank == 0:
-        _write_pictures(out_dir, stn, localiser, val_loader, state["skipped"])
+        _write_pictures(out_dir, parts.stn, parts.localiser, val_loader, state["skipped"])
     if world > 1:
         dist.barrier()
         dist.destroy_process_group()
