@@ -106,57 +106,23 @@ def evaluate(stn, localiser, loader, device=None, scheme: Optional[str] = None) 
                 lm_cnt = torch.zeros(err.shape[1], dtype=torch.float64)
             lm_sum += torch.nan_to_num(err).double().sum(0)
             lm_cnt += usable.double().sum(0)
-            theta_true = batch["theta"]
-            synthetic = bool(torch.isfinite(theta_true).all())
-            if synthetic:
-                th_true = theta_true.to(device, out.theta.dtype)
-                pose_true = torch.rad2deg(_euler_of(th_true[:, :3])).cpu()
-                perr = pose_errors(out.theta[:, :3].cpu(), pose_true)
-                aerr = ((out.theta[:, 6:] - th_true[:, 6:]) ** 2).mean(-1).sqrt().cpu()
-                ref = stn(images, th_true)
+            synth = _synthetic_truth(stn, images, out, batch["theta"], device)
             for b in range(batch["n"]):
                 idx = int(batch["index"][b])
                 rec = records[idx] if records is not None else None
-                row = {"index": idx, "path": rec.path if rec is not None else None}
                 p_img = crop_to_image(pred[b].double().numpy(), batch["box"][b, :3].tolist(),
                                       images.shape[-1])
                 p_img[~avail.numpy()] = np.nan
                 pred_image.append(p_img)
-                n_use = int(usable[b].sum())
-                row["n_landmarks"] = n_use
-                row["landmark_px"] = float(np.nanmean(err[b].numpy())) if n_use else math.nan
-                side = float(batch["box"][b, 2])
-                row["landmark_image_px"] = row["landmark_px"] * side / images.shape[-1]
-                if eyes is not None and bool(usable[b, list(eyes)].all()):
-                    iod = float(torch.linalg.vector_norm(target[b, eyes[0]] - target[b, eyes[1]]))
-                    row["nme"] = row["landmark_px"] / iod if iod > 0 else math.nan
-                else:
-                    row["nme"] = math.nan
-                if synthetic:
-                    row["yaw_deg"], row["pitch_deg"], row["roll_deg"] = perr[b].tolist()
-                    row["alpha"] = float(aerr[b])
-                    row["texture"] = math.nan
-                    if rec is not None and "labels" in rec.extra:
-                        vis = vis_reader.get(rec.extra["labels"], rec.extra["synthetic_index"])
-                        if vis.shape == tuple(out.sampled.shape[-2:]):
-                            v = torch.from_numpy(vis > 0).to(device)
-                            d = (out.sampled[b] - ref.sampled[b])[:, v]  # (C, n)
-                            if d.numel():
-                                row["texture"] = float((d.double() ** 2).mean().sqrt())
+                row = _landmark_row(idx, rec, err[b], usable[b], target[b], eyes,
+                                    float(batch["box"][b, 2]), images.shape[-1])
+                if synth is not None:
+                    row.update(_synthetic_row(synth, b, rec, out, vis_reader, device))
                 per_image.append(row)
     finally:
         vis_reader.close()
         localiser.train(was_training)
-    keys = ["landmark_px", "landmark_image_px", "nme", "yaw_deg", "pitch_deg", "roll_deg",
-            "alpha", "texture"]
-    summary = {"n_images": len(per_image), "n_skipped": len(skipped)}
-    for k in keys:
-        vals = np.array([r[k] for r in per_image if k in r], dtype=np.float64)
-        vals = vals[np.isfinite(vals)]
-        if len(vals):
-            summary[k] = float(vals.mean())
-            if k in ("landmark_px", "nme", "landmark_image_px"):
-                summary[k + "_median"] = float(np.median(vals))
+    summary = _summary(per_image, len(skipped))
     per_landmark = (lm_sum / lm_cnt.clamp_min(1)).numpy() if lm_sum is not None else np.zeros(0)
     if lm_cnt is not None:
         per_landmark[lm_cnt.numpy() == 0] = np.nan
@@ -166,6 +132,67 @@ def evaluate(stn, localiser, loader, device=None, scheme: Optional[str] = None) 
             "skipped": sorted(skipped),
             "skipped_records": ([r for r in records if r.path in skipped]
                                 if records is not None else None)}
+
+
+def _synthetic_truth(stn, images, out, theta_true, device):
+    """For a batch of synthetic faces (their theta known): ``(pose errors (B, 3) deg, alpha
+    RMS error (B,), the STN's output at the true theta)``; None for real faces."""
+    if not bool(torch.isfinite(theta_true).all()):
+        return None
+    th_true = theta_true.to(device, out.theta.dtype)
+    pose_true = torch.rad2deg(_euler_of(th_true[:, :3])).cpu()
+    perr = pose_errors(out.theta[:, :3].cpu(), pose_true)
+    aerr = ((out.theta[:, 6:] - th_true[:, 6:]) ** 2).mean(-1).sqrt().cpu()
+    return perr, aerr, stn(images, th_true)
+
+
+def _landmark_row(idx: int, rec, err, usable, target, eyes, side: float, size: int) -> dict:
+    """One image's landmark figures: ``err (L,)`` input px (NaN where not usable), ``usable
+    (L,)``, ``target (L, 2)``; ``side`` the crop's side in image px, ``size`` the input's."""
+    row = {"index": idx, "path": rec.path if rec is not None else None}
+    n_use = int(usable.sum())
+    row["n_landmarks"] = n_use
+    row["landmark_px"] = float(np.nanmean(err.numpy())) if n_use else math.nan
+    row["landmark_image_px"] = row["landmark_px"] * side / size
+    if eyes is not None and bool(usable[list(eyes)].all()):
+        iod = float(torch.linalg.vector_norm(target[eyes[0]] - target[eyes[1]]))
+        row["nme"] = row["landmark_px"] / iod if iod > 0 else math.nan
+    else:
+        row["nme"] = math.nan
+    return row
+
+
+def _synthetic_row(synth, b: int, rec, out, vis_reader, device) -> dict:
+    """A synthetic face's pose (deg), alpha and texture errors (the texture over the texels its
+    label file marks visible; NaN without one)."""
+    perr, aerr, ref = synth
+    row = {}
+    row["yaw_deg"], row["pitch_deg"], row["roll_deg"] = perr[b].tolist()
+    row["alpha"] = float(aerr[b])
+    row["texture"] = math.nan
+    if rec is not None and "labels" in rec.extra:
+        vis = vis_reader.get(rec.extra["labels"], rec.extra["synthetic_index"])
+        if vis.shape == tuple(out.sampled.shape[-2:]):
+            v = torch.from_numpy(vis > 0).to(device)
+            d = (out.sampled[b] - ref.sampled[b])[:, v]  # (C, n)
+            if d.numel():
+                row["texture"] = float((d.double() ** 2).mean().sqrt())
+    return row
+
+
+def _summary(per_image: List[Dict], n_skipped: int) -> dict:
+    """Means over the images where a figure is finite (and medians of the landmark ones)."""
+    keys = ["landmark_px", "landmark_image_px", "nme", "yaw_deg", "pitch_deg", "roll_deg",
+            "alpha", "texture"]
+    summary = {"n_images": len(per_image), "n_skipped": n_skipped}
+    for k in keys:
+        vals = np.array([r[k] for r in per_image if k in r], dtype=np.float64)
+        vals = vals[np.isfinite(vals)]
+        if len(vals):
+            summary[k] = float(vals.mean())
+            if k in ("landmark_px", "nme", "landmark_image_px"):
+                summary[k + "_median"] = float(np.median(vals))
+    return summary
 
 
 def _euler_of(r: torch.Tensor) -> torch.Tensor:
