@@ -126,15 +126,10 @@ def _skipped_note(n_skipped: int, scored: bool) -> str:
 
 def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_size, label,
                      model_path, threads, jaw=None, device="cpu", flip_average=False):
-    import functools
-
-    from torch.utils.data import DataLoader
-
-    from mmstn_runtime.learning.data import FaceDataset, collate_with_flips, open_records
+    from mmstn_runtime.learning.data import open_records
     from mmstn_runtime.learning.data.readers import DatasetError
-    from mmstn_runtime.learning.evaluate import evaluate, write_ced_png
-    from mmstn_runtime.learning.landmark_metrics import score_landmarks, summary_rows, write_landmark_report
-    from mmstn_runtime.learning.predictions import check_one_file_per_face, write_predictions
+    from mmstn_runtime.learning.evaluate import evaluate
+    from mmstn_runtime.learning.predictions import check_one_file_per_face
 
     _threads(threads)
     stn, localiser, cfg = _load_checkpoint(checkpoint, model_path, jaw, device, flip_average)
@@ -150,13 +145,7 @@ def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_siz
             check_one_file_per_face(recs, dataset)
         except DatasetError as e:
             raise _fail(e) from None
-    ds = FaceDataset(recs, cfg["data"]["input_size"], crop or cfg["data"]["crop"],
-                     cfg["data"]["margin"] if margin is None else margin,
-                     n_landmarks=len(stn.model.landmarks(stn.landmark_set)[0]),
-                     n_params=stn.model.n_params)
-    loader = DataLoader(ds, batch_size=batch_size, shuffle=False,
-                        collate_fn=functools.partial(collate_with_flips, scheme=ds.scheme,
-                                                     flips=False))
+    loader = _eval_loader(stn, cfg, recs, crop, margin, batch_size)
     try:
         res = evaluate(stn, localiser, loader)
     except ValueError as e:
@@ -173,6 +162,48 @@ def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_siz
     names = stn.model.landmark_names(stn.landmark_set)
     extra = {"summary": s, "per_image": res["per_image"], "checkpoint": os.path.abspath(checkpoint),
              "dataset": os.path.abspath(dataset), "skipped": res["skipped"]}
+    rows = _summary_rows(s, scored)
+    # an unreadable image's faces: predicted nowhere (NaN), so an annotated one is a failure
+    all_recs = (res["records"] or []) + (res["skipped_records"] or [])
+    all_pred = np.concatenate([res["pred_image"],
+                               np.full((len(res["skipped_records"] or []),) + res["pred_image"].shape[1:],
+                                       np.nan)])
+    annotated = [i for i, r in enumerate(all_recs)
+                 if r.scheme == "ibug68" and r.confidence is not None and r.confidence.sum() > 0]
+    if scored and annotated:
+        extra["jaw"] = stn.jaw
+        rows += _write_scored(out_dir, dataset, all_recs, all_pred, annotated, label, names, extra)
+        written = "metrics.json, per_landmark.csv, ced.png, predictions/"
+    else:
+        _write_unscored(out_dir, names, res, extra, label)
+        written = "metrics.json, per_landmark.csv, ced.png"
+    _echo_rows(rows)
+    worst = [(e, n) for n, e in zip(names, res["per_landmark"]) if np.isfinite(e)]
+    if worst:
+        worst.sort(reverse=True)
+        click.echo("worst landmarks (input px): " + ", ".join(f"{n} {e:.2f}" for e, n in worst[:5]))
+    click.echo(f"wrote {out_dir}/{written}")
+
+
+def _eval_loader(stn, cfg, recs, crop, margin, batch_size):
+    """The evaluation's DataLoader: the checkpoint's crop and input size, no flips."""
+    import functools
+
+    from torch.utils.data import DataLoader
+
+    from mmstn_runtime.learning.data import FaceDataset, collate_with_flips
+
+    ds = FaceDataset(recs, cfg["data"]["input_size"], crop or cfg["data"]["crop"],
+                     cfg["data"]["margin"] if margin is None else margin,
+                     n_landmarks=len(stn.model.landmarks(stn.landmark_set)[0]),
+                     n_params=stn.model.n_params)
+    return DataLoader(ds, batch_size=batch_size, shuffle=False,
+                      collate_fn=functools.partial(collate_with_flips, scheme=ds.scheme,
+                                                   flips=False))
+
+
+def _summary_rows(s: dict, scored: bool) -> list:
+    """The printed rows of ``evaluate``'s summary: (label, text)."""
     rows = [("images", f"{s['n_images']}" + _skipped_note(s["n_skipped"], scored))]
     for k, text in (("landmark_px", "landmark error (input px)"),
                     ("landmark_image_px", "landmark error (image px)"), ("nme", "NME (IOD)"),
@@ -185,41 +216,39 @@ def _eval_checkpoint(checkpoint, dataset, out_dir, kind, crop, margin, batch_siz
             unit = " %" if k == "nme" else ""
             rows.append((text, f"mean {scale * s[k]:.3f}{unit}"
                          + (f", median {scale * med:.3f}{unit}" if med is not None else "")))
-    # an unreadable image's faces: predicted nowhere (NaN), so an annotated one is a failure
-    all_recs = (res["records"] or []) + (res["skipped_records"] or [])
-    all_pred = np.concatenate([res["pred_image"],
-                               np.full((len(res["skipped_records"] or []),) + res["pred_image"].shape[1:],
-                                       np.nan)])
-    annotated = [i for i, r in enumerate(all_recs)
-                 if r.scheme == "ibug68" and r.confidence is not None and r.confidence.sum() > 0]
-    if scored and annotated:
-        names_all = write_predictions(os.path.join(out_dir, "predictions"), all_recs,
-                                      all_pred, dataset)  # every face, annotated or not
-        recs_a = [all_recs[i] for i in annotated]
-        pred = all_pred[annotated]
-        stems = [names_all[i] for i in annotated]
-        gt = np.stack([np.where(r.confidence[:, None] > 0, r.landmarks, np.nan) for r in recs_a])
-        scores = score_landmarks(pred, gt)
-        yaw_rows, yaw_figures = _yaw_figures(dataset, stems, scores, out_dir, label)
-        if yaw_figures is not None:
-            extra["by_yaw_68_box"] = yaw_figures
-        extra["jaw"] = stn.jaw
-        write_landmark_report(out_dir, scores, stems, label, names, extra)
-        rows += summary_rows(scores) + yaw_rows
-        written = "metrics.json, per_landmark.csv, ced.png, predictions/"
-    else:
-        per = [f"{i},{n},{'' if not np.isfinite(e) else f'{e:.4f}'}"
-               for i, (n, e) in enumerate(zip(names, res["per_landmark"]))]
-        write_text(os.path.join(out_dir, "per_landmark.csv"),
-                   "index,name,mean_error_px\n" + "\n".join(per) + "\n")
-        write_text(os.path.join(out_dir, "metrics.json"),
-                   json.dumps(extra, indent=2, default=float))
-        nme = np.array([r["nme"] for r in res["per_image"]], dtype=float)
-        write_ced_png(os.path.join(out_dir, "ced.png"), {label: nme})
-        written = "metrics.json, per_landmark.csv, ced.png"
-    _echo_rows(rows)
-    worst = [(e, n) for n, e in zip(names, res["per_landmark"]) if np.isfinite(e)]
-    if worst:
-        worst.sort(reverse=True)
-        click.echo("worst landmarks (input px): " + ", ".join(f"{n} {e:.2f}" for e, n in worst[:5]))
-    click.echo(f"wrote {out_dir}/{written}")
+    return rows
+
+
+def _write_scored(out_dir, dataset, all_recs, all_pred, annotated, label, names, extra) -> list:
+    """iBUG-68 data: predictions/ (every face), then the 300-W figures of the annotated faces
+    (metrics.json, per_landmark.csv, ced.png; by yaw where the data has it). Returns the
+    printed rows."""
+    from mmstn_runtime.learning.landmark_metrics import score_landmarks, summary_rows, write_landmark_report
+    from mmstn_runtime.learning.predictions import write_predictions
+
+    names_all = write_predictions(os.path.join(out_dir, "predictions"), all_recs,
+                                  all_pred, dataset)  # every face, annotated or not
+    recs_a = [all_recs[i] for i in annotated]
+    pred = all_pred[annotated]
+    stems = [names_all[i] for i in annotated]
+    gt = np.stack([np.where(r.confidence[:, None] > 0, r.landmarks, np.nan) for r in recs_a])
+    scores = score_landmarks(pred, gt)
+    yaw_rows, yaw_figures = _yaw_figures(dataset, stems, scores, out_dir, label)
+    if yaw_figures is not None:
+        extra["by_yaw_68_box"] = yaw_figures
+    write_landmark_report(out_dir, scores, stems, label, names, extra)
+    return summary_rows(scores) + yaw_rows
+
+
+def _write_unscored(out_dir, names, res, extra, label) -> None:
+    """Other data: per_landmark.csv (mean error, input px), metrics.json, ced.png of the NME."""
+    from mmstn_runtime.learning.evaluate import write_ced_png
+
+    per = [f"{i},{n},{'' if not np.isfinite(e) else f'{e:.4f}'}"
+           for i, (n, e) in enumerate(zip(names, res["per_landmark"]))]
+    write_text(os.path.join(out_dir, "per_landmark.csv"),
+               "index,name,mean_error_px\n" + "\n".join(per) + "\n")
+    write_text(os.path.join(out_dir, "metrics.json"),
+               json.dumps(extra, indent=2, default=float))
+    nme = np.array([r["nme"] for r in res["per_image"]], dtype=float)
+    write_ced_png(os.path.join(out_dir, "ced.png"), {label: nme})
