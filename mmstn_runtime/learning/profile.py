@@ -376,14 +376,7 @@ def write_profiles(model, records, out_dir, seed: int = 0,
     Returns:
         a summary dict (counts, seconds, fit error).
     """
-    import multiprocessing
     import time
-
-    import h5py
-    from tqdm import tqdm
-
-    from mmstn_format.atomic import save_pil
-    from mmstn_runtime.fitting.fit import fit_landmarks
 
     records = [r for r in records if r.scheme == JAW_SET and r.confidence is not None
                and r.confidence.sum() >= 4]
@@ -395,7 +388,24 @@ def write_profiles(model, records, out_dir, seed: int = 0,
     for sub in ("images", "pts/contour", "pts/3d"):
         os.makedirs(os.path.join(out_dir, sub), exist_ok=True)
     t0 = time.perf_counter()
-    # --- the fits, batched (0-based points, the jaw on its contour)
+    thetas, errors = _fit_records(model, records, progress)
+    results = _profile_records((model, out_dir, seed, settings, records, thetas, sheet_faces),
+                               len(records), workers, progress)
+    seconds = time.perf_counter() - t0
+    n = _write_labels(out_dir, results, errors, model, seed, settings)
+    _write_contact_sheet(out_dir, results, records, sheet_faces)
+    return {"faces": len(records), "views": n, "seconds": seconds,
+            "per_view_ms": 1000 * seconds / max(n, 1),
+            "fit_error_px_median": float(np.median(errors)), "seed": seed}
+
+
+def _fit_records(model, records, progress: bool):
+    """The fits, batched (0-based points, the jaw on its contour): ``(theta (N, P), mean
+    error (N,) px)``."""
+    from tqdm import tqdm
+
+    from mmstn_runtime.fitting.fit import fit_landmarks
+
     lms = np.stack([np.where(r.confidence[:, None] > 0, r.landmarks, 0.0) for r in records])
     conf = np.stack([r.confidence for r in records]).astype(np.float64)
     thetas, errors = [], []
@@ -403,24 +413,36 @@ def write_profiles(model, records, out_dir, seed: int = 0,
         res = fit_landmarks(model, torch.from_numpy(lms[a:a + 64]), torch.from_numpy(conf[a:a + 64]))
         thetas.append(res.theta.double().numpy())
         errors.append(res.mean_error.double().numpy())
-    thetas, errors = np.concatenate(thetas), np.concatenate(errors)
-    init = (model, out_dir, seed, settings, records, thetas, sheet_faces)
-    bar = dict(total=len(records), desc="profile", unit="face", disable=not progress)
+    return np.concatenate(thetas), np.concatenate(errors)
+
+
+def _profile_records(init, n: int, workers: int, progress: bool) -> list:
+    """Every face's views (:func:`_profile_record`), in ``workers`` forked processes or here."""
+    import multiprocessing
+
+    from tqdm import tqdm
+
+    bar = dict(total=n, desc="profile", unit="face", disable=not progress)
     if workers > 1:
         ctx = multiprocessing.get_context("fork")
         with ctx.Pool(workers, _worker_init, init) as pool:
-            results = list(tqdm(pool.imap(_profile_record, range(len(records)), chunksize=2), **bar))
+            results = list(tqdm(pool.imap(_profile_record, range(n), chunksize=2), **bar))
     else:
         threads = torch.get_num_threads()
         try:
             _worker_init(*init)
-            results = list(tqdm(map(_profile_record, range(len(records))), **bar))
+            results = list(tqdm(map(_profile_record, range(n)), **bar))
         finally:
             torch.set_num_threads(threads)
     _WORKER.clear()
-    seconds = time.perf_counter() - t0
+    return results
+
+
+def _write_labels(out_dir: str, results: list, errors, model, seed: int, settings) -> int:
+    """labels.h5 (through a temporary file and a rename); returns the number of views."""
+    import h5py
+
     views = [v for r in results for v in r["views"]]
-    n = len(views)
     H, W = views[0].visibility.shape
     src = [os.path.relpath(os.path.abspath(r["source"]), os.path.abspath(out_dir))
            for r in results for _ in r["views"]]
@@ -453,6 +475,13 @@ def write_profiles(model, records, out_dir, seed: int = 0,
         f.attrs["euler"] = "R = Rz(roll) Rx(pitch) Ry(yaw); pose_deg = yaw, pitch, roll"
         f.attrs["jaw"] = "points: contour (visible silhouette); points_3d: 3d (frontal nodes)"
     os.replace(tmp, os.path.join(out_dir, "labels.h5"))
+    return len(views)
+
+
+def _write_contact_sheet(out_dir: str, results: list, records, sheet_faces: int) -> None:
+    """contact_sheet.png: the first ``sheet_faces`` photos with their views (when drawn)."""
+    from mmstn_format.atomic import save_pil
+
     rows = []
     for r, rec in zip(results[:sheet_faces], records):
         if "photo" in r:
@@ -460,6 +489,3 @@ def write_profiles(model, records, out_dir, seed: int = 0,
                         + [(v.image, v.points, v.points_3d, f"yaw {v.pose_deg[0]:+.0f}") for v in r["views"]])
     if rows:
         save_pil(draw_views(rows), os.path.join(out_dir, "contact_sheet.png"))
-    return {"faces": len(records), "views": n, "seconds": seconds,
-            "per_view_ms": 1000 * seconds / max(n, 1),
-            "fit_error_px_median": float(np.median(errors)), "seed": seed}
