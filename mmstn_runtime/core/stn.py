@@ -275,6 +275,14 @@ class MorphableSTN(nn.Module):
         lms[:, a.point] = chosen.transpose(0, 2, 1)
         return lms
 
+    def _stencil_source(self):
+        """The landmark set's bilinear stencil on the grid and its jaw curves, as both paths
+        gather them: ``(index (L, 4) flat grid indices, weight (L, 4), curves or None)``."""
+        m = self.model
+        uv, _ = m.landmarks(self.landmark_set, self.jaw)
+        index, weight = landmark_weights(uv, m.height, m.width)
+        return index, weight, m.contour(self.landmark_set) if self.jaw == "contour" else None
+
     def _stencil_arrays(self) -> StencilArrays:
         """The no-grad path's :class:`StencilArrays`, built on its first use and kept while the
         model's landmark and curve tensors are unchanged (indices and weights only: a new mean
@@ -288,11 +296,9 @@ class MorphableSTN(nn.Module):
         cached = getattr(self, "_arrays_cache", None)
         if cached is not None and cached[0] == key:
             return cached[1]
-        uv, _ = m.landmarks(self.landmark_set, self.jaw)
-        curves = m.contour(self.landmark_set) if self.jaw == "contour" else None
+        index, weight, curves = self._stencil_source()
         if curves is not None and len(curves.point) == 0:
             curves = None
-        index, weight = landmark_weights(uv, m.height, m.width)  # (L, 4)
         corners = index.reshape(-1).cpu().numpy()
         weight = weight.detach().cpu().numpy().astype(np.float64)
         if curves is None:
@@ -310,15 +316,12 @@ class MorphableSTN(nn.Module):
         per ``stacked`` (rebuilt when the model's mean or basis change, or every call when they
         are trainable and ``stacked`` carries a gradient): the bilinear stencil's columns and
         weights and the contour curves' columns (:func:`~mmstn_runtime.core.contour.curve_columns`)."""
-        m = self.model
         key = (stacked.data_ptr(), stacked._version, stacked.dtype, str(stacked.device),
                tuple(stacked.shape), self.landmark_set, self.jaw)
         cached = getattr(self, "_stencil_cache", None)
         if cached is not None and cached[0] == key and not stacked.requires_grad:
             return cached[1]
-        uv, _ = m.landmarks(self.landmark_set, self.jaw)
-        index, weight = landmark_weights(uv, m.height, m.width)  # (L, 4)
-        curves = m.contour(self.landmark_set) if self.jaw == "contour" else None
+        index, weight, curves = self._stencil_source()
         # never an inference tensor in the cache (a later training step could not save it)
         with torch.inference_mode(False):
             stencil = LandmarkStencil(
