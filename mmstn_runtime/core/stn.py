@@ -9,12 +9,12 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 import torch
-import torch.autograd.forward_ad as _forward_ad
 from torch import nn
 
 import torch.nn.functional as F
 
 from mmstn_runtime.core.contour import choose_positions_np, curve_columns, with_contour
+from mmstn_runtime.core.eager import plain_eager
 from mmstn_runtime.core.geometry import landmark_weights
 from mmstn_runtime.core.model import check_jaw
 from mmstn_runtime.core.grid import (check_theta, project_rows, projection_rows, projection_rows_np,
@@ -61,9 +61,7 @@ def numpy_path(theta: torch.Tensor, stacked: torch.Tensor) -> bool:
         return False
     if torch.is_grad_enabled() and (theta.requires_grad or stacked.requires_grad):
         return False
-    if torch._C._are_functorch_transforms_active() or _forward_ad.unpack_dual(theta).tangent is not None:
-        return False  # vmap / grad / jvp of torch.func, forward-mode AD: their tensors need torch ops
-    return not (torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling())
+    return plain_eager(theta)  # vmap / grad / jvp of torch.func, forward-mode AD: torch ops
 
 
 class STNOutput:

@@ -13,11 +13,11 @@ import warnings
 from typing import Optional
 
 import torch
-import torch.autograd.forward_ad as _forward_ad
 
 from mmstn_runtime.core.geometry import (axis_angle_to_matrix, grid_layout, matrix_to_axis_angle, morphable,
                                          rotate, vertex_normal_z, vertex_normals)
 from mmstn_runtime._threads import intra_op_threads
+from mmstn_runtime.core.eager import plain_eager
 from mmstn_runtime.core.tolerances import ZBUFFER_BARY_SLACK, ZBUFFER_CELL_EDGES, ZBUFFER_SLOPE_CAP, ZBUFFER_TOLERANCE_CELLS
 
 __all__ = ["normals_visibility", "normals_mask", "sampling_mask", "zbuffer_visibility", "visibility_mask",
@@ -172,11 +172,7 @@ def _compiled_mask_applies(planes, faces, layout, seen, valid=None) -> bool:
         return False
     if valid is not None and (valid.device.type != "cpu" or valid.shape != planes.shape[2:]):
         return False
-    if torch._C._are_functorch_transforms_active() or _forward_ad.unpack_dual(planes).tangent is not None:
-        return False
-    if torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling():
-        return False
-    return _compiled_mask() is not None
+    return plain_eager(planes) and _compiled_mask() is not None
 
 
 def _grid_edge_length(v: torch.Tensor, faces: torch.Tensor) -> float:

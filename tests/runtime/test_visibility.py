@@ -188,3 +188,22 @@ class TestCompiledSamplingMask:
         V.sampling_mask(p, None, None, None, hide=-4.0)
         with pytest.raises(RuntimeError, match="modified by an inplace operation"):
             y.backward()
+
+
+def test_plain_eager_refuses_traces_transforms_and_tangents():
+    """core/eager.plain_eager, the guard of the NumPy / compiled paths (stn.numpy_path and the
+    compiled mask): True in plain eager torch only."""
+    import torch.autograd.forward_ad as fwAD
+
+    from mmstn_runtime.core import visibility as V
+    from mmstn_runtime.core.eager import plain_eager
+    t = torch.rand(1, 2, 3, 4)
+    assert plain_eager(t) and V._compiled_mask_applies(t, None, None, None)
+    with fwAD.dual_level():
+        dual = fwAD.make_dual(t, torch.ones_like(t))
+        assert not plain_eager(dual) and not V._compiled_mask_applies(dual, None, None, None)
+    seen = []
+    torch.func.vmap(lambda x: (seen.append(plain_eager(x)), x * 2)[1])(t)
+    torch.jit.trace(lambda x: (seen.append(plain_eager(x)), x * 2)[1], (t,), check_trace=False)
+    assert seen == [False, False]
+    assert plain_eager(t)  # after them
