@@ -190,6 +190,7 @@ class TestCompiledSamplingMask:
             y.backward()
 
 
+@pytest.mark.filterwarnings("ignore:`torch.jit:DeprecationWarning")  # torch 2.13 deprecates jit.trace
 def test_plain_eager_refuses_traces_transforms_and_tangents():
     """core/eager.plain_eager, the guard of the NumPy / compiled paths (stn.numpy_path and the
     compiled mask): True in plain eager torch only."""
